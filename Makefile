@@ -23,13 +23,13 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 
 # colcon builds the ament_python package into install/ (lib/bevdiffloc_ros/<executables>).
 build: $(STAMP)
-	@source $(VENV)/bin/activate && colcon --log-base log build --paths . --symlink-install \
+	@mkdir -p log && source $(VENV)/bin/activate && colcon --log-base log build --paths . --symlink-install \
 		--build-base build --install-base install --event-handlers console_direct- > log/colcon-build.txt 2>&1 \
 		|| (cat log/colcon-build.txt; exit 1)
 	@echo "colcon: install/bevdiffloc_ros built"
 
 demo: setup
-	$(VENV)/bin/bevdiffloc-demo
+	$(VENV)/bin/live_demo
 
 test: setup
 	source $(VENV)/bin/activate && $(PY) -m pytest -q tests

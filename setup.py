@@ -15,6 +15,7 @@ PACKAGE = "bevdiffloc_ros"
 EXECUTABLES = {
     "localizer": "bevdiffloc_ros.localizer:main",
     "replay": "bevdiffloc_ros.replay:main",
+    "live_demo": "bevdiffloc_ros.demo:main",
     "convert_oxford": "bevdiffloc_core.cli.convert_oxford:main",
     "convert_nclt": "bevdiffloc_core.cli.convert_nclt:main",
     "robot_to_bag": "bevdiffloc_core.cli.robot_to_bag:main",
