@@ -1,0 +1,165 @@
+"""Stamp-based 3-frame tuple buffer for the live node (pure logic: no ROS, no torch).
+
+The model localises the newest frame of a tuple of past frames, oldest -> newest, spaced by
+``spacing_s`` seconds (ARCHITECTURE "Tuples": frames ``i - 2s, i - s, i``). Offline tools pick frames
+by index; a live node sees scans at 10 or 20 Hz (and skips some when inference is slower than the
+input), so this buffer picks them by stamp:
+
+* every processed scan is added once with its cached feature (``add``);
+* ``select()`` returns the tuple ending at the newest scan: for each wanted stamp
+  ``t - k * spacing`` (k = size-1 .. 1) the cached scan nearest to it, less than ``tolerance_s``
+  away (ties go to the older scan), strictly older than the next slot's pick. ``None`` while no such
+  scans exist: **before the buffer is full no pose is produced** (at 10 Hz with the default 0.2 s
+  spacing the first pose comes with the 5th scan, at 20 Hz with the 9th);
+* a stamp at or before the newest cached one (a looping bag, a restarted driver, a clock jump
+  back) **resets** the buffer: the old scans are dropped and the new scan starts a fresh buffer;
+* a gap longer than ``max_gap_s`` between consecutive processed scans also resets (the robot may
+  have moved arbitrarily, so older scans would give a wrong tuple);
+* scans older than the tuple span (plus tolerance) are pruned, so memory stays bounded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["TupleBuffer", "TupleEntry", "ADDED", "RESET_BACKWARDS", "RESET_GAP"]
+
+ADDED = "added"
+RESET_BACKWARDS = "reset_backwards"
+RESET_GAP = "reset_gap"
+
+_NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class TupleEntry:
+    """One processed scan: its stamp (ns) and cached feature (any object, e.g. a (D,) tensor)."""
+
+    stamp_ns: int
+    feature: Any
+
+
+class TupleBuffer:
+    """Past-only frame selection by stamp for a ``size``-frame tuple.
+
+    Args:
+        spacing_s: wanted time between consecutive tuple frames, seconds (> 0).
+        size: frames per tuple (>= 1); the newest is the scan being localised.
+        tolerance_s: a cached scan must lie less than this (seconds) from a wanted stamp; default
+            ``spacing_s / 4`` (0.05 s: stamp jitter is absorbed, but at 10 Hz the neighbour of a
+            skipped scan, 0.1 s off, does not stand in for it, so tuples match the offline ones).
+        max_gap_s: a gap between consecutive added scans longer than this resets the buffer;
+            default ``(size - 1) * spacing_s + tolerance_s`` (the tuple span), ``None`` keeps the default.
+
+    Raises:
+        ValueError: for a non-positive spacing, ``size < 1``, a non-positive tolerance, a tolerance of
+            ``spacing_s`` or more (two slots could pick the same scan) or a non-positive gap.
+    """
+
+    def __init__(
+        self,
+        spacing_s: float = 0.2,
+        size: int = 3,
+        tolerance_s: float | None = None,
+        max_gap_s: float | None = None,
+    ) -> None:
+        if not spacing_s > 0:
+            raise ValueError(f"TupleBuffer: spacing_s must be > 0 seconds, got {spacing_s!r}")
+        if int(size) != size or size < 1:
+            raise ValueError(f"TupleBuffer: size must be an integer >= 1, got {size!r}")
+        tol = spacing_s / 4 if tolerance_s is None else tolerance_s
+        if not 0 < tol < spacing_s:
+            raise ValueError(
+                f"TupleBuffer: tolerance_s must be in (0, spacing_s={spacing_s}) seconds, got {tol!r}"
+            )
+        span = (size - 1) * spacing_s + tol
+        gap = span if max_gap_s is None else max_gap_s
+        if not gap > 0:
+            raise ValueError(f"TupleBuffer: max_gap_s must be > 0 seconds, got {max_gap_s!r}")
+        self.spacing_s = float(spacing_s)
+        self.size = int(size)
+        self.tolerance_s = float(tol)
+        self.max_gap_s = float(gap)
+        self._spacing_ns = round(spacing_s * _NS)
+        self._tol_ns = round(tol * _NS)
+        self._gap_ns = round(gap * _NS)
+        self._span_ns = (self.size - 1) * self._spacing_ns + self._tol_ns
+        self._entries: list[TupleEntry] = []
+        self.resets = 0
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    @property
+    def newest_stamp_ns(self) -> int | None:
+        """Stamp of the newest cached scan, or None when empty."""
+        return self._entries[-1].stamp_ns if self._entries else None
+
+    def entries(self) -> list[TupleEntry]:
+        """The cached scans, oldest -> newest (a copy)."""
+        return list(self._entries)
+
+    def reset(self) -> None:
+        """Drop every cached scan."""
+        self._entries.clear()
+
+    def check(self, stamp_ns: int) -> str:
+        """What ``add(stamp_ns, ...)`` would do, without changing anything.
+
+        Returns ``ADDED``, ``RESET_BACKWARDS`` (stamp <= newest cached) or ``RESET_GAP``.
+        """
+        newest = self.newest_stamp_ns
+        if newest is None:
+            return ADDED
+        if stamp_ns <= newest:
+            return RESET_BACKWARDS
+        if stamp_ns - newest > self._gap_ns:
+            return RESET_GAP
+        return ADDED
+
+    def add(self, stamp_ns: int, feature: Any) -> str:
+        """Cache a processed scan's feature; reset first on a jump back or a long gap.
+
+        Returns the event: ``ADDED``, ``RESET_BACKWARDS`` or ``RESET_GAP`` (in both reset cases the
+        scan is kept as the first of the fresh buffer).
+        """
+        stamp_ns = int(stamp_ns)
+        event = self.check(stamp_ns)
+        if event != ADDED:
+            self._entries.clear()
+            self.resets += 1
+        self._entries.append(TupleEntry(stamp_ns, feature))
+        cutoff = stamp_ns - self._span_ns
+        while self._entries and self._entries[0].stamp_ns < cutoff:
+            self._entries.pop(0)
+        return event
+
+    def wanted_stamps(self, stamp_ns: int) -> list[int]:
+        """The stamps (ns) a tuple ending at ``stamp_ns`` wants, oldest -> newest."""
+        return [int(stamp_ns) - k * self._spacing_ns for k in range(self.size - 1, -1, -1)]
+
+    def select(self) -> list[TupleEntry] | None:
+        """The tuple ending at the newest cached scan, oldest -> newest, or None if incomplete."""
+        if not self._entries:
+            return None
+        picked = [self._entries[-1]]
+        candidates = self._entries[:-1]
+        for want in self.wanted_stamps(picked[0].stamp_ns)[-2::-1]:
+            best = None
+            best_d = None
+            for e in candidates:
+                if e.stamp_ns >= picked[-1].stamp_ns:
+                    break
+                d = abs(e.stamp_ns - want)
+                if d < self._tol_ns and (best_d is None or d < best_d):
+                    best, best_d = e, d
+            if best is None:
+                return None
+            picked.append(best)
+        return picked[::-1]
+
+    def features(self) -> list[Any] | None:
+        """Features of ``select()``'s tuple, oldest -> newest, or None if incomplete."""
+        sel = self.select()
+        return None if sel is None else [e.feature for e in sel]
