@@ -176,8 +176,11 @@ def _decode_custom(value: str):
 
 def list_topics(path: str | os.PathLike) -> dict[str, str]:
     """Topic name -> message type of a bag (raises BagError when it cannot be read)."""
-    with BagReader._open_any(Path(path)) as reader:
+    reader = BagReader._open_any(Path(path))
+    try:
         return {topic: info.msgtype or "" for topic, info in reader.topics.items()}
+    finally:
+        reader.close()
 
 
 def _pick_topic(path: Path, topics: dict[str, str], types: tuple[str, ...], wanted: str | None,
