@@ -53,6 +53,8 @@ __all__ = [
     "METADATA_PREFIX",
     "TYPESTORE",
     "list_topics",
+    "open_reader",
+    "Trajectory",
 ]
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -174,6 +176,58 @@ def _decode_custom(value: str):
     return value
 
 
+class Trajectory:
+    """Timed poses with lookup at any stamp: exact, else interpolated, else None.
+
+    stamps_ns (M,) int nanoseconds, strictly increasing; positions (M, 3) metres; quats (M, 4)
+    xyzw. ``at(t)`` returns the pose with stamp t, else the interpolation (linear position, slerp
+    rotation, ``geometry.interpolate_poses``) between the two bracketing poses when they are at most
+    ``max_gap_ns`` apart (None: any gap), else None (outside the range or across a gap).
+    """
+
+    def __init__(self, stamps_ns, positions, quats, max_gap_ns: int | None = None) -> None:
+        self.stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        self.positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        self.quats = np.asarray(quats, dtype=np.float64).reshape(-1, 4)
+        if not len(self.stamps) == len(self.positions) == len(self.quats):
+            raise ValueError(f"Trajectory: {len(self.stamps)} stamps, {len(self.positions)} positions and "
+                             f"{len(self.quats)} quaternions; they must match")
+        if np.any(np.diff(self.stamps) <= 0):
+            raise ValueError("Trajectory: stamps must be strictly increasing")
+        self.max_gap_ns = max_gap_ns
+
+    @classmethod
+    def from_matrices(cls, stamps_ns, T, max_gap_ns: int | None = None) -> Trajectory:
+        """From (M, 4, 4) poses."""
+        T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+        return cls(stamps_ns, T[:, :3, 3], matrix_to_quat(T[:, :3, :3]), max_gap_ns)
+
+    def __len__(self) -> int:
+        return len(self.stamps)
+
+    def at(self, stamp_ns: int) -> np.ndarray | None:
+        """(4, 4) pose at ``stamp_ns`` or None (see the class docstring)."""
+        st = self.stamps
+        if len(st) == 0:
+            return None
+        i = int(np.searchsorted(st, stamp_ns))
+        if i < len(st) and st[i] == stamp_ns:
+            return se3(quat_to_matrix(self.quats[i]), self.positions[i])
+        if i == 0 or i == len(st):
+            return None
+        if self.max_gap_ns is not None and st[i] - st[i - 1] > self.max_gap_ns:
+            return None
+        # Relative to the left stamp so float64 keeps nanosecond precision.
+        src = np.array([0.0, float(st[i] - st[i - 1])])
+        return interpolate_poses(src, self.positions[i - 1:i + 1], self.quats[i - 1:i + 1],
+                                 [float(stamp_ns - st[i - 1])])[0]
+
+
+def open_reader(path: str | os.PathLike) -> AnyReader:
+    """An opened rosbags AnyReader on a bag (close it with ``.close()``); BagError when unreadable."""
+    return BagReader._open_any(Path(path))
+
+
 def list_topics(path: str | os.PathLike) -> dict[str, str]:
     """Topic name -> message type of a bag (raises BagError when it cannot be read)."""
     reader = BagReader._open_any(Path(path))
@@ -216,8 +270,9 @@ class BagReader:
     """Iterate a bag as :class:`Frame` objects in stamp order (see the module docstring).
 
     path: rosbag2 folder, .mcap/.db3 file or ROS 1 .bag. points_topic / pose_topic: topic names
-    (None: auto-detect; a bag with several candidates raises BagError naming them). A bag without
-    a pose topic yields frames with ``pose`` None. max_gap_s: largest gap between two bracketing
+    (None: auto-detect; a bag with several candidates raises BagError naming them, except that the
+    layout's own names ``/points`` and ``/ground_truth`` win; pose_topic "" reads no ground truth).
+    A bag without a pose topic yields frames with ``pose`` None. max_gap_s: largest gap between two bracketing
     ground-truth poses that is interpolated.
     """
 
@@ -231,13 +286,13 @@ class BagReader:
             self.points_topic: str = _pick_topic(
                 self.path, topics, (POINTCLOUD2,), points_topic, DEFAULT_POINTS_TOPIC,
                 "sensor_msgs/msg/PointCloud2", "points_topic (--points-topic)", required=True)
-            self.pose_topic: str | None = _pick_topic(
+            self.pose_topic: str | None = None if pose_topic == "" else _pick_topic(
                 self.path, topics, POSE_TYPES, pose_topic, DEFAULT_POSE_TOPIC,
                 "pose", "pose_topic (--pose-topic)", required=False)
             self._cloud_conns = [c for c in self._reader.connections if c.topic == self.points_topic]
             self._count = sum(c.msgcount for c in self._cloud_conns)
             self.map_info: dict = self._read_map_info()
-            self._gt_stamps, self._gt_pos, self._gt_quat = self._load_ground_truth()
+            self.ground_truth: Trajectory = Trajectory(*self._load_ground_truth(), self.max_gap_ns)
         except BaseException:
             self.close()
             raise
@@ -308,22 +363,11 @@ class BagReader:
     @property
     def ground_truth_stamps(self) -> np.ndarray:
         """(M,) int64 stamps (ns) of the ground-truth poses, increasing."""
-        return self._gt_stamps
+        return self.ground_truth.stamps
 
     def pose_at(self, stamp_ns: int) -> np.ndarray | None:
         """T_map_points (4, 4) at ``stamp_ns``: exact, else interpolated within max_gap_s, else None."""
-        st = self._gt_stamps
-        if len(st) == 0:
-            return None
-        i = int(np.searchsorted(st, stamp_ns))
-        if i < len(st) and st[i] == stamp_ns:
-            return se3(quat_to_matrix(self._gt_quat[i]), self._gt_pos[i])
-        if i == 0 or i == len(st) or st[i] - st[i - 1] > self.max_gap_ns:
-            return None
-        # Interpolate relative to the left stamp (float64 keeps ns precision on short spans).
-        src = np.array([0.0, float(st[i] - st[i - 1])])
-        return interpolate_poses(src, self._gt_pos[i - 1:i + 1], self._gt_quat[i - 1:i + 1],
-                                 [float(stamp_ns - st[i - 1])])[0]
+        return self.ground_truth.at(stamp_ns)
 
     # -- frames
     def __len__(self) -> int:
