@@ -1,0 +1,118 @@
+"""bag_to_poses: localise every scan of one or more bags offline, in batches.
+
+For each input bag, ``OUT/<bag name>/`` gets a rosbag2 MCAP bag of
+``geometry_msgs/msg/PoseWithCovarianceStamped`` (``poses/``), a TUM trajectory (``poses.tum``), a CSV
+with one row per scan (``poses.csv``: pose, covariance, confidence, status and reason) and
+``summary.json``; with ground truth in the bag also the evaluation table (``evaluation.md``) and the
+trajectory figures, computed by ``bevdiffloc_core.evaluate`` like the ``evaluate`` executable.
+Outputs appear only when complete; rerunning after an interruption completes the missing bags.
+
+Exit codes: 0 done, 2 bad input (unreadable/truncated bag, no or ambiguous cloud topic, checkpoint
+that cannot be loaded or was trained on another map, output conflict).
+
+Example: ``bag_to_poses bags/sample_test --out runs/poses --batch-size 32``
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main", "build_parser"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (flags documented in ``--help``)."""
+    p = argparse.ArgumentParser(
+        prog="bag_to_poses",
+        description="Localise every scan of rosbag2 bags (MCAP or sqlite3) with a BEVDiffLoc checkpoint; "
+        "write a pose bag, a TUM trajectory, a per-scan CSV and, with ground truth, the evaluation.",
+    )
+    p.add_argument("bags", nargs="+", type=Path, help="input bags (rosbag2 directories or bag files)")
+    p.add_argument("--out", required=True, type=Path, help="output directory (one subdirectory per bag)")
+    p.add_argument("--points-topic", default=None, help="PointCloud2 topic (default: the bag's only one)")
+    p.add_argument("--checkpoint", default=None, type=Path, help="model checkpoint (default: shipped model)")
+    p.add_argument("--pose-topic", default="/pose", help="topic of the output poses (default /pose)")
+    p.add_argument("--samples", type=int, default=8, help="pose samples S per scan (default 8)")
+    p.add_argument("--steps", type=int, default=10, help="DDIM steps (default 10)")
+    p.add_argument("--batch-size", type=int, default=32, help="frames per encoder/denoiser call (default 32)")
+    p.add_argument(
+        "--spacing", type=int, default=2, help="frames between tuple frames: tuple i-2s, i-s, i (default 2)"
+    )
+    p.add_argument("--min-points", type=int, default=100, help="fewer points: failure 'too_few_points'")
+    p.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--overwrite", action="store_true", help="replace outputs made with other settings")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the tool; returns 0 on success, 2 on bad input (message on stderr)."""
+    args = build_parser().parse_args(argv)
+    from bevdiffloc_core.batch import BatchError, BatchOptions, output_name, process_bag
+
+    try:
+        options = BatchOptions(
+            spacing=args.spacing, num_samples=args.samples, steps=args.steps, batch_size=args.batch_size,
+            seed=args.seed, min_points=args.min_points,
+        )
+        _check_bags(args.bags, output_name)
+    except BatchError as exc:
+        print(f"bag_to_poses: error: {exc}", file=sys.stderr)
+        return 2
+
+    from bevdiffloc_core.bags import BagError
+    from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT, CheckpointError
+    from bevdiffloc_core.estimator import Estimator
+
+    checkpoint = Path(args.checkpoint) if args.checkpoint is not None else Path(DEFAULT_CHECKPOINT)
+    try:
+        estimator = Estimator.from_checkpoint(checkpoint, device=args.device, threads=args.threads)
+        size = int(getattr(estimator.config, "tuple_size", options.tuple_size))
+        if size != options.tuple_size:
+            options = BatchOptions(**{**options.__dict__, "tuple_size": size})
+        summaries = []
+        for bag in args.bags:
+            summaries.append(
+                process_bag(
+                    estimator, bag, args.out, options, points_topic=args.points_topic,
+                    pose_topic=args.pose_topic, checkpoint=str(checkpoint), overwrite=args.overwrite,
+                    progress=not args.no_progress,
+                )
+            )
+            print(summaries[-1].line())
+    except (BagError, BatchError, CheckpointError) as exc:
+        print(f"bag_to_poses: error: {exc}", file=sys.stderr)
+        return 2
+    scans = sum(s.scans for s in summaries)
+    posed = sum(s.posed for s in summaries)
+    print(f"total: {len(summaries)} bags, {scans} scans, {posed} poses, {scans - posed} failed")
+    for s in summaries:
+        if s.metrics:
+            print(f"{s.bag}: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                                            for k, v in s.metrics.items()))
+    return 0
+
+
+def _check_bags(bags: list[Path], output_name) -> None:
+    """Every bag exists and the output names are distinct (else BatchError naming the bag)."""
+    from bevdiffloc_core.batch import BatchError
+
+    seen: dict[str, Path] = {}
+    for bag in bags:
+        if not bag.exists():
+            raise BatchError(f"bag {bag} does not exist. Fix: give a rosbag2 directory or a bag file.")
+        name = output_name(bag)
+        if name in seen:
+            raise BatchError(
+                f"bags {seen[name]} and {bag} would both write to <out>/{name}. "
+                "Fix: run them with different --out directories."
+            )
+        seen[name] = bag
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,350 @@
+"""bag_to_poses and bevdiffloc_core.batch: one row per scan, batching, writers, atomic outputs, bad input.
+
+Two kinds of estimator: a deterministic arithmetic stand-in (``ArithmeticEstimator``) to check the
+batching logic exactly (which frames make each tuple, that batch size changes nothing, that every
+scan gets one row), and the real Estimator from a random-init tiny checkpoint (or the shipped model
+on the sample bag) for the round trip and the checkpoint errors.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from bevdiffloc_core import batch
+from bevdiffloc_core.bags import BagWriter, Frame
+from bevdiffloc_core.batch import BatchOptions, localize_frames
+from bevdiffloc_core.geometry import se3_from_pose2d
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# --------------------------------------------------------------------------- fixtures and helpers
+
+
+@dataclass
+class FakePose:
+    x: float
+    y: float
+    yaw: float
+    covariance: np.ndarray
+    confidence: float
+    samples: np.ndarray
+    in_bounds: bool
+
+
+class ArithmeticEstimator:
+    """Feature of a cloud = (mean x, mean y, n points); pose of a tuple = a fixed function of its features.
+
+    Records the batch sizes of every call, so the tests can check that batching happened.
+    """
+
+    map_info: dict = {}
+
+    def __init__(self) -> None:
+        self.encode_sizes: list[int] = []
+        self.localize_sizes: list[int] = []
+
+    def encode_batch(self, clouds):
+        self.encode_sizes.append(len(clouds))
+        rows = [[c[:, 0].mean(), c[:, 1].mean(), float(len(c))] for c in clouds]
+        return torch.tensor(rows, dtype=torch.float64)
+
+    @staticmethod
+    def pose_of(feats: torch.Tensor) -> tuple[float, float, float]:
+        """(x, y, yaw) from (T, 3) features: newest mean xy, yaw from oldest-to-newest n points."""
+        f = feats.double()
+        return float(f[-1, 0]), float(f[-1, 1]), math.atan2(float(f[0, 2] - f[-1, 2]), 100.0)
+
+    def localize_batch(self, features, num_samples=8, steps=10, seed=None):
+        self.localize_sizes.append(len(features))
+        out = []
+        for f in features:
+            x, y, yaw = self.pose_of(f)
+            cov = np.diag([0.1, 0.2, 0.01]) + 0.01
+            out.append(FakePose(x, y, yaw, cov, 0.75, np.zeros((num_samples, 3)), True))
+        return out
+
+
+def cloud(n: int, centre: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return (rng.normal(size=(n, 3)) + [centre, -centre, 0.0]).astype(np.float32)
+
+
+def make_frames(n: int, *, broken: dict[int, str] | None = None, with_gt: bool = True) -> list[Frame]:
+    """n frames 0.1 s apart; ``broken``: index -> 'decode' | 'empty' | 'few'."""
+    broken = broken or {}
+    frames = []
+    for i in range(n):
+        pts = cloud(200 + 7 * i, 0.5 * i, i)
+        err = None
+        kind = broken.get(i)
+        if kind == "decode":
+            pts, err = np.zeros((0, 3), np.float32), "cannot decode PointCloud2 on '/points': bad field"
+        elif kind == "empty":
+            pts = np.zeros((0, 3), np.float32)
+        elif kind == "few":
+            pts = pts[:10]
+        pose = se3_from_pose2d(2.0 * i, 1.0, 0.1 * i) if with_gt else None
+        frames.append(Frame(1_000_000_000 + i * 100_000_000 + 7, pts, pose, "velodyne", None, i, err))
+    return frames
+
+
+def write_bag(path: Path, frames: list[Frame], map_info: dict | None = None, storage: str = "mcap") -> Path:
+    info = {"map_frame": "map", "dataset": "synth", "sequence": path.name} if map_info is None else map_info
+    with BagWriter(path, map_info=info, storage=storage) as w:
+        for f in frames:
+            w.write(f)
+    return path
+
+
+# --------------------------------------------------------------------------- localize_frames
+
+
+def test_tuple_indices_are_past_only():
+    assert batch.tuple_indices(3, 2) is None
+    assert batch.tuple_indices(4, 2) == (0, 2, 4)
+    assert batch.tuple_indices(9, 3) == (3, 6, 9)
+    assert batch.tuple_indices(1, 1, size=2) == (0, 1)
+
+
+def test_one_row_per_scan_with_explicit_failures():
+    frames = make_frames(14, broken={5: "decode", 7: "empty", 10: "few"})
+    est = ArithmeticEstimator()
+    rows = list(localize_frames(est, frames, BatchOptions(spacing=2, batch_size=4, min_points=50)))
+    assert [r.index for r in rows] == list(range(14))
+    assert [r.stamp_ns for r in rows] == [f.stamp_ns for f in frames]
+    reasons = {r.index: r.reason for r in rows if not r.ok}
+    assert reasons == {
+        0: "no_tuple_yet", 1: "no_tuple_yet", 2: "no_tuple_yet", 3: "no_tuple_yet",
+        5: "decode_error", 7: "empty_cloud", 10: "too_few_points",
+        # tuples that need a failed past scan: 9 = (5, 7, 9), 11 = (7, 9, 11), 12 = (8, 10, 12)
+        9: "tuple_frame_invalid", 11: "tuple_frame_invalid", 12: "tuple_frame_invalid",
+    }
+    assert "bad field" in rows[5].detail and rows[10].detail.startswith("10 points")
+    assert rows[9].detail == "scan 5: decode_error; scan 7: empty_cloud"
+    # posed scans: the pose of exactly the tuple (i-4, i-2, i)
+    for i in (4, 6, 8, 13):
+        r = rows[i]
+        assert r.ok and r.tuple == (i - 4, i - 2, i)
+        feats = est.encode_batch([np.asarray(frames[j].points) for j in r.tuple])
+        assert (r.estimate.x, r.estimate.y, r.estimate.yaw) == pytest.approx(est.pose_of(feats))
+        np.testing.assert_allclose(r.gt, [2.0 * i, 1.0, 0.1 * i], atol=1e-12)
+
+
+def test_batch_size_changes_nothing_and_batches_are_used():
+    frames = make_frames(23, broken={6: "empty"})
+    results = {}
+    for bs in (1, 3, 8, 64):
+        est = ArithmeticEstimator()
+        rows = list(localize_frames(est, frames, BatchOptions(batch_size=bs)))
+        results[bs] = [(r.index, r.reason, None if r.estimate is None else r.estimate.x) for r in rows]
+        assert max(est.encode_sizes) == min(bs, 22) and max(est.localize_sizes) <= bs
+        assert sum(est.encode_sizes) == 22  # every valid frame encoded exactly once (feature cache)
+        assert sum(est.localize_sizes) == sum(r.ok for r in rows)
+    assert results[1] == results[3] == results[8] == results[64]
+
+
+def test_stream_order_and_bounded_memory():
+    """Rows come out in order while the input is still being read (the generator does not hoard)."""
+    frames = make_frames(40)
+    seen = []
+
+    def reading():
+        for f in frames:
+            seen.append(f.index)
+            yield f
+
+    gen = localize_frames(ArithmeticEstimator(), reading(), BatchOptions(batch_size=4))
+    first = next(gen)
+    assert first.index == 0 and len(seen) <= 4
+    rest = list(gen)
+    assert [r.index for r in rest] == list(range(1, 40))
+
+
+def test_options_are_validated():
+    with pytest.raises(batch.BatchError, match="spacing"):
+        BatchOptions(spacing=0)
+    with pytest.raises(batch.BatchError, match="batch_size"):
+        BatchOptions(batch_size=2.5)
+
+
+# --------------------------------------------------------------------------- writers
+
+
+def _posed_rows(n: int = 9):
+    frames = make_frames(n)
+    return list(localize_frames(ArithmeticEstimator(), frames, BatchOptions(batch_size=4)))
+
+
+def read_tum_like_evo(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """evo's ``file_interface.read_tum_trajectory_file``: space-separated, '#' comments, 8 columns."""
+    rows = [line.split(" ") for line in path.read_text().splitlines() if line and not line.startswith("#")]
+    mat = np.array(rows, dtype=float)
+    if mat.ndim != 2 or mat.shape[1] != 8:
+        raise ValueError("TUM trajectory files must have 8 entries per row")
+    return mat[:, 0], mat[:, 1:4], np.roll(mat[:, 4:], 1, axis=1)  # evo keeps quaternions as wxyz
+
+
+def test_tum_file(tmp_path):
+    rows = _posed_rows()
+    with batch.TumWriter(tmp_path / "p.tum") as w:
+        for r in rows:
+            w.write(r)
+    stamps, xyz, wxyz = read_tum_like_evo(tmp_path / "p.tum")
+    posed = [r for r in rows if r.ok]
+    assert w.count == len(posed) == 5
+    text = (tmp_path / "p.tum").read_text().splitlines()[1].split()[0]
+    assert text == batch.tum_stamp(posed[0].stamp_ns) == "1.400000007"  # exact ns, not float-rounded
+    np.testing.assert_allclose(stamps, [r.stamp_ns * 1e-9 for r in posed])
+    np.testing.assert_allclose(xyz[:, :2], [[r.estimate.x, r.estimate.y] for r in posed], rtol=1e-8)
+    yaw = 2 * np.arctan2(wxyz[:, 3], wxyz[:, 0])
+    np.testing.assert_allclose(yaw, [r.estimate.yaw for r in posed], atol=1e-8)
+    np.testing.assert_allclose(np.linalg.norm(wxyz, axis=1), 1.0)
+
+
+def test_csv_has_one_row_per_scan_with_gt_errors(tmp_path):
+    rows = _posed_rows()
+    with batch.CsvWriter(tmp_path / "p.csv", with_gt=True) as w:
+        for r in rows:
+            w.write(r)
+    with open(tmp_path / "p.csv", newline="") as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == len(rows) == 9
+    assert list(table[0]) == batch.CSV_COLUMNS + batch.GT_COLUMNS
+    assert [t["status"] for t in table] == ["failed"] * 4 + ["ok"] * 5
+    assert table[0]["reason"] == "no_tuple_yet" and table[0]["x"] == "" and table[0]["gt_x"] == "0.0"
+    r, t = rows[6], table[6]
+    assert float(t["x"]) == r.estimate.x and float(t["cov_x_yaw"]) == pytest.approx(0.01)
+    assert float(t["cov_yaw_yaw"]) == pytest.approx(0.02) and t["tuple"] == "2;4;6" and t["in_bounds"] == "1"
+    e_t = math.hypot(r.estimate.x - r.gt[0], r.estimate.y - r.gt[1])
+    assert float(t["e_t_m"]) == pytest.approx(e_t)
+    dyaw = math.degrees(abs((r.estimate.yaw - r.gt[2] + math.pi) % (2 * math.pi) - math.pi))
+    assert float(t["e_yaw_deg"]) == pytest.approx(dyaw)
+
+
+def test_pose_bag_readable_by_rosbags_and_mcap(tmp_path):
+    rows = _posed_rows()
+    posed = [r for r in rows if r.ok]
+    info = {"dataset": "synth", "o": [1, 2]}
+    with batch.PoseBagWriter(tmp_path / "poses", frame_id="map", map_info=info) as w:
+        for r in rows:
+            w.write(r)
+    assert w.count == len(posed)
+    check_pose_bag(tmp_path / "poses", posed, {"dataset": "synth", "o": [1, 2]})
+
+
+def check_pose_bag(path: Path, posed, map_info: dict | None = None) -> None:
+    """The pose bag as rosbags and the mcap library read it equals the posed results."""
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with AnyReader([path], default_typestore=ts) as reader:
+        conns = [c for c in reader.connections if c.topic == "/pose"]
+        assert [c.msgtype for c in conns] == ["geometry_msgs/msg/PoseWithCovarianceStamped"]
+        msgs = [(t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages(connections=conns)]
+    if map_info is not None:
+        meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        custom = meta["custom_data"]
+        assert {k: json.loads(v) if v[:1] in "[{" else v for k, v in custom.items()} == {
+                f"bevdiffloc.{k}": v for k, v in map_info.items()
+            }
+    assert len(msgs) == len(posed)
+    for (t, m), r in zip(msgs, posed, strict=True):
+        assert t == r.stamp_ns == m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        assert m.header.frame_id == "map"
+        assert (m.pose.pose.position.x, m.pose.pose.position.y) == pytest.approx((r.estimate.x, r.estimate.y))
+        q = m.pose.pose.orientation
+        assert 2 * math.atan2(q.z, q.w) == pytest.approx(r.estimate.yaw, abs=1e-9)
+        cov = np.asarray(m.pose.covariance).reshape(6, 6)
+        np.testing.assert_allclose(cov[np.ix_([0, 1, 5], [0, 1, 5])], r.estimate.covariance, rtol=1e-12)
+        assert np.all(cov[2:5, :] == 0)
+    mcaps = sorted(path.glob("*.mcap"))
+    assert len(mcaps) == 1
+    with open(mcaps[0], "rb") as fh:
+        seen = [(ch.topic, sc.name, sc.encoding, ch.message_encoding, msg.log_time, msg.data)
+                for sc, ch, msg in make_reader(fh).iter_messages()]
+    assert [s[4] for s in seen] == [r.stamp_ns for r in posed]
+    assert {s[:4] for s in seen} == {("/pose", batch.PoseBagWriter.MSGTYPE, "ros2msg", "cdr")}
+    m = ts.deserialize_cdr(seen[-1][5], "geometry_msgs/msg/PoseWithCovarianceStamped")
+    assert m.pose.pose.position.x == pytest.approx(posed[-1].estimate.x)
+
+
+# --------------------------------------------------------------------------- process_bag: atomic outputs
+
+
+def test_process_bag_outputs_and_interrupted_rerun(tmp_path, monkeypatch):
+    bag = write_bag(tmp_path / "seq", make_frames(12, broken={8: "few"}))
+    out = tmp_path / "out"
+    est = ArithmeticEstimator()
+    calls = {"n": 0}
+    real = est.localize_batch
+
+    def failing(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt  # as if the user pressed Ctrl-C mid-bag
+        return real(*a, **k)
+
+    monkeypatch.setattr(est, "localize_batch", failing)
+    opts = BatchOptions(batch_size=3, min_points=50)
+    with pytest.raises(KeyboardInterrupt):
+        batch.process_bag(est, bag, out, opts, checkpoint="ckpt", progress=False)
+    assert list(out.iterdir()) == []  # nothing that looks complete, nothing left half-written
+
+    (out / ".seq.partial").mkdir()  # and a stale partial from a killed run is cleaned up
+    (out / ".seq.partial" / "poses.csv").write_text("junk")
+    monkeypatch.setattr(est, "localize_batch", real)
+    s = batch.process_bag(est, bag, out, opts, checkpoint="ckpt", progress=False)
+    assert sorted(p.name for p in out.iterdir()) == ["seq"]
+    names = sorted(p.name for p in (out / "seq").iterdir())
+    assert names == ["error_cdf.png", "evaluation.md", "poses", "poses.csv", "poses.tum", "summary.json",
+                     "trajectory_success.png", "trajectory_yaw_error.png"]
+    assert (s.scans, s.posed, s.failed) == (12, 6, {"no_tuple_yet": 4, "too_few_points": 1,
+                                                     "tuple_frame_invalid": 1})
+    summary = json.loads((out / "seq" / "summary.json").read_text())
+    assert summary["scans"] == 12 and summary["metrics"]["frames"] == 6
+    assert "| BEVDiffLoc |" in (out / "seq" / "evaluation.md").read_text()
+    with open(out / "seq" / "poses.csv", newline="") as fh:
+        assert len(list(csv.DictReader(fh))) == 12
+
+    again = batch.process_bag(est, bag, out, opts, checkpoint="ckpt", progress=False)
+    assert again.skipped and again.scans == 12
+    with pytest.raises(batch.BatchError, match="--overwrite"):
+        batch.process_bag(est, bag, out, BatchOptions(batch_size=3, seed=5), checkpoint="ckpt",
+                          progress=False)
+    redo = batch.process_bag(est, bag, out, opts, checkpoint="other", overwrite=True, progress=False)
+    assert not redo.skipped and sorted(p.name for p in out.iterdir()) == ["seq"]
+
+
+def test_bag_without_ground_truth_has_no_evaluation(tmp_path):
+    bag = write_bag(tmp_path / "nogt", make_frames(7, with_gt=False))
+    s = batch.process_bag(ArithmeticEstimator(), bag, tmp_path / "out", progress=False)
+    assert (s.scans, s.posed, s.with_gt, s.metrics) == (7, 3, False, None)
+    names = sorted(p.name for p in (tmp_path / "out" / "nogt").iterdir())
+    assert names == ["poses", "poses.csv", "poses.tum", "summary.json"]
+    with open(tmp_path / "out" / "nogt" / "poses.csv", newline="") as fh:
+        assert "gt_x" not in next(csv.reader(fh))
+
+
+def test_map_mismatch_is_refused(tmp_path):
+    bag = write_bag(tmp_path / "b", make_frames(5), map_info={"dataset": "oxford", "map_origin": [5.0, 0, 0]})
+    est = ArithmeticEstimator()
+    est.map_info = {"dataset": "oxford", "map_origin": [600.0, 0.0, 0.0]}
+    with pytest.raises(batch.BatchError, match=r"map_origin.*--checkpoint"):
+        batch.process_bag(est, bag, tmp_path / "out", checkpoint="m.pt", progress=False)
+    assert not (tmp_path / "out" / "b").exists()
+    est.map_info = {"dataset": "synth"}
+    with pytest.raises(batch.BatchError, match="dataset 'synth'"):
+        batch.process_bag(est, bag, tmp_path / "out", checkpoint="m.pt", progress=False)
