@@ -1,0 +1,152 @@
+"""Checkpoints that carry everything needed to run: weights, model + BEV config, pose statistics, map.
+
+File layout (a ``torch.save`` dict readable with ``torch.load(weights_only=True)``):
+  format: "bevdiffloc", format_version: int, config: ModelConfig.to_dict(),
+  pose_stats: {"mean_xy": [mx, my], "std_xy": [sx, sy]} (metres, map frame),
+  map_info: {"frame_id": str, "origin": [x, y, z] (map origin in the dataset's global frame),
+             "bounds": [xmin, ymin, xmax, ymax] (trained area + margin, metres, map frame), ...},
+  train_info: free-form plain data (dataset, epochs, losses, ...), state_dict.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pickle
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bevdiffloc_core.model.network import BEVDiffLoc
+from bevdiffloc_core.model.posecode import PoseCodec
+from bevdiffloc_core.model.presets import ConfigError, ModelConfig
+
+__all__ = ["CheckpointError", "DEFAULT_CHECKPOINT", "FORMAT_VERSION", "save_checkpoint", "load_checkpoint",
+           "plain"]
+
+FORMAT_VERSION = 1
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "models" / "bevdiffloc_small_synth.pt"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be written or loaded; the message names the file and the problem."""
+
+
+def plain(obj, where: str = "value"):
+    """Convert numpy scalars/arrays, tuples and paths to plain Python (weights_only-safe) data."""
+    if isinstance(obj, dict):
+        return {str(k): plain(v, f"{where}.{k}") for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain(v, where) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    if isinstance(obj, torch.Tensor) and obj.numel() == 1:
+        return obj.item()
+    raise CheckpointError(f"{where} of type {type(obj).__name__} cannot be stored in a checkpoint; "
+                          f"use numbers, strings, lists or dicts")
+
+
+def _check_map_info(map_info: dict, where: str) -> dict:
+    if not isinstance(map_info, dict):
+        raise CheckpointError(f"{where}: map_info must be a dict, got {type(map_info).__name__}")
+    info = plain(map_info, "map_info")
+    b = info.get("bounds")
+    if b is not None:
+        ok = isinstance(b, list) and len(b) == 4 and all(isinstance(v, (int, float)) and math.isfinite(v)
+                                                            for v in b)
+        if not ok or b[0] > b[2] or b[1] > b[3]:
+            raise CheckpointError(f"{where}: map_info['bounds'] must be [xmin, ymin, xmax, ymax] with "
+                                  f"xmin <= xmax and ymin <= ymax, got {b!r}")
+    return info
+
+
+def save_checkpoint(path, model: BEVDiffLoc, *, pose_stats, map_info: dict,
+                    train_info: dict | None = None) -> Path:
+    """Write ``model`` with its config, ``pose_stats`` (PoseCodec or dict), ``map_info`` and ``train_info``.
+
+    Written to a temporary file and renamed, so an interrupted save never leaves a truncated file.
+    Returns the path.
+    """
+    path = Path(path)
+    stats = pose_stats.to_dict() if isinstance(pose_stats, PoseCodec) else pose_stats
+    try:
+        stats = PoseCodec.from_dict(plain(stats, "pose_stats")).to_dict()
+    except ValueError as e:
+        raise CheckpointError(f"{path}: {e}") from e
+    payload = {
+        "format": "bevdiffloc",
+        "format_version": FORMAT_VERSION,
+        "config": model.config.to_dict(),
+        "pose_stats": stats,
+        "map_info": _check_map_info(map_info, str(path)),
+        "train_info": plain(train_info or {}, "train_info"),
+        "state_dict": {k: v.detach().cpu().float() if v.is_floating_point() else v.detach().cpu()
+                       for k, v in model.state_dict().items()},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[BEVDiffLoc, dict]:
+    """Load a checkpoint -> (model in eval mode on ``device``, meta).
+
+    meta: {"path", "format_version", "config" (dict), "pose_stats" (dict), "codec" (PoseCodec),
+    "map_info", "train_info"}. Raises :class:`CheckpointError` naming the file for a missing, corrupt
+    or truncated file, another format version, config keys that do not match, or weights that do not
+    fit the config (strict state_dict load).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist; train one (bevdiffloc_core.cli.train) "
+                              f"or pass the path of an existing .pt file")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError,
+            AttributeError, ImportError) as e:
+        raise CheckpointError(f"checkpoint {path} could not be read (corrupt, truncated or not a "
+                              f"bevdiffloc checkpoint): {e}") from e
+    if not isinstance(obj, dict) or obj.get("format") != "bevdiffloc":
+        raise CheckpointError(f"checkpoint {path} is not a bevdiffloc checkpoint (no 'format': 'bevdiffloc')")
+    version = obj.get("format_version")
+    if version != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint {path} has format_version {version!r}; this code reads "
+                              f"version {FORMAT_VERSION}: re-export or retrain it with this version")
+    for key in ("config", "pose_stats", "map_info", "state_dict"):
+        if key not in obj:
+            raise CheckpointError(f"checkpoint {path} lacks the '{key}' entry")
+    try:
+        config = ModelConfig.from_dict(obj["config"])
+    except ConfigError as e:
+        raise CheckpointError(f"checkpoint {path}: {e}") from e
+    try:
+        codec = PoseCodec.from_dict(obj["pose_stats"])
+    except ValueError as e:
+        raise CheckpointError(f"checkpoint {path}: {e}") from e
+    model = BEVDiffLoc(config)
+    try:
+        model.load_state_dict(obj["state_dict"], strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"checkpoint {path}: weights do not match its config "
+                              f"(preset {config.name!r}): {e}") from e
+    model.to(device).eval()
+    meta = {
+        "path": str(path),
+        "format_version": version,
+        "config": obj["config"],
+        "pose_stats": codec.to_dict(),
+        "codec": codec,
+        "map_info": _check_map_info(obj["map_info"], str(path)),
+        "train_info": obj.get("train_info") or {},
+    }
+    return model, meta

@@ -1,0 +1,224 @@
+"""Estimator: the one code path from points to pose (node, batch tool and evaluation all use it).
+
+points (N, 3) sensor frame -> BEV image -> F_P (cache it per frame) -> tuple of T features
+(oldest -> newest) -> S DDIM samples in one batch -> pose of the newest frame from the densest
+cluster of samples, with covariance, confidence and the samples themselves.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT, CheckpointError, load_checkpoint
+from bevdiffloc_core.geometry import wrap_angle as _wrap
+from bevdiffloc_core.model.network import BEVDiffLoc
+from bevdiffloc_core.model.posecode import PoseCodec
+
+__all__ = ["Estimator", "PoseEstimate", "cluster_pose", "PRECISIONS"]
+
+PRECISIONS = ("float32", "bfloat16")
+
+
+@dataclass
+class PoseEstimate:
+    """Pose of the newest frame of a tuple in the map frame.
+
+    x, y (metres), yaw (radians, wrapped like ``geometry.wrap_angle``); covariance (3, 3) of (x, y, yaw)
+    over the cluster's samples (yaw deviations on the circle), floored so it is positive definite;
+    confidence in [0, 1] = share of samples in the densest cluster; samples (S, 3) all sampled poses;
+    in_bounds = the pose lies inside the checkpoint's trained area (``map_info['bounds']``; True when
+    unknown).
+    """
+
+    x: float
+    y: float
+    yaw: float
+    covariance: np.ndarray
+    confidence: float
+    samples: np.ndarray
+    in_bounds: bool
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(3,) [x, y, yaw]."""
+        return np.array([self.x, self.y, self.yaw])
+
+
+def cluster_pose(samples: np.ndarray, r_xy: float = 2.0, r_yaw: float = np.deg2rad(10.0),
+                 iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Densest cluster of pose samples (S, 3) [x, y, yaw] -> (pose (3,), member mask (S,)).
+
+    Each sample counts the samples within r_xy metres and r_yaw radians (yaw on the circle); the
+    densest one seeds the cluster (ties: the one with the smallest summed distance to its members);
+    then a few flat-kernel mean-shift iterations: members = samples within the radii of the cluster
+    pose, pose = their mean (circular mean for yaw). Multi-modal samples thus give one mode's pose,
+    never the midpoint. Non-finite samples are never members; all non-finite raises ValueError.
+    """
+    s = np.asarray(samples, dtype=np.float64)
+    if s.ndim != 2 or s.shape[1] != 3 or len(s) == 0:
+        raise ValueError(f"cluster_pose expects samples (S, 3), got shape {s.shape}")
+    finite = np.all(np.isfinite(s), axis=1)
+    if not finite.any():
+        raise ValueError("all pose samples are non-finite (NaN/inf): the model or its input is broken")
+    dxy = np.linalg.norm(s[:, None, :2] - s[None, :, :2], axis=-1)
+    dyaw = np.abs(_wrap(s[:, None, 2] - s[None, :, 2]))
+    nb = (dxy <= r_xy) & (dyaw <= r_yaw) & finite[None, :] & finite[:, None]
+    counts = nb.sum(1)
+    spread = np.where(nb, dxy / r_xy + dyaw / r_yaw, 0.0).sum(1)
+    cand = np.flatnonzero(counts == counts.max())
+    seed = cand[np.argmin(spread[cand])]
+    members = nb[seed]
+    pose = _mean_pose(s[members])
+    for _ in range(iterations):
+        m = finite & (np.linalg.norm(s[:, :2] - pose[:2], axis=1) <= r_xy) & \
+            (np.abs(_wrap(s[:, 2] - pose[2])) <= r_yaw)
+        if not m.any() or np.array_equal(m, members):
+            break
+        members, pose = m, _mean_pose(s[m])
+    return pose, members
+
+
+def _mean_pose(s: np.ndarray) -> np.ndarray:
+    yaw = np.arctan2(np.sin(s[:, 2]).sum(), np.cos(s[:, 2]).sum())
+    return np.array([s[:, 0].mean(), s[:, 1].mean(), yaw])
+
+
+class Estimator:
+    """Points -> per-frame features -> pose with covariance. Not thread-safe (one per thread).
+
+    Args:
+        model: a trained :class:`BEVDiffLoc`; meta: the checkpoint meta (``codec``, ``map_info``).
+        device: torch device; threads: ``torch.set_num_threads`` (process-wide) when given.
+        precision: "float32" or "bfloat16" (CPU autocast for the encoder and the denoiser; the DDIM
+            arithmetic and the returned features stay float32).
+        r_xy, r_yaw: cluster radii (metres, radians); cov_floor_xy, cov_floor_yaw: standard deviations
+            added to the covariance diagonal (metres, radians) so it is positive definite.
+    """
+
+    def __init__(self, model: BEVDiffLoc, meta: dict, device: str | torch.device = "cpu",
+                 threads: int | None = None, precision: str = "float32", r_xy: float = 2.0,
+                 r_yaw: float = float(np.deg2rad(10.0)), cov_floor_xy: float = 0.05,
+                 cov_floor_yaw: float = float(np.deg2rad(0.5)), seed: int = 0) -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if threads is not None:
+            if int(threads) < 1:
+                raise ValueError(f"threads must be >= 1, got {threads}")
+            torch.set_num_threads(int(threads))
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.meta = meta
+        self.codec: PoseCodec = meta["codec"] if "codec" in meta else PoseCodec.from_dict(meta["pose_stats"])
+        self.precision = precision
+        self.r_xy, self.r_yaw = float(r_xy), float(r_yaw)
+        self.cov_floor = np.diag([cov_floor_xy ** 2, cov_floor_xy ** 2, cov_floor_yaw ** 2])
+        self._generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path | None = None, device: str | torch.device = "cpu",
+                        threads: int | None = None, **kwargs) -> Estimator:
+        """Load a checkpoint (``DEFAULT_CHECKPOINT`` when path is None); kwargs go to the constructor."""
+        if path is None:
+            path = DEFAULT_CHECKPOINT
+            if not Path(path).is_file():
+                raise CheckpointError(f"default checkpoint {path} is missing; train it first "
+                                      f"(bevdiffloc_core.cli.train) or pass a checkpoint path")
+        model, meta = load_checkpoint(path, device=device)
+        return cls(model, meta, device=device, threads=threads, **kwargs)
+
+    @property
+    def config(self):
+        """The model's :class:`ModelConfig` (``.bev`` is the BEV config to project scans with)."""
+        return self.model.config
+
+    @property
+    def map_info(self) -> dict:
+        return self.meta.get("map_info", {})
+
+    def _autocast(self):
+        if self.precision == "bfloat16":
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    # ---- features ------------------------------------------------------------------------------
+    def bev(self, points: np.ndarray) -> np.ndarray:
+        """points (N, 3) float32, metres, sensor frame -> BEV image (H, W) float32 in [0, 1]."""
+        pts = np.asarray(points, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            raise ValueError(f"points must be (N, 3), got shape {pts.shape}")
+        return self.config.bev.image(pts[:, :3])
+
+    def encode_images(self, images) -> torch.Tensor:
+        """BEV images (B, H, W) (numpy or torch) -> features (B, D) float32 on the device."""
+        x = torch.as_tensor(np.asarray(images, dtype=np.float32) if not isinstance(images, torch.Tensor)
+                            else images, dtype=torch.float32)
+        if x.dim() == 2:
+            x = x.unsqueeze(0)
+        with torch.inference_mode(), self._autocast():
+            f = self.model.encode(x.unsqueeze(1).to(self.device))
+        return f.float()
+
+    def encode(self, points: np.ndarray) -> torch.Tensor:
+        """One scan (N, 3) -> feature F_P (D,) float32 (cache it: each frame is encoded once)."""
+        return self.encode_images(self.bev(points)[None])[0]
+
+    def encode_batch(self, points_list) -> torch.Tensor:
+        """Scans [(N_i, 3)] -> features (B, D), one batched network call."""
+        if len(points_list) == 0:
+            raise ValueError("encode_batch needs at least one scan")
+        return self.encode_images(np.stack([self.bev(p) for p in points_list]))
+
+    # ---- poses ---------------------------------------------------------------------------------
+    def localize(self, features, num_samples: int = 8, steps: int = 10,
+                 seed: int | None = None) -> PoseEstimate:
+        """Features (T, D) of a tuple, oldest -> newest -> :class:`PoseEstimate` of the newest frame."""
+        f = torch.as_tensor(features)
+        if f.dim() != 2:
+            raise ValueError(f"localize expects features (T, D), got shape {tuple(f.shape)}; "
+                             f"use localize_batch for (B, T, D)")
+        return self.localize_batch(f.unsqueeze(0), num_samples, steps, seed)[0]
+
+    def sample_codes(self, features, num_samples: int = 8, steps: int = 10,
+                     seed: int | None = None) -> torch.Tensor:
+        """Raw DDIM samples: features (B, T, D) -> pose codes (B, S, T, 4) float32 (CPU)."""
+        f = torch.as_tensor(features, dtype=torch.float32).to(self.device)
+        t, d = self.config.tuple_size, self.config.feature_dim
+        if f.dim() != 3 or f.shape[1:] != (t, d):
+            raise ValueError(f"features must be (B, {t}, {d}) for this checkpoint, got {tuple(f.shape)}")
+        gen = self._generator if seed is None else torch.Generator(device=self.device).manual_seed(int(seed))
+        with torch.inference_mode(), self._autocast():
+            codes = self.model.sample(f, num_samples, steps, generator=gen)
+        return codes.float().cpu()
+
+    def localize_batch(self, features, num_samples: int = 8, steps: int = 10,
+                       seed: int | None = None) -> list[PoseEstimate]:
+        """Features (B, T, D) -> B estimates; B x S chains share one denoiser pass per DDIM step.
+
+        seed None: draw from the estimator's own generator (seeded at construction, so a run is
+        reproducible); an int: a fresh generator with that seed (same input -> same output).
+        """
+        codes = self.sample_codes(features, num_samples, steps, seed)
+        poses = self.codec.decode(codes[:, :, -1].double().numpy())  # newest frame, (B, S, 3)
+        return [self._estimate(p) for p in poses]
+
+    def _estimate(self, samples: np.ndarray) -> PoseEstimate:
+        pose, members = cluster_pose(samples, self.r_xy, self.r_yaw)
+        dev = samples[members] - pose
+        dev[:, 2] = _wrap(dev[:, 2])
+        cov = dev.T @ dev / len(dev) + self.cov_floor
+        x, y, yaw = (float(v) for v in pose)
+        return PoseEstimate(x=x, y=y, yaw=float(_wrap(yaw)), covariance=cov,
+                            confidence=float(members.sum()) / len(samples), samples=samples,
+                            in_bounds=self.in_bounds(x, y))
+
+    def in_bounds(self, x: float, y: float) -> bool:
+        """Whether (x, y) lies inside ``map_info['bounds']`` = [xmin, ymin, xmax, ymax] (True if unknown)."""
+        b = self.map_info.get("bounds")
+        if not b:
+            return True
+        return bool(b[0] <= x <= b[2] and b[1] <= y <= b[3])

@@ -1,0 +1,86 @@
+"""Transformer denoiser D_theta(t_k, k, P) (paper Eq. 5).
+
+One token per frame of the tuple (oldest -> newest): [harmonic embedding of the noisy pose code
+t_k^i, sinusoidal step embedding of k -> MLP (F_D^k), global feature F_P^i, pivot flag] -> Linear
+-> d; plus a learned per-frame position embedding (so the order of the frames is known beyond the
+pivot flag); pre-norm TransformerEncoder; head Linear d -> 128, LayerNorm, ReLU, Linear -> P.
+The pivot is the newest frame (last token), the frame whose pose is returned.
+
+The input Linear over the concatenation is stored as a sum of per-part Linears (the same map):
+the feature part does not change during sampling, so :meth:`condition` computes it once and
+:meth:`forward_cond` reuses it at every DDIM step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from bevdiffloc_core.model.vit import transformer
+
+__all__ = ["Denoiser", "harmonic_embedding", "timestep_embedding"]
+
+
+def harmonic_embedding(x: torch.Tensor, n: int) -> torch.Tensor:
+    """[x, sin(2^i x), cos(2^i x) for i < n] on the last dim: (..., P) -> (..., P (2n + 1))."""
+    if n == 0:
+        return x
+    freqs = 2.0 ** torch.arange(n, dtype=x.dtype, device=x.device)
+    xf = (x.unsqueeze(-1) * freqs).flatten(-2)
+    return torch.cat([x, torch.sin(xf), torch.cos(xf)], dim=-1)
+
+
+def timestep_embedding(k: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Sinusoidal embedding of step indices k (B,) -> (B, dim) (Transformer/DDPM style)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=k.device) / half)
+    args = k.float().unsqueeze(-1) * freqs
+    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+    if dim % 2:
+        emb = torch.cat([emb, torch.zeros_like(emb[:, :1])], dim=-1)
+    return emb
+
+
+class Denoiser(nn.Module):
+    """eps_hat = D(x_k (B, T, P), k (B,), F_P (B, T, D)) -> (B, T, P)."""
+
+    def __init__(self, feature_dim: int, pose_dim: int = 4, tuple_size: int = 3, dim: int = 512,
+                 layers: int = 8, heads: int = 4, ff: int = 1024, harmonics: int = 8,
+                 time_dim: int = 128) -> None:
+        super().__init__()
+        self.pose_dim, self.tuple_size = pose_dim, tuple_size
+        self.harmonics, self.time_dim = harmonics, time_dim
+        self.pose_in = nn.Linear(pose_dim * (2 * harmonics + 1), dim)
+        self.time_mlp = nn.Sequential(nn.Linear(time_dim, time_dim), nn.SiLU(), nn.Linear(time_dim, time_dim))
+        self.time_in = nn.Linear(time_dim, dim, bias=False)
+        self.feat_in = nn.Linear(feature_dim, dim, bias=False)
+        self.pivot_in = nn.Linear(1, dim, bias=False)
+        self.frame_pos = nn.Parameter(torch.zeros(1, tuple_size, dim))
+        self.encoder = transformer(dim, layers, heads, ff)
+        self.head = nn.Sequential(nn.Linear(dim, 128), nn.LayerNorm(128), nn.ReLU(inplace=True),
+                                  nn.Linear(128, pose_dim))
+        nn.init.trunc_normal_(self.frame_pos, std=0.02)
+
+    def condition(self, features: torch.Tensor) -> torch.Tensor:
+        """Step-independent part of the tokens: features (B, T, D) -> (B, T, d)."""
+        if features.dim() != 3 or features.shape[1] != self.tuple_size:
+            raise ValueError(f"denoiser features must be (B, {self.tuple_size}, D), "
+                             f"got {tuple(features.shape)}")
+        flag = torch.zeros(1, self.tuple_size, 1, dtype=features.dtype, device=features.device)
+        flag[:, -1] = 1.0  # pivot = newest frame
+        return self.feat_in(features) + self.pivot_in(flag) + self.frame_pos
+
+    def step_embedding(self, k: torch.Tensor) -> torch.Tensor:
+        """F_D^k: (B,) long -> (B, 1, d)."""
+        emb = timestep_embedding(k, self.time_dim).to(self.time_in.weight.dtype)
+        return self.time_in(self.time_mlp(emb)).unsqueeze(1)
+
+    def forward_cond(self, x_k: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """Denoise with a precomputed :meth:`condition` (B, T, d); k (B,) or (1,) (broadcast)."""
+        tok = self.pose_in(harmonic_embedding(x_k, self.harmonics)) + cond + self.step_embedding(k)
+        return self.head(self.encoder(tok))
+
+    def forward(self, x_k: torch.Tensor, k: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        return self.forward_cond(x_k, k, self.condition(features))

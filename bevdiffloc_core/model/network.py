@@ -1,0 +1,105 @@
+"""BEVDiffLoc network: BEV image -> MFA (Eq. 2) -> ViT + gated pooling (Eq. 3) -> F_P; denoiser (Eq. 5)
+trained with the eps-prediction L1 loss (Eq. 7) and sampled with DDIM (Eq. 6)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from bevdiffloc_core.model.denoiser import Denoiser
+from bevdiffloc_core.model.diffusion import DDIMScheduler
+from bevdiffloc_core.model.mfa import MFA, ResNetTrunk, trunk_output_size
+from bevdiffloc_core.model.presets import ModelConfig
+from bevdiffloc_core.model.vit import ViTEncoder, init_weights
+
+__all__ = ["BEVDiffLoc", "count_parameters"]
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of parameters of a module."""
+    return sum(p.numel() for p in module.parameters())
+
+
+class BEVDiffLoc(nn.Module):
+    """The full model. ``encode`` maps BEV images to per-frame features F_P; ``denoise`` is D_theta;
+    ``loss`` is the training objective; ``sample`` runs the DDIM sampler over S samples per tuple."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        size = config.bev.size
+        fsize = trunk_output_size(size, len(config.cnn_widths))
+        trunk = ResNetTrunk(1, config.cnn_stem, config.cnn_widths, config.cnn_blocks)
+        self.mfa = MFA(trunk, config.num_rotations, size, fsize)
+        self.vit = ViTEncoder(trunk.out_channels, fsize, config.vit_dim, config.vit_depth, config.vit_heads,
+                              config.vit_mlp_ratio, config.vit_grid)
+        self.denoiser = Denoiser(config.feature_dim, config.pose_dim, config.tuple_size, config.den_dim,
+                                 config.den_layers, config.den_heads, config.den_ff, config.den_harmonics,
+                                 config.den_time_dim)
+        self.scheduler = DDIMScheduler(config.num_train_timesteps, config.beta_start, config.beta_end)
+        pos, fpos = self.vit.pos.detach().clone(), self.denoiser.frame_pos.detach().clone()
+        self.apply(init_weights)
+        with torch.no_grad():  # keep the trunc-normal init of the position embeddings
+            self.vit.pos.copy_(pos)
+            self.denoiser.frame_pos.copy_(fpos)
+
+    # ---- encoder -------------------------------------------------------------------------------
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """BEV images (B, 1, H, W) in [0, 1] -> F_P (B, D)."""
+        size = self.config.bev.size
+        if images.dim() != 4 or images.shape[1] != 1 or images.shape[-2:] != (size, size):
+            raise ValueError(f"encode expects BEV images (B, 1, {size}, {size}) for preset "
+                             f"{self.config.name!r}, got {tuple(images.shape)}")
+        return self.vit(self.mfa(images))
+
+    # ---- denoiser ------------------------------------------------------------------------------
+    def denoise(self, x_k: torch.Tensor, k: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """D_theta (Eq. 5): x_k (B, T, P), k (B,) long, features (B, T, D) -> eps_hat (B, T, P)."""
+        return self.denoiser(x_k, k, features)
+
+    def loss(self, features: torch.Tensor, x0: torch.Tensor, generator: torch.Generator | None = None,
+             diff_weight: float | None = None) -> torch.Tensor:
+        """Training loss (Eq. 7): k ~ U{0..K-1}, eps ~ N(0, I), x_k by Eq. 4, L1(eps_hat, eps)
+        + diff_weight * L1 of consecutive-frame differences of eps_hat vs eps (reference's extra term;
+        ``config.diff_loss_weight`` by default, 0 disables). features (B, T, D), x0 (B, T, P) pose codes."""
+        if x0.dim() != 3 or x0.shape[:2] != features.shape[:2] or x0.shape[-1] != self.config.pose_dim:
+            raise ValueError(f"loss expects features (B, T, D) and pose codes "
+                             f"(B, T, {self.config.pose_dim}), "
+                             f"got {tuple(features.shape)} and {tuple(x0.shape)}")
+        b = x0.shape[0]
+        dev = x0.device
+        k = torch.randint(0, self.config.num_train_timesteps, (b,), generator=generator, device=dev)
+        eps = torch.randn(x0.shape, generator=generator, dtype=x0.dtype, device=dev)
+        x_k = self.scheduler.add_noise(x0, eps, k)
+        eps_hat = self.denoise(x_k, k, features)
+        loss = F.l1_loss(eps_hat, eps)
+        w = self.config.diff_loss_weight if diff_weight is None else diff_weight
+        if w > 0 and x0.shape[1] > 1:
+            loss = loss + w * F.l1_loss(eps_hat.diff(dim=1), eps.diff(dim=1))
+        return loss
+
+    # ---- sampler -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample(self, features: torch.Tensor, num_samples: int = 8, steps: int = 10,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """DDIM sampling (Eq. 6, eta = 0, trailing steps) of S pose-code tuples per feature tuple.
+
+        features (B, T, D) -> x_0 (B, S, T, P), the x_0 estimate of the last network call. All B x S
+        chains go through the denoiser in one batch per step; the feature part of the tokens is
+        computed once. Noise t_K ~ N(0, I) from ``generator`` (float32, on the features' device).
+        """
+        b, t, _ = features.shape
+        s = int(num_samples)
+        if s < 1:
+            raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+        sched = self.scheduler
+        sched.set_timesteps(steps)
+        cond = self.denoiser.condition(features).repeat_interleave(s, dim=0)  # (B S, T, d)
+        x = torch.randn((b * s, t, self.config.pose_dim), generator=generator, device=features.device,
+                        dtype=torch.float32)
+        for k in sched.timesteps.tolist():
+            kk = torch.full((1,), k, dtype=torch.long, device=features.device)
+            eps = self.denoiser.forward_cond(x.to(cond.dtype), kk, cond).float()
+            x = sched.step(eps, k, x).prev_sample
+        return x.view(b, s, t, -1)
