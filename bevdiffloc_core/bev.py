@@ -93,15 +93,23 @@ class _VoxelGrid:
     lo: np.ndarray  # (3,) int64: smallest valid voxel index per axis (centre inside the crop)
     dims: np.ndarray  # (3,) int64: number of valid voxel indices per axis
     limits: np.ndarray  # (3,) float32: crop half-extents x, y, z
+    range_check: bool  # False when every point inside the crop has a valid voxel index
 
 
 @lru_cache(maxsize=32)
 def _voxel_grid(half_size: float, leaf: float, z_limit: float) -> _VoxelGrid:
-    lims = (half_size, half_size, z_limit)
+    lims = np.array((half_size, half_size, z_limit), dtype=np.float32)
     # valid voxel i: centre (i + 0.5) g strictly inside (-lim, lim)
-    lo = np.array([math.floor(-lim / leaf - 0.5) + 1 for lim in lims], dtype=np.int64)
-    hi = np.array([math.ceil(lim / leaf - 0.5) - 1 for lim in lims], dtype=np.int64)
-    return _VoxelGrid(lo=lo, dims=hi - lo + 1, limits=np.array(lims, dtype=np.float32))
+    lo = np.array([math.floor(-float(lim) / leaf - 0.5) + 1 for lim in lims], dtype=np.int64)
+    hi = np.array([math.ceil(float(lim) / leaf - 0.5) - 1 for lim in lims], dtype=np.int64)
+    # float32 division by a positive constant and floor are monotone, so the extreme points of the
+    # crop bound every cropped point's voxel index: when they are valid, all are.
+    inner = np.nextafter(lims, np.float32(0))
+    with np.errstate(all="ignore"):
+        top = np.floor(inner / np.float32(leaf))
+        bottom = np.floor(-inner / np.float32(leaf))
+    range_check = bool(np.any(top > hi) or np.any(bottom < lo))
+    return _VoxelGrid(lo=lo, dims=hi - lo + 1, limits=lims, range_check=range_check)
 
 
 @lru_cache(maxsize=32)
@@ -126,15 +134,15 @@ def _as_points(points) -> np.ndarray:
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"BEV: points must have shape (N, 3) (or (N, >=3), x y z first), got {pts.shape}")
-    if pts.shape[1] != 3 or pts.dtype != np.float32:
-        pts = np.ascontiguousarray(pts[:, :3], dtype=np.float32)
-    return pts
+    return np.ascontiguousarray(pts[:, :3], dtype=np.float32)
 
 
 def _voxel_keys(points: np.ndarray, grid: _VoxelGrid, leaf: float) -> np.ndarray:
-    """Sorted unique linear voxel keys ((ix - lo_x) * ny + (iy - lo_y)) * nz + (iz - lo_z), int64.
+    """Sorted unique linear voxel keys ((ix - lo_x) * ny + (iy - lo_y)) * nz + (iz - lo_z).
 
-    Only points inside the crop and voxels whose centre lies inside it contribute.
+    Only points inside the crop and voxels whose centre lies inside it contribute. Integer dtype
+    (int32 when the key fits). Built from flat and per-column passes: numpy operations that
+    broadcast over or reduce a length-3 axis are several times slower.
     """
     pts = _as_points(points)
     if len(pts) == 0:
@@ -142,16 +150,20 @@ def _voxel_keys(points: np.ndarray, grid: _VoxelGrid, leaf: float) -> np.ndarray
     a = np.abs(pts)
     lx, ly, lz = grid.limits
     keep = (a[:, 0] < lx) & (a[:, 1] < ly) & (a[:, 2] < lz)  # NaN compares False: dropped
+    lo = grid.lo
+    base = int(lo.min())
     with np.errstate(invalid="ignore", over="ignore"):
-        f = pts / np.float32(leaf)
+        f = pts.reshape(-1) / np.float32(leaf)
         np.floor(f, out=f)
-        f -= grid.lo.astype(np.float32)  # exact: small integers in float32
-        v = f.astype(np.int32)
+        f -= np.float32(base)  # exact: small integers in float32 (dropped points aside)
+        v = f.astype(np.int32).reshape(-1, 3)
+    kx, ky, kz = (v[:, k] if lo[k] == base else v[:, k] - np.int32(lo[k] - base) for k in range(3))
     nx, ny, nz = (int(d) for d in grid.dims)
-    kx, ky, kz = v[:, 0], v[:, 1], v[:, 2]
-    keep &= (kx.view(np.uint32) < nx) & (ky.view(np.uint32) < ny) & (kz.view(np.uint32) < nz)
-    key_dtype = np.int32 if nx * ny * nz < 2**31 else np.int64
-    key = (kx.astype(key_dtype) * ny + ky) * nz + kz
+    if grid.range_check:
+        keep &= (kx.view(np.uint32) < nx) & (ky.view(np.uint32) < ny) & (kz.view(np.uint32) < nz)
+    if nx * ny * nz >= 2**31:
+        kx, ky, kz = (k.astype(np.int64) for k in (kx, ky, kz))
+    key = (kx * ny + ky) * nz + kz
     if not keep.all():
         key = key[keep]
     key.sort()
@@ -160,7 +172,7 @@ def _voxel_keys(points: np.ndarray, grid: _VoxelGrid, leaf: float) -> np.ndarray
         first[0] = True
         np.not_equal(key[1:], key[:-1], out=first[1:])
         key = key[first]
-    return key.astype(np.int64, copy=False)
+    return key
 
 
 def _bev(points: np.ndarray, cfg: BEVConfig) -> np.ndarray:

@@ -156,23 +156,6 @@ def _view(msg, dtype: np.dtype) -> np.ndarray:
     return rows.reshape(-1)  # copies: padded rows are not one strided run
 
 
-def _xyz_fast_dtype(msg) -> np.dtype | None:
-    """A one-field dtype reading x, y, z as a (3,) sub-array when they are adjacent and alike."""
-    table = _field_table(msg)
-    try:
-        (ox, tx, cx), (oy, ty, cy), (oz, tz, cz) = (table[k] for k in _XYZ)
-    except KeyError:
-        return None
-    if not (tx == ty == tz and cx == cy == cz == 1 and tx in (7, 8)):
-        return None
-    size = 4 if tx == 7 else 8
-    if oy != ox + size or oz != ox + 2 * size or ox < 0 or ox + 3 * size > int(msg.point_step):
-        return None
-    base = np.dtype((">" if bool(msg.is_bigendian) else "<") + DATATYPES[tx])
-    return np.dtype({"names": ["xyz"], "formats": [(base, (3,))], "offsets": [ox],
-                     "itemsize": int(msg.point_step)})
-
-
 def _check_xyz_present(msg) -> None:
     table = _field_table(msg)
     missing = [k for k in _XYZ if k not in table]
@@ -192,21 +175,19 @@ def read_xyz(msg) -> np.ndarray:
     """Coordinates of a PointCloud2 as ``(N, 3) float32`` metres in the message's frame.
 
     Fields x, y, z may be FLOAT32 or FLOAT64 (integers are accepted too) at any offsets; points with
-    a non-finite coordinate are dropped (organized clouds mark missing returns with NaN).
+    a coordinate that is not finite in float32 are dropped (organized clouds mark missing returns
+    with NaN). Rows keep the message's order (row-major for organized clouds).
     Raises PointCloudError when x, y or z is missing, the data is shorter than row_step * height,
     a field extends past point_step or a datatype is unsupported.
     """
     _check_xyz_present(msg)
-    fast = _xyz_fast_dtype(msg)
-    if fast is not None:
-        xyz = _view(msg, fast)["xyz"].astype(np.float32)
-    else:
-        view = _view(msg, cloud_dtype(msg, _XYZ))
-        xyz = np.empty((len(view), 3), dtype=np.float32)
-        for k, name in enumerate(_XYZ):
-            xyz[:, k] = view[name]
-    finite = np.isfinite(xyz).all(axis=1)
-    return xyz if finite.all() else xyz[finite]
+    view = _view(msg, cloud_dtype(msg, _XYZ))
+    xyz = np.empty((len(view), 3), dtype=np.float32)
+    for k, name in enumerate(_XYZ):
+        xyz[:, k] = view[name]  # one strided pass per field (faster than a (3,) sub-array cast)
+    if np.isfinite(xyz).all():  # flat check; reductions over a length-3 axis are slow in numpy
+        return xyz
+    return xyz[np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])]
 
 
 def read_fields(msg, names: Sequence[str] | None = None) -> np.ndarray:
