@@ -73,7 +73,13 @@ def _layout(msg) -> tuple[int, int, int, int]:
 def _field_table(msg) -> dict[str, tuple[int, int, int]]:
     """name -> (offset, datatype, count) for every field of the message."""
     table: dict[str, tuple[int, int, int]] = {}
-    for f in msg.fields:
+    try:
+        fields = msg.fields
+    except AttributeError:
+        raise PointCloudError(
+            f"not a PointCloud2 message ({type(msg).__name__}): missing attribute 'fields'"
+        ) from None
+    for f in fields:
         name = str(f.name)
         if name in table:
             raise PointCloudError(f"PointCloud2 field {name!r} appears twice in fields")
@@ -180,6 +186,7 @@ def read_xyz(msg) -> np.ndarray:
     Raises PointCloudError when x, y or z is missing, the data is shorter than row_step * height,
     a field extends past point_step or a datatype is unsupported.
     """
+    _layout(msg)
     _check_xyz_present(msg)
     view = _view(msg, cloud_dtype(msg, _XYZ))
     xyz = np.empty((len(view), 3), dtype=np.float32)
@@ -196,6 +203,7 @@ def read_fields(msg, names: Sequence[str] | None = None) -> np.ndarray:
     When the cloud has x, y, z, points with a non-finite coordinate are dropped (the same points as
     ``read_xyz`` drops, so the rows line up). Fields with ``count > 1`` are sub-arrays.
     """
+    _layout(msg)
     names = list(_field_table(msg)) if names is None else list(names)
     dtype = cloud_dtype(msg, names)
     view = _view(msg, dtype)
