@@ -508,19 +508,21 @@ def output_name(bag: str | Path) -> str:
 def check_map_compatible(model_map: dict | None, bag_map: dict | None, checkpoint: str, bag: str) -> None:
     """Raise :class:`BatchError` when the checkpoint's map and the bag's map are known to differ.
 
-    Compared where both sides state them: ``dataset`` and ``map_origin`` (within 1 m). A model
-    regresses poses in the frame of the map it was trained on, so any other map gives wrong poses.
+    Compared where both sides state them: ``dataset``, and the map origin in the dataset's global
+    frame (checkpoint ``origin`` or ``map_origin``, bag ``map_origin``; equal within 1 m in x, y). A
+    model regresses poses in the frame of the map it was trained on, so another map gives wrong poses.
     """
     model_map, bag_map = model_map or {}, bag_map or {}
     problems = []
     if model_map.get("dataset") and bag_map.get("dataset") and model_map["dataset"] != bag_map["dataset"]:
         problems.append(f"dataset {model_map['dataset']!r} (model) vs {bag_map['dataset']!r} (bag)")
-    mo, bo = model_map.get("map_origin"), bag_map.get("map_origin")
+    mo = model_map.get("map_origin", model_map.get("origin"))
+    bo = bag_map.get("map_origin")
     if mo is not None and bo is not None:
         mo = json.loads(mo) if isinstance(mo, str) else mo
         bo = json.loads(bo) if isinstance(bo, str) else bo
         if np.linalg.norm(np.asarray(mo, dtype=float)[:2] - np.asarray(bo, dtype=float)[:2]) > 1.0:
-            problems.append(f"map_origin {list(mo)} (model) vs {list(bo)} (bag)")
+            problems.append(f"map origin {list(mo)} (model) vs {list(bo)} (bag)")
     if problems:
         raise BatchError(
             f"checkpoint {checkpoint} was trained on another map than bag {bag}: {'; '.join(problems)}. "
@@ -615,7 +617,8 @@ def process_bag(
                 getattr(estimator, "map_info", None), reader.map_info, str(checkpoint), str(bag)
             )
             with_gt = len(reader.ground_truth_stamps) > 0
-            map_frame = str(reader.map_info.get("map_frame") or "map")
+            model_map = getattr(estimator, "map_info", None) or {}
+            map_frame = str(reader.map_info.get("map_frame") or model_map.get("frame_id") or "map")
             summary = BagSummary(
                 bag=str(bag), output=str(final), points_topic=reader.points_topic, with_gt=with_gt,
                 options=asdict(opt), checkpoint=checkpoint,

@@ -342,9 +342,196 @@ def test_map_mismatch_is_refused(tmp_path):
     bag = write_bag(tmp_path / "b", make_frames(5), map_info={"dataset": "oxford", "map_origin": [5.0, 0, 0]})
     est = ArithmeticEstimator()
     est.map_info = {"dataset": "oxford", "map_origin": [600.0, 0.0, 0.0]}
-    with pytest.raises(batch.BatchError, match=r"map_origin.*--checkpoint"):
+    with pytest.raises(batch.BatchError, match=r"map origin.*--checkpoint"):
         batch.process_bag(est, bag, tmp_path / "out", checkpoint="m.pt", progress=False)
     assert not (tmp_path / "out" / "b").exists()
     est.map_info = {"dataset": "synth"}
     with pytest.raises(batch.BatchError, match="dataset 'synth'"):
         batch.process_bag(est, bag, tmp_path / "out", checkpoint="m.pt", progress=False)
+
+
+# --------------------------------------------------------------------------- the CLI with the real Estimator
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """A random-init tiny model (about 1 M parameters, 64 x 64 BEV) saved as a real checkpoint."""
+    from bevdiffloc_core.bev import BEVConfig
+    from bevdiffloc_core.checkpoint import save_checkpoint
+    from bevdiffloc_core.model.network import BEVDiffLoc
+    from bevdiffloc_core.model.posecode import PoseCodec
+    from bevdiffloc_core.model.presets import get_preset
+
+    torch.manual_seed(0)
+    cfg = get_preset("small").replace(
+        bev=BEVConfig(half_size=25.6, resolution=0.8, leaf=0.8, saturation=5), vit_depth=1, den_layers=1,
+        num_rotations=4,
+    )
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    info = {"frame_id": "map", "origin": [0.0, 0.0, 0.0], "bounds": [-40.0, -40.0, 40.0, 40.0]}
+    codec = PoseCodec([5.0, 1.0], [10.0, 10.0])
+    return save_checkpoint(path, BEVDiffLoc(cfg), pose_stats=codec, map_info=info)
+
+
+def run_cli(argv, capsys) -> tuple[int, str, str]:
+    from bevdiffloc_core.cli import bag_to_poses
+
+    rc = bag_to_poses.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_cli_help_exits_0(capsys):
+    from bevdiffloc_core.cli import bag_to_poses
+
+    with pytest.raises(SystemExit) as exc:
+        bag_to_poses.main(["--help"])
+    assert exc.value.code == 0 and "--points-topic" in capsys.readouterr().out
+
+
+def test_cli_two_bags_real_estimator(tmp_path, tiny_checkpoint, capsys):
+    from bevdiffloc_core.estimator import Estimator
+
+    a = write_bag(tmp_path / "a", make_frames(11, broken={7: "empty"}))
+    b = write_bag(tmp_path / "b", make_frames(6, with_gt=False), storage="sqlite3")
+    out = tmp_path / "out"
+    argv = [a, b, "--out", out, "--checkpoint", tiny_checkpoint, "--batch-size", 1, "--threads", 1,
+            "--seed", 4, "--no-progress"]
+    rc, text, _ = run_cli(argv, capsys)
+    assert rc == 0
+    assert "a: 11 scans, 5 poses, 6 failed [empty_cloud 1, no_tuple_yet 4, tuple_frame_invalid 1]" in text
+    assert "b: 6 scans, 2 poses, 4 failed [no_tuple_yet 4]" in text
+    assert "total: 2 bags, 17 scans, 7 poses, 10 failed" in text
+    assert "sr" in text  # the metrics of bag a
+    rows = read_csv(out / "a" / "poses.csv")
+    assert [int(r["index"]) for r in rows] == list(range(11))
+    # at batch 1 every pose is exactly Estimator.localize on the tuple (i-4, i-2, i) with the seed
+    est = Estimator.from_checkpoint(tiny_checkpoint)
+    frames = make_frames(11)
+    feats = est.encode_batch([f.points for f in frames])
+    for r in rows:
+        if r["status"] == "ok":
+            i = int(r["index"])
+            ref = est.localize(feats[[i - 4, i - 2, i]], num_samples=8, steps=10, seed=4)
+            assert (float(r["x"]), float(r["y"]), float(r["yaw"])) == pytest.approx((ref.x, ref.y, ref.yaw),
+                                                                                       abs=1e-5)
+            assert float(r["confidence"]) == ref.confidence
+            assert float(r["gt_x"]) == pytest.approx(2.0 * i)
+    names = [c for c in batch.CSV_COLUMNS if c.startswith("cov_")]
+
+    def result(r: dict) -> batch.ScanResult:
+        cov = np.array([float(r[n]) for n in names]).reshape(3, 3)
+        est = FakePose(float(r["x"]), float(r["y"]), float(r["yaw"]), cov, float(r["confidence"]),
+                       np.zeros((8, 3)), r["in_bounds"] == "1")
+        return batch.ScanResult(int(r["index"]), int(r["stamp_ns"]), "ok", estimate=est)
+
+    posed = [result(r) for r in rows if r["status"] == "ok"]
+    check_pose_bag(out / "a" / "poses", posed)
+    stamps, _, _ = read_tum_like_evo(out / "a" / "poses.tum")
+    np.testing.assert_allclose(stamps, [p.stamp_ns * 1e-9 for p in posed])
+    assert len(read_csv(out / "b" / "poses.csv")) == 6 and not (out / "b" / "evaluation.md").exists()
+
+
+def _bag_with_undecodable_cloud(path: Path, frames: list[Frame], bad: int) -> Path:
+    """Clouds of ``frames`` on /points, written with rosbags; cloud ``bad`` has half its data missing."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from bevdiffloc_core.bags import TYPESTORE
+    from bevdiffloc_core.pointcloud import make_pointcloud2
+
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=TYPESTORE)
+        for f in frames:
+            msg = make_pointcloud2(f.points, stamp_ns=f.stamp_ns)
+            if f.index == bad:
+                msg.data = msg.data[: len(msg.data) // 2]
+            w.write(conn, f.stamp_ns, TYPESTORE.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
+    return path
+
+
+def test_cli_batched_run_matches_row_count_and_rerun_skips(tmp_path, tiny_checkpoint, capsys):
+    bag = _bag_with_undecodable_cloud(tmp_path / "seq", make_frames(20, broken={12: "few"}), bad=3)
+    argv = [bag, "--out", tmp_path / "out", "--checkpoint", tiny_checkpoint, "--batch-size", 8,
+            "--threads", 1, "--no-progress", "--min-points", 50]
+    rc, text, _ = run_cli(argv, capsys)
+    assert rc == 0 and "seq: 20 scans, 11 poses, 9 failed" in text
+    rows = read_csv(tmp_path / "out" / "seq" / "poses.csv")
+    assert len(rows) == 20 and {r["reason"] for r in rows if r["status"] == "failed"} == {
+        "no_tuple_yet", "decode_error", "too_few_points", "tuple_frame_invalid"}
+    assert all(np.isfinite(float(r["x"])) for r in rows if r["status"] == "ok")
+    assert rows[3]["reason"] == "decode_error" and "PointCloud2" in rows[3]["detail"]
+    rc, text, _ = run_cli(argv, capsys)
+    assert rc == 0 and "already complete, skipped" in text
+
+
+def _raw_bag(path: Path, topics: dict[str, str]) -> Path:
+    """A bag written with rosbags directly: each topic gets one message of its type."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from bevdiffloc_core.bags import TYPESTORE
+    from bevdiffloc_core.pointcloud import make_pointcloud2
+
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        for topic, msgtype in topics.items():
+            conn = w.add_connection(topic, msgtype, typestore=TYPESTORE)
+            if msgtype == "sensor_msgs/msg/PointCloud2":
+                msg = make_pointcloud2(cloud(300, 0.0, 1), stamp_ns=1_000_000_000)
+            else:
+                msg = BagWriter.pose_message(np.eye(4), 1_000_000_000)
+            w.write(conn, 1_000_000_000, TYPESTORE.serialize_cdr(msg, msgtype))
+    return path
+
+
+def test_cli_bad_bags_exit_2(tmp_path, tiny_checkpoint, capsys):
+    ck = ["--checkpoint", tiny_checkpoint, "--no-progress", "--out", tmp_path / "out"]
+    rc, _, err = run_cli([tmp_path / "missing", *ck], capsys)
+    assert rc == 2 and "missing does not exist" in err
+
+    bad = write_bag(tmp_path / "trunc", make_frames(6))
+    mcap_file = next(bad.glob("*.mcap"))
+    mcap_file.write_bytes(mcap_file.read_bytes()[: mcap_file.stat().st_size // 2])
+    rc, _, err = run_cli([bad, *ck], capsys)
+    assert rc == 2 and "trunc" in err and "truncated or corrupt" in err
+
+    nocloud = _raw_bag(tmp_path / "nocloud", {"/ground_truth": "geometry_msgs/msg/PoseStamped"})
+    rc, _, err = run_cli([nocloud, *ck], capsys)
+    assert rc == 2 and "nocloud" in err and "no sensor_msgs/msg/PointCloud2 topic" in err
+
+    two = _raw_bag(tmp_path / "two", {"/lidar_a": "sensor_msgs/msg/PointCloud2",
+                                      "/lidar_b": "sensor_msgs/msg/PointCloud2"})
+    rc, _, err = run_cli([two, *ck], capsys)
+    assert rc == 2 and "several" in err and "/lidar_a, /lidar_b" in err and "--points-topic" in err
+    rc, text, _ = run_cli([two, *ck, "--points-topic", "/lidar_b"], capsys)
+    assert rc == 0 and "two: 1 scans, 0 poses, 1 failed [no_tuple_yet 1]" in text
+    assert not any(p.name.startswith(".") for p in (tmp_path / "out").iterdir())  # no partial left behind
+
+
+def test_cli_bad_checkpoints_exit_2(tmp_path, tiny_checkpoint, capsys):
+    from bevdiffloc_core.checkpoint import save_checkpoint
+    from bevdiffloc_core.estimator import Estimator
+
+    bag = write_bag(tmp_path / "seq", make_frames(6), map_info={"map_frame": "map", "map_origin": [0, 0, 0]})
+    common = [bag, "--no-progress", "--out", tmp_path / "out"]
+
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint at all")
+    rc, _, err = run_cli([*common, "--checkpoint", junk], capsys)
+    assert rc == 2 and "junk.pt" in err and "corrupt" in err
+
+    payload = torch.load(tiny_checkpoint, weights_only=True)
+    payload["config"]["den_layers"] = 2  # weights of a 1-layer denoiser under a 2-layer config
+    torch.save(payload, tmp_path / "mismatch.pt")
+    rc, _, err = run_cli([*common, "--checkpoint", tmp_path / "mismatch.pt"], capsys)
+    assert rc == 2 and "mismatch.pt" in err and "do not match" in err
+
+    est = Estimator.from_checkpoint(tiny_checkpoint)
+    other = save_checkpoint(tmp_path / "othermap.pt", est.model, pose_stats=est.codec,
+                            map_info={"frame_id": "map", "origin": [620000.0, 5735000.0, 0.0]})
+    rc, _, err = run_cli([*common, "--checkpoint", other], capsys)
+    assert rc == 2 and "othermap.pt" in err and "another map" in err and "--checkpoint" in err
+    assert not (tmp_path / "out" / "seq").exists()
