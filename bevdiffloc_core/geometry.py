@@ -35,12 +35,12 @@ FRD_TO_FLU = np.diag([1.0, -1.0, -1.0])
 
 
 def wrap_angle(a):
-    """Wrap angle(s) in radians to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+    """Wrap angle(s) in radians to (-pi, pi], the project's yaw convention (docs/ARCHITECTURE.md)."""
+    return np.pi - (np.pi - np.asarray(a)) % (2.0 * np.pi)
 
 
 def angle_diff(a, b):
-    """Signed smallest difference a - b on the circle, radians in [-pi, pi)."""
+    """Signed smallest difference a - b on the circle, radians in (-pi, pi]."""
     return wrap_angle(np.asarray(a) - np.asarray(b))
 
 
