@@ -1,0 +1,104 @@
+"""convert_nclt: an NCLT session (velodyne_sync/ or velodyne_hits.bin + ground truth) -> a bag.
+
+Example::
+
+    convert_nclt data/nclt/2012-01-22 data/bags/nclt_2012-01-22
+    convert_nclt data/nclt/2012-01-22 OUT --source hits --groundtruth data/nclt/groundtruth_2012-01-22.csv
+
+Sync points are in the body frame, so by default the cloud's frame is ``body`` and the pose is the
+body's ground truth. ``--velodyne-extrinsic`` treats the points as Velodyne-frame points and writes
+the Velodyne pose (body -> velodyne, default 0.002 -0.004 -0.957 m, 0.807 0.166 -90.703 deg).
+The map origin (default 0 0 0: NCLT's own frame, ENU order) is recorded in the bag's metadata.
+Exit status: 0 on success, 2 on bad input (the message names the file and line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from bevdiffloc_core.bags import BagError
+from bevdiffloc_core.datasets import DatasetError, write_bag
+from bevdiffloc_core.datasets.nclt import DEFAULT_ORIGIN, NCLT_BODY_TO_VELODYNE, NCLTSequence
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="convert_nclt",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
+    p.add_argument("session", help="session folder (velodyne_sync/ or velodyne_hits.bin)")
+    p.add_argument("output", help="output bag folder (must not exist unless --overwrite)")
+    p.add_argument(
+        "--source",
+        choices=("auto", "sync", "hits"),
+        default="auto",
+        help="velodyne_sync scans or velodyne_hits.bin cut into sweeps (auto: sync if present)",
+    )
+    p.add_argument("--groundtruth", help="groundtruth_<date>.csv (default: found next to the session)")
+    p.add_argument(
+        "--velodyne-extrinsic",
+        action="store_true",
+        help="points are in the Velodyne frame: write the Velodyne pose (body -> velodyne)",
+    )
+    p.add_argument(
+        "--extrinsic",
+        nargs=6,
+        type=float,
+        default=list(NCLT_BODY_TO_VELODYNE),
+        metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
+        help="body -> velodyne, metres and degrees (default %(default)s)",
+    )
+    p.add_argument(
+        "--origin",
+        nargs=3,
+        type=float,
+        default=list(DEFAULT_ORIGIN),
+        metavar=("E", "N", "UP"),
+        help="map origin in the ENU version of NCLT's frame (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-gap", type=float, default=0.5, help="largest ground-truth gap (s) interpolated across"
+    )
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        seq = NCLTSequence(
+            args.session,
+            source=args.source,
+            groundtruth=args.groundtruth,
+            velodyne_extrinsic=args.velodyne_extrinsic,
+            extrinsic=args.extrinsic,
+            origin=args.origin,
+            max_gap_s=args.max_gap,
+        )
+        n = write_bag(
+            seq,
+            args.output,
+            map_info=seq.map_info,
+            total=len(seq) or None,
+            storage=args.storage,
+            overwrite=args.overwrite,
+            desc=seq.root.name,
+        )
+    except (DatasetError, BagError, OSError) as exc:
+        print(f"convert_nclt: error: {exc}", file=sys.stderr)
+        return 2
+    dropped = sum(seq.dropped.values())
+    print(
+        f"wrote {n} scans ({seq.source}, frame {seq.frame_id}) to {args.output}; dropped {dropped}"
+        + (f" ({', '.join(f'{k}: {v}' for k, v in seq.dropped.items())})" if dropped else "")
+    )
+    print(f"ground-truth rows with NaN skipped: {seq.nan_rows}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
