@@ -4,7 +4,8 @@ Builds one synthetic Velodyne HDL-32E sweep (32 beams from -30.67 deg to +10.67 
 azimuths = 120,000 returns) ray-cast into a simple street (ground, building facades, poles, parked
 cars), wraps it in a PointCloud2 with ``make_pointcloud2`` and prints the median and 95th percentile
 of ``read_xyz``, ``bev_image`` (0.4 m and 0.8 m pixels) and ``voxel_centres``. numpy runs these on
-one core (no threading inside numpy's elementwise kernels); torch is not involved.
+one core (no threading inside numpy's elementwise kernels); torch is not involved. The minimum is
+the figure for an idle core; median and 95th percentile show what a shared machine gives.
 
 Run: ``python bench/bench_bev.py [--repeats 200]`` (about 10 s).
 """
@@ -47,10 +48,20 @@ def _ray_cylinder(d: np.ndarray, cx: float, cy: float, radius: float) -> np.ndar
     return np.where((disc >= 0) & (t > 0), t, np.inf)
 
 
+def _ray_sphere(d: np.ndarray, centre, radius: float) -> np.ndarray:
+    """Distance along unit rays from the origin to a sphere, inf on a miss."""
+    c = np.asarray(centre, dtype=np.float64)
+    b = d @ c
+    disc = b * b - (c @ c - radius * radius)
+    with np.errstate(invalid="ignore"):
+        t = b - np.sqrt(disc)
+    return np.where((disc >= 0) & (t > 0), t, np.inf)
+
+
 def hdl32e_scan(seed: int = 0, azimuths: int = 3750) -> np.ndarray:
     """(32 * azimuths, 3) float32 points of one HDL-32E-like sweep in a synthetic street.
 
-    Every beam hits something (ground, facades, poles, cars), so the cloud has exactly
+    Every beam hits something (ground, facades, poles, tree crowns, cars), so the cloud has exactly
     32 * azimuths points; 2 cm Gaussian range noise.
     """
     rng = np.random.default_rng(seed)
@@ -71,19 +82,24 @@ def hdl32e_scan(seed: int = 0, azimuths: int = 3750) -> np.ndarray:
         t = np.minimum(t, _ray_box(origin, d, lo, hi))
     for x0 in np.arange(-60.0, 61.0, 15.0):  # poles / tree trunks
         for side in (-1.0, 1.0):
-            t = np.minimum(t, _ray_cylinder(d, x0 + rng.uniform(-2, 2), side * 7.8, 0.25))
+            x1 = x0 + rng.uniform(-2, 2)
+            t = np.minimum(t, _ray_cylinder(d, x1, side * 7.8, 0.25))
+            crown = [x1, side * 7.8, -SENSOR_HEIGHT + rng.uniform(4.0, 6.0)]
+            t = np.minimum(t, _ray_sphere(d, crown, rng.uniform(1.5, 2.5)))
     t = t + rng.normal(0.0, 0.02, t.shape)
     return (d * t[:, None]).astype(np.float32)
 
 
-def _timeit(fn, repeats: int) -> tuple[float, float]:
+def _timeit(fn, repeats: int) -> tuple[float, float, float]:
+    """(min, median, p95) wall time of ``fn()`` in milliseconds."""
     fn()  # warm caches
     times = np.empty(repeats)
     for k in range(repeats):
         t0 = time.perf_counter()
         fn()
         times[k] = time.perf_counter() - t0
-    return float(np.median(times) * 1e3), float(np.percentile(times, 95) * 1e3)
+    ms = times * 1e3
+    return float(ms.min()), float(np.median(ms)), float(np.percentile(ms, 95))
 
 
 def main(argv=None) -> int:
@@ -100,9 +116,10 @@ def main(argv=None) -> int:
     print(f"cloud: {len(points)} points, {msg.data.nbytes / 1e6:.2f} MB PointCloud2; "
           f"BEV {img.shape[0]}x{img.shape[1]}, {int((img > 0).sum())} non-zero pixels; "
           f"{len(voxel_centres(xyz))} occupied 0.4 m voxels")
+    load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     print(f"numpy {np.__version__}, single-threaded (elementwise numpy does not use threads); "
-          f"os.cpu_count()={os.cpu_count()}; no torch involved")
-    print(f"{'operation':<34}{'median ms':>10}{'p95 ms':>10}")
+          f"{os.cpu_count()} CPUs, load average {load}; no torch involved")
+    print(f"{'operation':<34}{'min ms':>9}{'median ms':>11}{'p95 ms':>9}")
     figures = [
         ("read_xyz(PointCloud2)", lambda: read_xyz(msg)),
         ("bev_image (0.4 m, 250x250)", lambda: bev_image(xyz)),
@@ -112,8 +129,8 @@ def main(argv=None) -> int:
         ("voxel_centres (leaf 0.8 m)", lambda: voxel_centres(xyz, leaf=0.8)),
     ]
     for name, fn in figures:
-        med, p95 = _timeit(fn, args.repeats)
-        print(f"{name:<34}{med:>10.2f}{p95:>10.2f}")
+        low, med, p95 = _timeit(fn, args.repeats)
+        print(f"{name:<34}{low:>9.2f}{med:>11.2f}{p95:>9.2f}")
     return 0
 
 
