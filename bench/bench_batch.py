@@ -1,0 +1,143 @@
+"""Benchmark: offline batch localisation (``batch.localize_frames``) versus the node's per-frame rate.
+
+For each preset (random-init weights saved as a real checkpoint and loaded through
+``Estimator.from_checkpoint``, so the timed path is the production one) and the same S and DDIM steps:
+
+* **node-like**: what the live node does per scan at saturation: ``encode`` the new scan (its
+  feature is cached) and ``localize`` the tuple of cached features ``(i-4, i-2, i)``, batch 1;
+* **batch B**: ``localize_frames`` with ``batch_size=B``: ``encode_batch`` of B scans, then
+  ``localize_batch`` of B tuples (the same tuples, the same cache).
+
+Frames/s = scans processed / wall time (the first 2s scans only get encoded, in both). Also printed:
+the encoder alone and the denoiser alone per frame at each batch size, to show where batching
+pays. Scans are synthetic: ``--points`` points over a street-like scene within the BEV range (the
+cost of the BEV image grows with the points, that of the networks does not).
+
+The CPU is shared: each figure is the best of ``--repeats`` runs. Run:
+``python bench/bench_batch.py [--presets small paper] [--batch-sizes 1 8 32] [--threads 2]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bevdiffloc_core.bags import Frame
+from bevdiffloc_core.batch import BatchOptions, localize_frames, tuple_indices
+from bevdiffloc_core.checkpoint import save_checkpoint
+from bevdiffloc_core.estimator import Estimator
+from bevdiffloc_core.model.network import BEVDiffLoc
+from bevdiffloc_core.model.posecode import PoseCodec
+from bevdiffloc_core.model.presets import get_preset
+
+
+def synthetic_frames(n: int, points: int, seed: int = 0) -> list[Frame]:
+    """``n`` scans 0.1 s apart, 1 m apart along x: ground ring, two facades and poles, (points, 3) f32."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i in range(n):
+        k = points // 3
+        r = rng.uniform(2.0, 45.0, k)
+        a = rng.uniform(-np.pi, np.pi, k)
+        ground = np.stack([r * np.cos(a), r * np.sin(a), rng.normal(-1.8, 0.05, k)], 1)
+        x = rng.uniform(-45.0, 45.0, k) - i
+        y = rng.choice([-9.0, 9.0], k) + rng.normal(0, 0.05, k)
+        facade = np.stack([x, y, rng.uniform(-1.8, 8.0, k)], 1)
+        m = points - 2 * k
+        pole = rng.integers(0, 12, m)
+        poles = np.stack([pole * 8.0 - 44.0 - i + rng.normal(0, 0.1, m), 7.5 + rng.normal(0, 0.1, m),
+                          rng.uniform(-1.8, 5.0, m)], 1)
+        pts = np.concatenate([ground, facade, poles]).astype(np.float32)
+        frames.append(Frame(1_000_000_000 + i * 100_000_000, pts, None, "velodyne", None, i, None))
+    return frames
+
+
+def make_estimator(preset: str, tmp: Path, threads: int) -> Estimator:
+    torch.manual_seed(0)
+    model = BEVDiffLoc(get_preset(preset))
+    path = save_checkpoint(tmp / f"{preset}.pt", model, pose_stats=PoseCodec([0.0, 0.0], [50.0, 50.0]),
+                           map_info={"frame_id": "map", "origin": [0.0, 0.0, 0.0]})
+    return Estimator.from_checkpoint(path, threads=threads)
+
+
+def node_like(est: Estimator, frames: list[Frame], opt: BatchOptions) -> float:
+    """Seconds for the node's per-scan work on every frame: encode one, localize one tuple (batch 1)."""
+    cache: dict[int, torch.Tensor] = {}
+    t0 = time.perf_counter()
+    for i, f in enumerate(frames):
+        cache[i] = est.encode(f.points)
+        members = tuple_indices(i, opt.spacing)
+        if members is not None:
+            est.localize(torch.stack([cache[j] for j in members]), opt.num_samples, opt.steps, seed=opt.seed)
+            cache.pop(members[0])
+    return time.perf_counter() - t0
+
+
+def batched(est: Estimator, frames: list[Frame], opt: BatchOptions) -> float:
+    """Seconds for ``localize_frames`` over every frame (asserts one result per frame)."""
+    t0 = time.perf_counter()
+    rows = list(localize_frames(est, frames, opt))
+    dt = time.perf_counter() - t0
+    if len(rows) != len(frames) or sum(r.ok for r in rows) != len(frames) - 2 * opt.spacing:
+        raise RuntimeError("localize_frames lost or failed scans in the benchmark")
+    return dt
+
+
+def parts(est: Estimator, frames: list[Frame], b: int, opt: BatchOptions) -> tuple[float, float]:
+    """(encoder, denoiser) s/frame at batch ``b``: encode_batch of b scans, localize_batch of b tuples."""
+    clouds = [f.points for f in frames[:b]]
+    t0 = time.perf_counter()
+    feats = est.encode_batch(clouds)
+    t_enc = (time.perf_counter() - t0) / b
+    tuples = torch.stack([feats[[k, k, k]] for k in range(b)])
+    t0 = time.perf_counter()
+    est.localize_batch(tuples, opt.num_samples, opt.steps, seed=opt.seed)
+    return t_enc, (time.perf_counter() - t0) / b
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--presets", nargs="+", default=["small", "paper"], choices=["small", "paper"])
+    p.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 8, 32])
+    p.add_argument("--frames", type=int, default=68, help="scans per timed run, small preset")
+    p.add_argument("--frames-paper", type=int, default=36, help="scans per timed run, paper preset")
+    p.add_argument("--points", type=int, default=30000, help="points per synthetic scan")
+    p.add_argument("--samples", type=int, default=8)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=2)
+    args = p.parse_args(argv)
+
+    print(f"CPU: {os.cpu_count()} cores visible, torch {torch.__version__}, {args.threads} threads, "
+          f"S={args.samples}, steps={args.steps}, {args.points} points/scan")
+    with tempfile.TemporaryDirectory() as tmp:
+        for preset in args.presets:
+            est = make_estimator(preset, Path(tmp), args.threads)
+            n = args.frames if preset == "small" else args.frames_paper
+            frames = synthetic_frames(n, args.points)
+            opt = BatchOptions(num_samples=args.samples, steps=args.steps, batch_size=1)
+            params = sum(q.numel() for q in est.model.parameters()) / 1e6
+            size = est.config.bev.size
+            print(f"\n== preset {preset} ({params:.1f} M parameters, BEV {size} px), {n} scans ==")
+            batched(est, frames[:6], opt)  # warm-up (allocator, kernels)
+            base = min(node_like(est, frames, opt) for _ in range(args.repeats))
+            print(f"{'mode':<14}{'frames/s':>10}{'x node':>8}{'enc ms/f':>10}{'den ms/f':>10}")
+            enc1, den1 = np.min([parts(est, frames, 1, opt) for _ in range(args.repeats)], axis=0)
+            print(f"{'node-like':<14}{n / base:>10.2f}{1.0:>8.2f}{1e3 * enc1:>10.1f}{1e3 * den1:>10.1f}")
+            for b in args.batch_sizes:
+                ob = BatchOptions(num_samples=args.samples, steps=args.steps, batch_size=b)
+                dt = min(batched(est, frames, ob) for _ in range(args.repeats))
+                enc, den = np.min([parts(est, frames, min(b, n), ob) for _ in range(args.repeats)], axis=0)
+                row = f"{n / dt:>10.2f}{base / dt:>8.2f}{1e3 * enc:>10.1f}{1e3 * den:>10.1f}"
+                print(f"{f'batch {b}':<14}{row}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
