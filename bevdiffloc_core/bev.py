@@ -184,12 +184,17 @@ def _bev(points: np.ndarray, cfg: BEVConfig) -> np.ndarray:
     if gather is not None:
         # occupied voxels per voxel column, then columns summed into pixels (m x m per pixel)
         cols = np.bincount(keys // nz, minlength=nx * ny).reshape(nx, ny)
-        padded = np.zeros((nx + 1, ny + 1), dtype=cols.dtype)  # index -1 -> the zero row/col
-        padded[:nx, :ny] = cols
-        counts = np.zeros((n, n), dtype=cols.dtype)
-        for ga in gather:
-            for gb in gather:
-                counts += padded[np.ix_(ga, gb)]
+        first, last = int(gather[0, 0]), int(gather[0, -1])
+        if len(gather) == 1 and first >= 0 and last >= 0:  # one voxel per pixel: a reversed slice
+            rev = slice(first, last - 1 if last > 0 else None, -1)
+            counts = cols[rev, rev]
+        else:
+            padded = np.zeros((nx + 1, ny + 1), dtype=cols.dtype)  # index -1 -> the zero row/col
+            padded[:nx, :ny] = cols
+            counts = np.zeros((n, n), dtype=cols.dtype)
+            for ga in gather:
+                for gb in gather:
+                    counts += padded[np.ix_(ga, gb)]
     else:
         leaf = float(cfg.leaf)
         ix = keys // (ny * nz) + grid.lo[0]
