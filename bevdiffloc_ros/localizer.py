@@ -1,0 +1,442 @@
+"""``localizer``: the ROS 2 node. PointCloud2 in (``points``), PoseWithCovarianceStamped out (``pose``).
+
+    ros2 run bevdiffloc_ros localizer --ros-args -p checkpoint:=/path/model.pt -r points:=/velodyne_points
+    ros2 run bevdiffloc_ros localizer --ros-args --params-file config/localizer.yaml
+
+Every scan's pose is the pose of ``base_frame`` in ``map_frame`` at the scan's stamp (the header
+carries the scan's stamp), computed from the past-only tuple of scans at ``t, t - s, t - 2s``
+(``tuple_spacing`` s, chosen by stamp; see ``pipeline`` for what happens before the tuple is
+full, after a gap and when stamps jump back). Parameters: ``params.LocalizerParams`` (validated
+at start and for every ``ros2 param set``; read-only ones are fixed at start).
+
+Threads: the subscription only stores the newest message (raw bytes, not even deserialised) and
+wakes a worker thread; the worker decodes, encodes and localises the newest scan. When inference
+is slower than the input, older unprocessed scans are replaced (``skipped``, never decoded or
+encoded): the queue never grows. Bad input (an undecodable message, an empty, all-NaN or oversized
+cloud, a missing coordinate field, an inconsistent point_step, stamps going backwards) gives a
+rate-limited warning naming the problem; the scan is skipped and the node goes on.
+
+Outputs: ``pose`` (reliable, depth 10), optionally every pose also on ``initialpose_topic``;
+service ``relocalize`` (std_srvs/Trigger): the next scan with a tuple is localised with
+``relocalize_samples`` samples and published on ``initialpose_topic`` (the topic amcl and
+other map-based localizers are seeded from); ``/diagnostics`` (diagnostic_msgs/DiagnosticArray)
+every ``diagnostics_period`` s and a status log line every ``log_period`` s: frames in, frames
+out, skips, rejections, latency p50/p95 (message arrival to publish), last confidence.
+Estimates outside the checkpoint's trained area or with low confidence are published with an
+inflated covariance and a warning. TF is not broadcast (tf2 is not on PyPI); see the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import rclpy
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+
+from bevdiffloc_ros.params import DESCRIPTIONS, READ_ONLY, LocalizerParams, ParamError
+from bevdiffloc_ros.pipeline import (
+    BUFFERING,
+    POSE,
+    REJECTED,
+    LatencyStats,
+    Outcome,
+    RateLimiter,
+    ScanProcessor,
+    stamp_ns_of,
+    yaw_quaternion,
+)
+
+__all__ = ["LocalizerNode", "main"]
+
+NODE_NAME = "localizer"
+
+
+@dataclass
+class _Request:
+    """A pending relocalisation request; the worker fills ``outcome`` and sets ``done``."""
+
+    done: threading.Event
+    outcome: Outcome | None = None
+
+
+class LocalizerNode(Node):
+    """The localizer node (see the module docstring).
+
+    Args:
+        estimator: an Estimator to use instead of loading ``checkpoint`` (tests share one).
+        **node_kwargs: passed to rclpy's Node (``context``, ``parameter_overrides``, ``cli_args``...).
+
+    Raises:
+        ParamError: a parameter is invalid (the message names it).
+        CheckpointError: the checkpoint cannot be loaded.
+    """
+
+    def __init__(self, estimator=None, node_name: str = NODE_NAME, **node_kwargs) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self.params = self._declare_parameters()
+        if estimator is None:
+            from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
+            from bevdiffloc_core.estimator import Estimator
+
+            path = self.params.checkpoint or str(DEFAULT_CHECKPOINT)
+            estimator = Estimator.from_checkpoint(path, device=self.params.device,
+                                                  threads=self.params.threads or None,
+                                                  precision=self.params.precision)
+            self.checkpoint_path = path
+        else:
+            self.checkpoint_path = self.params.checkpoint or "(estimator given in-process)"
+        self.estimator = estimator
+        self.processor = ScanProcessor(estimator, self.params)
+        self._log_parameters()
+        if self.params.warmup:
+            secs = self.processor.warmup()
+            self.get_logger().info(f"model warmed up in {secs:.2f} s")
+
+        # state shared by the subscription, the worker and the timers
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._pending: tuple[bytes, float] | None = None
+        self._request: _Request | None = None
+        self.frames_in = 0
+        self.frames_out = 0
+        self.processed = 0
+        self.skipped = 0
+        self.buffering = 0
+        self.rejected: dict[str, int] = {}
+        self.flagged = 0
+        self.resets = 0
+        self.latency = LatencyStats()
+        self.last_confidence = float("nan")
+        self.last_outcome: Outcome | None = None
+        self._last_input = None
+        self._warn = RateLimiter(self.params.warn_period)
+
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+        from sensor_msgs.msg import PointCloud2
+        from std_srvs.srv import Trigger
+
+        self._cloud_type = PointCloud2
+        self._pose_type = PoseWithCovarianceStamped
+        qos_in = (qos_profile_sensor_data if self.params.qos == "sensor_data"
+                  else QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
+        self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, self.params.output_topic,
+                                              QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        self.initialpose_pub = self.create_publisher(
+            PoseWithCovarianceStamped, self.params.initialpose_topic,
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
+        self._input_group = MutuallyExclusiveCallbackGroup()
+        self.subscription = self.create_subscription(PointCloud2, self.params.input_topic, self._on_cloud,
+                                                     qos_in, raw=True, callback_group=self._input_group)
+        self.service = self.create_service(Trigger, "relocalize", self._on_relocalize,
+                                           callback_group=ReentrantCallbackGroup())
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timers_group = MutuallyExclusiveCallbackGroup()
+        self.create_timer(self.params.diagnostics_period, self._publish_diagnostics,
+                          callback_group=self._timers_group, clock=steady)
+        self.create_timer(self.params.log_period, self._log_status, callback_group=self._timers_group,
+                          clock=steady)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._worker = threading.Thread(target=self._work, name="localizer-worker", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"listening on {self.subscription.topic_name} ({self.params.qos}), publishing "
+            f"{self.pose_pub.topic_name} in frame {self.params.map_frame!r}")
+
+    # ------------------------------------------------------------------ parameters
+    def _declare_parameters(self) -> LocalizerParams:
+        from rcl_interfaces.msg import ParameterDescriptor
+
+        defaults = LocalizerParams()
+        values = {}
+        for name in LocalizerParams.names():
+            default = getattr(defaults, name)
+            desc = ParameterDescriptor(description=DESCRIPTIONS.get(name, ""), read_only=name in READ_ONLY)
+            values[name] = _plain(self.declare_parameter(name, default, desc).value)
+        params = LocalizerParams(**values)
+        params.validate()
+        return params
+
+    def _on_set_parameters(self, parameters: list[Parameter]):
+        from rcl_interfaces.msg import SetParametersResult
+
+        changes = {p.name: _plain(p.value) for p in parameters if p.name in LocalizerParams.names()}
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            new = self.params.replace(**changes)
+        except ParamError as exc:
+            self.get_logger().warning(f"rejected parameter update: {exc}")
+            return SetParametersResult(successful=False, reason=str(exc))
+        with self._lock:
+            self.params = new
+            self.processor.set_params(new)
+            self._warn.period_s = new.warn_period
+        self.get_logger().info("parameters updated: " + ", ".join(f"{k}={v!r}" for k, v in changes.items()))
+        return SetParametersResult(successful=True)
+
+    def _log_parameters(self) -> None:
+        p = self.params
+        lines = [f"checkpoint: {self.checkpoint_path}"]
+        lines += [f"{name}: {getattr(p, name)!r}" for name in LocalizerParams.names() if name != "checkpoint"]
+        self.get_logger().info("parameters:\n  " + "\n  ".join(lines))
+
+    # ------------------------------------------------------------------ input and worker
+    def _on_cloud(self, raw: bytes) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.frames_in += 1
+            self._last_input = now
+            if self._pending is not None:
+                self.skipped += 1
+            self._pending = (raw, now)
+        self._wake.set()
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            if not self._wake.wait(timeout=0.1):
+                continue
+            with self._lock:
+                item, self._pending = self._pending, None
+                self._wake.clear()
+            if item is not None:
+                try:
+                    self._handle(*item)
+                finally:
+                    with self._lock:
+                        self.processed += 1
+
+    def _warn_once(self, key: str, text: str) -> None:
+        ok, held = self._warn.allow(key)
+        if ok:
+            more = f" ({held} more like this since the last warning)" if held else ""
+            self.get_logger().warning(f"{text}{more}")
+
+    def _handle(self, raw: bytes, arrival: float) -> None:
+        from rclpy.serialization import deserialize_message
+
+        try:
+            msg = deserialize_message(raw, self._cloud_type)
+        except Exception as exc:  # noqa: BLE001 - any undecodable message is skipped, never fatal
+            self._count_reject("undecodable_message")
+            self._warn_once("undecodable_message", f"skipped a message on {self.subscription.topic_name} "
+                            f"that is not a valid PointCloud2 ({len(raw)} bytes): {exc}")
+            return
+        request = self._request
+        samples = self.params.relocalize_samples if request is not None else None
+        try:
+            with self._lock:
+                processor = self.processor
+            outcome = processor.process(msg, num_samples=samples)
+        except Exception as exc:  # noqa: BLE001 - a failing scan must not stop the node
+            self._count_reject("internal_error")
+            self._warn_once("internal_error", f"scan at {stamp_ns_of(msg)} ns failed: {exc!r}; skipped")
+            return
+        self.last_outcome = outcome
+        if outcome.buffer_event != "added":
+            self.resets += 1
+            if outcome.buffer_event == "reset_backwards":
+                self._warn_once("stamp_backwards", f"scan stamp {outcome.stamp_ns} ns is not after the "
+                                "previous scan's (bag loop or clock jump): tuple buffer reset")
+            else:
+                self._warn_once("stamp_gap", f"gap before scan {outcome.stamp_ns} ns is longer than the "
+                                "tuple span: tuple buffer reset")
+        if outcome.kind == REJECTED:
+            self._count_reject(outcome.problem)
+            self._warn_once(outcome.problem, f"skipped scan at {outcome.stamp_ns} ns on "
+                            f"{self.subscription.topic_name}: {outcome.problem}: {outcome.detail}")
+            return
+        if outcome.kind == BUFFERING:
+            self.buffering += 1
+            return
+        self._publish(outcome, arrival, request)
+
+    def _count_reject(self, problem: str) -> None:
+        with self._lock:
+            self.rejected[problem] = self.rejected.get(problem, 0) + 1
+
+    def _pose_message(self, outcome: Outcome):
+        msg = self._pose_type()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(outcome.stamp_ns, 1_000_000_000)
+        msg.header.frame_id = self.params.map_frame
+        x, y, yaw = (float(v) for v in outcome.pose)
+        msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z = x, y, 0.0
+        q = yaw_quaternion(yaw)
+        o = msg.pose.pose.orientation
+        o.x, o.y, o.z, o.w = q
+        msg.pose.covariance = [float(v) for v in outcome.covariance.reshape(-1)]
+        return msg
+
+    def _publish(self, outcome: Outcome, arrival: float, request: _Request | None) -> None:
+        msg = self._pose_message(outcome)
+        self.pose_pub.publish(msg)
+        if self.params.publish_initialpose or request is not None:
+            self.initialpose_pub.publish(msg)
+        done = time.monotonic()
+        with self._lock:
+            self.frames_out += 1
+            self.latency.add(done - arrival)
+            self.last_confidence = float(outcome.estimate.confidence)
+            if outcome.flags:
+                self.flagged += 1
+        if request is not None:
+            request.outcome = outcome
+            self._request = None
+            request.done.set()
+        if outcome.flags:
+            est = outcome.estimate
+            why = []
+            if "out_of_bounds" in outcome.flags:
+                why.append(f"pose ({est.x:.1f}, {est.y:.1f}) is outside the trained area "
+                           f"{self.estimator.map_info.get('bounds')}")
+            if "low_confidence" in outcome.flags:
+                why.append(f"confidence {est.confidence:.2f} < {self.params.confidence_threshold}")
+            self._warn_once("flagged", f"scan at {outcome.stamp_ns} ns: {'; '.join(why)}; covariance "
+                            f"inflated x{self.params.flag_covariance_scale:g}")
+
+    # ------------------------------------------------------------------ relocalisation
+    def _on_relocalize(self, request, response):
+        req = _Request(threading.Event())
+        self._request = req
+        timeout = self.params.relocalize_timeout
+        if req.done.wait(timeout):
+            est = req.outcome.estimate
+            response.success = True
+            response.message = (f"relocalised with {req.outcome.num_samples} samples at stamp "
+                                f"{req.outcome.stamp_ns} ns: x={est.x:.2f} y={est.y:.2f} yaw={est.yaw:.3f} "
+                                f"confidence={est.confidence:.2f}; published on "
+                                f"{self.initialpose_pub.topic_name}")
+        else:
+            if self._request is req:
+                self._request = None
+            response.success = False
+            response.message = (f"no scan was localised within {timeout:g} s (is "
+                                f"{self.subscription.topic_name} publishing, and has the tuple buffer "
+                                "filled?)")
+        return response
+
+    # ------------------------------------------------------------------ status
+    def stats(self) -> dict:
+        """Counters and latency percentiles (ms) as a dict."""
+        with self._lock:
+            return {
+                "frames_in": self.frames_in, "frames_out": self.frames_out, "processed": self.processed,
+                "skipped": self.skipped,
+                "buffering": self.buffering, "rejected": dict(self.rejected), "flagged": self.flagged,
+                "resets": self.resets, "latency_p50_ms": 1e3 * self.latency.percentile(50),
+                "latency_p95_ms": 1e3 * self.latency.percentile(95), "last_confidence": self.last_confidence,
+            }
+
+    def status_line(self) -> str:
+        s = self.stats()
+        rej = sum(s["rejected"].values())
+        detail = f" ({', '.join(f'{k} {v}' for k, v in sorted(s['rejected'].items()))})" if rej else ""
+        return (f"frames in {s['frames_in']}, out {s['frames_out']}, skipped {s['skipped']}, "
+                f"buffering {s['buffering']}, rejected {rej}{detail}, flagged {s['flagged']}, "
+                f"latency p50 {s['latency_p50_ms']:.0f} ms p95 {s['latency_p95_ms']:.0f} ms, "
+                f"last confidence {s['last_confidence']:.2f}")
+
+    def _log_status(self) -> None:
+        self.get_logger().info(self.status_line())
+
+    def _publish_diagnostics(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+        s = self.stats()
+        status = DiagnosticStatus(name=f"{self.get_name()}: BEVDiffLoc localizer",
+                                  hardware_id=self.params.device)
+        last = self.last_outcome
+        idle = self._last_input is None or time.monotonic() - self._last_input > 5.0
+        ok, warn = DiagnosticStatus.OK, DiagnosticStatus.WARN
+        if idle:
+            status.level, status.message = warn, f"no scans on {self.subscription.topic_name}"
+        elif last is not None and last.kind == REJECTED:
+            status.level, status.message = warn, f"last scan skipped: {last.problem}"
+        elif last is not None and last.kind == POSE and last.flags:
+            status.level, status.message = warn, f"last pose flagged: {', '.join(last.flags)}"
+        elif last is not None and last.kind == BUFFERING:
+            status.level, status.message = ok, "filling the tuple buffer"
+        else:
+            status.level, status.message = ok, "localising"
+        values = {k: v for k, v in s.items() if k != "rejected"}
+        values.update({f"rejected_{k}": v for k, v in s["rejected"].items()})
+        status.values = [KeyValue(key=k, value=f"{v:.3f}" if isinstance(v, float) else str(v))
+                         for k, v in values.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(msg)
+
+    def destroy_node(self) -> None:
+        """Stop the worker thread, then destroy the node."""
+        self._stop.set()
+        self._wake.set()
+        worker = getattr(self, "_worker", None)
+        if worker is not None and worker.is_alive():
+            worker.join(timeout=10.0)
+        super().destroy_node()
+
+
+def _plain(value):
+    """rclpy parameter values -> plain Python (arrays become lists of float)."""
+    if isinstance(value, (list, tuple)) or type(value).__name__ == "array":
+        return [float(v) for v in value]
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="localizer",
+        description="BEVDiffLoc localizer node: PointCloud2 in, PoseWithCovarianceStamped out.",
+        epilog="Parameters (set with --ros-args -p NAME:=VALUE or --params-file FILE): "
+               + ", ".join(LocalizerParams.names()) + ". See config/localizer.yaml.")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``localizer``; exit code 2 for invalid parameters or an unloadable checkpoint."""
+    from rclpy.exceptions import InvalidParameterTypeException, ParameterException
+    from rclpy.utilities import remove_ros_args
+
+    full = list(sys.argv[1:] if argv is None else argv)
+    build_parser().parse_args(remove_ros_args(["localizer"] + full)[1:])
+    rclpy.init(args=["localizer"] + full)
+    node = None
+    try:
+        try:
+            node = LocalizerNode()
+        except (ParamError, InvalidParameterTypeException, ParameterException) as exc:
+            print(f"localizer: invalid parameter: {exc}", file=sys.stderr)
+            return 2
+        except ValueError as exc:  # CheckpointError and other clear load errors
+            print(f"localizer: {exc}", file=sys.stderr)
+            return 2
+        executor = MultiThreadedExecutor(num_threads=3)
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        node.get_logger().info("stopping: " + node.status_line())
+        return 0
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

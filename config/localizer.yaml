@@ -1,0 +1,34 @@
+# Default parameters of the bevdiffloc localizer node (bevdiffloc_ros/params.py is the source of truth).
+# Use:  ros2 run bevdiffloc_ros localizer --ros-args --params-file config/localizer.yaml
+# "/**" applies to the node whatever its name or namespace. Floats must be written with a decimal point
+# (ROS parameters are typed: `tuple_spacing: 1` would be an integer and is refused).
+/**:
+  ros__parameters:
+    checkpoint: ""                  # model .pt; "" = the shipped bevdiffloc_core/models/bevdiffloc_small_synth.pt
+    input_topic: points             # sensor_msgs/PointCloud2 in (remap with -r points:=/velodyne_points)
+    output_topic: pose              # geometry_msgs/PoseWithCovarianceStamped out
+    map_frame: map                  # frame_id of the published pose
+    base_frame: base_link           # frame whose pose is published
+    steps: 10                       # DDIM steps per sample
+    num_samples: 8                  # pose samples per scan (pose = densest cluster; covariance from it)
+    tuple_spacing: 0.2              # s between the tuple's 3 frames (past only: t-0.4, t-0.2, t)
+    tuple_tolerance: 0.05           # s a cached scan may be off a wanted stamp
+    device: cpu                     # cpu, cuda, cuda:0
+    threads: 0                      # torch CPU threads, 0 = torch's default
+    precision: float32              # float32 or bfloat16
+    seed: 0                         # sampler seed per scan; -1 = running generator
+    min_points: 100                 # fewer finite points: scan skipped
+    max_points: 1000000             # more points: scan skipped before decoding
+    qos: sensor_data                # sensor_data (best effort) or reliable
+    base_to_sensor: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]   # sensor pose in base_link: x y z (m) roll pitch yaw (rad)
+    confidence_threshold: 0.5       # lower confidence: warning + inflated covariance
+    flag_covariance_scale: 100.0    # covariance factor for flagged (low-confidence / out-of-area) poses
+    unknown_variance: 1000000.0     # variance of z, roll, pitch (not estimated)
+    publish_initialpose: false      # also publish every pose on initialpose_topic
+    initialpose_topic: /initialpose # where the relocalize service publishes (amcl's seed topic)
+    relocalize_samples: 32          # samples for the relocalize service (std_srvs/Trigger)
+    relocalize_timeout: 5.0         # s the service waits for the next localised scan
+    warmup: true                    # run the model once at start
+    diagnostics_period: 1.0         # s between /diagnostics messages
+    log_period: 10.0                # s between status log lines
+    warn_period: 5.0                # s between repeated warnings of one kind
