@@ -320,3 +320,22 @@ def test_paths_accept_str(tmp_path):
         w.write(_frames(1)[0])
     with BagReader(str(tmp_path / "s")) as r:
         assert isinstance(r.path, Path) and len(list(r)) == 1
+
+
+def test_no_ground_truth_option_and_trajectory(tmp_path):
+    from bevdiffloc_core.bags import Trajectory
+
+    with BagWriter(tmp_path / "b") as w:
+        for f in _frames(2):
+            w.write(f)
+    with BagReader(tmp_path / "b", pose_topic="") as r:
+        assert r.pose_topic is None and all(f.pose is None for f in r)
+    T = np.stack([se3_from_pose2d(0.0, 0.0, 0.0), se3_from_pose2d(4.0, -2.0, np.pi / 2)])
+    traj = Trajectory.from_matrices([10 * S, 11 * S], T, max_gap_ns=2 * S)
+    mid = traj.at(10 * S + S // 4)
+    np.testing.assert_allclose(mid[:3, 3], [1.0, -0.5, 0.0], atol=1e-12)
+    assert yaw_of(mid) == pytest.approx(np.pi / 8, abs=1e-12)
+    assert traj.at(9 * S) is None and traj.at(12 * S) is None
+    assert Trajectory.from_matrices([10 * S, 11 * S], T, max_gap_ns=S // 2).at(10 * S + 1) is None
+    with pytest.raises(ValueError, match="strictly increasing"):
+        Trajectory.from_matrices([11 * S, 10 * S], T)
