@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bevdiffloc_core.geometry import euler_to_matrix, inv_se3, pose2d_of, se3, se3_from_pose2d, wrap_angle
-from bevdiffloc_core.pointcloud import PointCloudError, read_xyz
+from bevdiffloc_core.pointcloud import PointCloudError, cloud_dtype, read_xyz
 from bevdiffloc_core.tuples import ADDED, TupleBuffer
 from bevdiffloc_ros.params import LocalizerParams
 
@@ -220,6 +220,7 @@ class ScanProcessor:
                                       f"cloud has {declared} points > max_points={p.max_points}; "
                                       "downsample it upstream or raise max_points", declared)
         try:
+            cloud_dtype(msg)  # every field must fit in point_step, not only x, y, z
             pts = read_xyz(msg)
         except PointCloudError as exc:
             return None, self._reject(stamp, "bad_cloud", str(exc), declared)

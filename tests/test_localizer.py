@@ -1,0 +1,542 @@
+"""The localizer: parameters, the per-scan pipeline (fake model, fast) and the running node (random model).
+
+The node runs in this process on an isolated domain (one node for the whole module); messages are
+published as CDR bytes from a helper node, poses and diagnostics are collected there.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import threading
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from ros_helpers import Collector, RosGraph, module_domain_id, start_process, stop_process
+
+from bevdiffloc_core.estimator import PoseEstimate
+from bevdiffloc_core.pointcloud import TYPESTORE, make_pointcloud2, pointcloud_to_cdr
+from bevdiffloc_core.tuples import RESET_BACKWARDS
+from bevdiffloc_ros.params import LocalizerParams, ParamError
+from bevdiffloc_ros.pipeline import (
+    BUFFERING,
+    POSE,
+    REJECTED,
+    LatencyStats,
+    RateLimiter,
+    ScanProcessor,
+    covariance6,
+    sensor_to_base,
+)
+
+T0 = 1_700_000_000 * 10**9
+DT = 100_000_000  # 10 Hz
+
+
+# --------------------------------------------------------------------------- clouds
+
+
+def _cloud(seed: int, stamp_ns: int, n: int = 4000):
+    rng = np.random.default_rng(seed)
+    ang = rng.uniform(-np.pi, np.pi, n)
+    rad = rng.uniform(2.0, 45.0, n)
+    pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-1.0, 3.0, n)], 1).astype(np.float32)
+    return make_pointcloud2(pts, stamp_ns=stamp_ns)
+
+
+def _custom_cloud(stamp_ns: int, fields: list[tuple[str, int]], point_step: int, n: int, data: bytes):
+    t = TYPESTORE.types
+    PF = t["sensor_msgs/msg/PointField"]
+    header = t["std_msgs/msg/Header"](
+        stamp=t["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9),
+        frame_id="velodyne")
+    pfields = [PF(name=k, offset=o, datatype=7, count=1) for k, o in fields]
+    return t["sensor_msgs/msg/PointCloud2"](
+        header=header, height=1, width=n, fields=pfields,
+        is_bigendian=False, point_step=point_step, row_step=point_step * n,
+        data=np.frombuffer(data, np.uint8).copy(), is_dense=False)
+
+
+def _bad_clouds(stamp_ns: int) -> dict[str, object]:
+    """One bad message per problem the node must survive: name -> (rosbags message or raw bytes)."""
+    rng = np.random.default_rng(7)
+    xyz_only = [("x", 0), ("y", 4), ("z", 8)]
+    return {
+        "empty_cloud": make_pointcloud2(np.zeros((0, 3), np.float32), stamp_ns=stamp_ns),
+        "all_non_finite": make_pointcloud2(np.full((500, 3), np.nan, np.float32), stamp_ns=stamp_ns),
+        "missing_xyz": _custom_cloud(stamp_ns, [("x", 0), ("y", 4), ("intensity", 8)], 12, 500,
+                                     rng.normal(size=1500).astype(np.float32).tobytes()),
+        "wrong_point_step": _custom_cloud(stamp_ns, [*xyz_only, ("intensity", 12)], 12, 500,
+                                          rng.normal(size=1500).astype(np.float32).tobytes()),
+        "truncated_data": _custom_cloud(stamp_ns, xyz_only, 12, 5000, rng.bytes(12 * 100)),
+        "too_many_points": make_pointcloud2(rng.normal(size=(2_000_000, 3)).astype(np.float32),
+                                            stamp_ns=stamp_ns),
+        "random_bytes": rng.bytes(5000),
+    }
+
+
+PROBLEM = {"empty_cloud": "empty_cloud", "all_non_finite": "all_non_finite", "missing_xyz": "bad_cloud",
+           "wrong_point_step": "bad_cloud", "truncated_data": "bad_cloud",
+           "too_many_points": "too_many_points", "random_bytes": "undecodable_message"}
+
+
+# --------------------------------------------------------------------------- parameters (no ROS)
+
+
+def test_default_parameters_are_valid_and_documented():
+    p = LocalizerParams()
+    p.validate()
+    got = (p.input_topic, p.output_topic, p.map_frame, p.steps, p.num_samples, p.tuple_spacing, p.device)
+    assert got == ("points", "pose", "map", 10, 8, 0.2, "cpu")
+    assert p.qos == "sensor_data" and p.base_to_sensor == [0.0] * 6
+    import yaml
+
+    from bevdiffloc_ros.procs import REPO_ROOT
+
+    shipped = yaml.safe_load((REPO_ROOT / "config" / "localizer.yaml").read_text())["/**"]["ros__parameters"]
+    assert shipped == p.to_dict()  # the YAML example lists every parameter with its default
+
+
+@pytest.mark.parametrize(
+    "change, name",
+    [({"steps": 0}, "steps"), ({"num_samples": -1}, "num_samples"), ({"tuple_spacing": 0.0}, "tuple_spacing"),
+     ({"tuple_tolerance": 0.3}, "tuple_tolerance"), ({"qos": "fast"}, "qos"), ({"device": "tpu"}, "device"),
+     ({"base_to_sensor": [0.0] * 5}, "base_to_sensor"),
+     ({"base_to_sensor": [math.nan] * 6}, "base_to_sensor"),
+     ({"confidence_threshold": 1.5}, "confidence_threshold"), ({"max_points": 10}, "max_points"),
+     ({"input_topic": ""}, "input_topic"), ({"flag_covariance_scale": 0.5}, "flag_covariance_scale"),
+     ({"precision": "int8"}, "precision"), ({"seed": -2}, "seed"), ({"steps": True}, "steps")],
+)
+def test_invalid_parameters_are_rejected_naming_the_parameter(change, name):
+    with pytest.raises(ParamError, match=f"parameter {name} "):
+        LocalizerParams().replace(**change)
+
+
+def test_unknown_parameter_is_rejected():
+    with pytest.raises(ParamError, match="unknown parameter"):
+        LocalizerParams().replace(stepz=3)
+
+
+# --------------------------------------------------------------------------- pipeline pieces (no ROS)
+
+
+def test_covariance6_layout_and_positive_definite():
+    c3 = np.array([[0.5, 0.1, 0.02], [0.1, 0.4, -0.01], [0.02, -0.01, 0.03]])
+    c6 = covariance6(c3, unknown_variance=1e6)
+    idx = [0, 1, 5]
+    np.testing.assert_allclose(c6[np.ix_(idx, idx)], c3)
+    assert c6[2, 2] == c6[3, 3] == c6[4, 4] == 1e6
+    assert c6[0, 2] == c6[2, 5] == 0.0
+    assert np.all(np.linalg.eigvalsh(c6) > 0)
+
+
+def test_sensor_to_base_pose_and_first_order_covariance():
+    from bevdiffloc_core.geometry import euler_to_matrix, inv_se3, se3
+
+    T_base_sensor = se3(euler_to_matrix(0.0, 0.0, 0.5), [1.2, -0.3, 1.8])
+    T_sensor_base = inv_se3(T_base_sensor)
+    x, y, yaw = 10.0, -4.0, 2.0
+    cov = np.diag([0.2, 0.1, 0.01])
+    pose, cov_b = sensor_to_base(x, y, yaw, cov, T_sensor_base)
+    # Sensor pose = base pose composed with the mounting: going back reproduces (x, y, yaw).
+    from bevdiffloc_core.geometry import pose2d_of, se3_from_pose2d
+
+    back = pose2d_of(se3_from_pose2d(*pose) @ T_base_sensor)
+    np.testing.assert_allclose(back, [x, y, yaw], atol=1e-9)
+    # Covariance: compare with a numerical Jacobian.
+    eps = 1e-6
+    J = np.zeros((3, 3))
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = eps
+        J[:, k] = (sensor_to_base(*(np.array([x, y, yaw]) + d), cov, T_sensor_base)[0] - pose) / eps
+    np.testing.assert_allclose(cov_b, J @ cov @ J.T, atol=1e-6)
+
+
+def test_rate_limiter_and_latency_stats():
+    now = [0.0]
+    rl = RateLimiter(5.0, clock=lambda: now[0])
+    assert rl.allow("a") == (True, 0)
+    assert rl.allow("a") == (False, 0) and rl.allow("a") == (False, 0)
+    assert rl.allow("b") == (True, 0)
+    now[0] = 5.0
+    assert rl.allow("a") == (True, 2)
+    lat = LatencyStats(window=3)
+    assert math.isnan(lat.percentile(50))
+    for v in (0.01, 0.02, 0.03, 0.04):
+        lat.add(v)
+    assert len(lat) == 3 and lat.percentile(50) == pytest.approx(0.03)
+
+
+class FakeEstimator:
+    """Encodes a scan to its mean point; 'localises' to the newest feature's mean (x, y), yaw 0.1."""
+
+    config = SimpleNamespace(tuple_size=3)
+
+    def __init__(self, confidence=1.0, bounds=(-100.0, -100.0, 100.0, 100.0), nan=False):
+        self.encoded = 0
+        self.calls = []
+        self.confidence, self.nan = confidence, nan
+        self.map_info = {"bounds": list(bounds)}
+
+    def encode(self, pts):
+        self.encoded += 1
+        return torch.as_tensor(pts.mean(0), dtype=torch.float32)
+
+    def localize(self, features, num_samples=8, steps=10, seed=None):
+        self.calls.append((tuple(features.shape), num_samples, steps, seed))
+        x, y = (float(v) for v in features[-1, :2])
+        if self.nan:
+            x = math.nan
+        b = self.map_info["bounds"]
+        return PoseEstimate(x=x, y=y, yaw=0.1, covariance=np.diag([0.04, 0.09, 0.01]),
+                            confidence=self.confidence, samples=np.zeros((num_samples, 3)),
+                            in_bounds=bool(b[0] <= x <= b[2] and b[1] <= y <= b[3]))
+
+
+def test_processor_buffers_until_tuple_then_poses_each_scan_encoded_once():
+    fake = FakeEstimator()
+    proc = ScanProcessor(fake, LocalizerParams(seed=3))
+    kinds = [proc.process(_cloud(i, T0 + i * DT)).kind for i in range(8)]
+    assert kinds == [BUFFERING] * 4 + [POSE] * 4
+    assert fake.encoded == 8  # once per scan, never again for later tuples
+    assert fake.calls[0] == ((3, 3), 8, 10, 3)
+    out = proc.process(_cloud(8, T0 + 8 * DT))
+    assert out.stamp_ns == T0 + 8 * DT and out.flags == ()
+    assert out.pose[2] == pytest.approx(0.1)
+    assert out.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(out.covariance) > 0)
+
+
+def test_processor_rejects_each_bad_cloud_without_touching_the_buffer():
+    fake = FakeEstimator()
+    proc = ScanProcessor(fake, LocalizerParams())
+    for i in range(3):
+        proc.process(_cloud(i, T0 + i * DT))
+    for name, msg in _bad_clouds(T0 + 3 * DT).items():
+        if isinstance(msg, bytes):
+            continue  # raw bytes are the node's business (deserialisation)
+        out = proc.process(msg)
+        assert out.kind == REJECTED and out.problem == PROBLEM[name], (name, out)
+        assert out.detail
+    few = make_pointcloud2(np.ones((10, 3), np.float32), stamp_ns=T0 + 3 * DT)
+    assert proc.process(few).problem == "too_few_points"
+    assert fake.encoded == 3 and len(proc.buffer) == 3
+    assert proc.process(_cloud(3, T0 + 3 * DT)).kind == BUFFERING
+    assert proc.process(_cloud(4, T0 + 4 * DT)).kind == POSE
+
+
+def test_processor_resets_on_stamps_going_back_and_on_gaps():
+    proc = ScanProcessor(FakeEstimator(), LocalizerParams())
+    for i in range(6):
+        proc.process(_cloud(i, T0 + i * DT))
+    back = proc.process(_cloud(9, T0 + 2 * DT))
+    assert back.kind == BUFFERING and back.buffer_event == RESET_BACKWARDS
+    kinds = [proc.process(_cloud(i, T0 + i * DT)).kind for i in range(3, 7)]
+    assert kinds == [BUFFERING, BUFFERING, BUFFERING, POSE]
+    gap = proc.process(_cloud(1, T0 + 20 * DT))
+    assert gap.buffer_event == "reset_gap" and gap.kind == BUFFERING
+
+
+def test_processor_flags_low_confidence_and_out_of_bounds_and_never_returns_nan():
+    low = ScanProcessor(FakeEstimator(confidence=0.25), LocalizerParams(flag_covariance_scale=50.0))
+    far = ScanProcessor(FakeEstimator(bounds=(100.0, 100.0, 200.0, 200.0)), LocalizerParams())
+    nan = ScanProcessor(FakeEstimator(nan=True), LocalizerParams())
+    outs = {}
+    for name, proc in (("low", low), ("far", far), ("nan", nan)):
+        for i in range(5):
+            outs[name] = proc.process(_cloud(i, T0 + i * DT))
+    assert outs["low"].flags == ("low_confidence",)
+    assert outs["low"].covariance[0, 0] == pytest.approx(0.04 * 50.0)
+    assert outs["far"].flags == ("out_of_bounds",)
+    assert outs["nan"].kind == REJECTED and outs["nan"].problem == "non_finite_estimate"
+
+
+def test_processor_publishes_base_link_pose_through_the_extrinsic():
+    params = LocalizerParams(base_to_sensor=[1.0, 0.0, 1.5, 0.0, 0.0, 0.0])
+    proc = ScanProcessor(FakeEstimator(), params)
+    for i in range(5):
+        out = proc.process(_cloud(i, T0 + i * DT))
+    est = out.estimate
+    # The sensor sits 1 m ahead of base_link: base_link is 1 m behind the sensor along its yaw.
+    assert out.pose[0] == pytest.approx(est.x - math.cos(0.1))
+    assert out.pose[1] == pytest.approx(est.y - math.sin(0.1))
+
+
+# --------------------------------------------------------------------------- the running node
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    from bevdiffloc_core.checkpoint import save_checkpoint
+    from bevdiffloc_core.model.network import BEVDiffLoc
+    from bevdiffloc_core.model.posecode import PoseCodec
+    from bevdiffloc_core.model.presets import get_preset
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ckpt") / "random_small.pt"
+    save_checkpoint(path, BEVDiffLoc(get_preset("small")), pose_stats=PoseCodec([0.0, 0.0], [30.0, 30.0]),
+                    map_info={"frame_id": "map", "bounds": [-60.0, -60.0, 60.0, 60.0]})
+    return path
+
+
+@pytest.fixture(scope="module")
+def running(checkpoint):
+    """(graph, node, estimator): a LocalizerNode on its own executor thread, reliable input QoS."""
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from bevdiffloc_core.estimator import Estimator
+    from bevdiffloc_ros.localizer import LocalizerNode
+
+    torch.set_num_threads(1)
+    graph = RosGraph(module_domain_id(__name__), "localizer_test_helper")
+    est = Estimator.from_checkpoint(checkpoint, threads=1)
+    node = LocalizerNode(estimator=est, context=graph.context, parameter_overrides=[
+        Parameter("checkpoint", value=str(checkpoint)), Parameter("qos", value="reliable"),
+        Parameter("warn_period", value=0.01), Parameter("diagnostics_period", value=0.2),
+        Parameter("relocalize_samples", value=16)])
+    executor = MultiThreadedExecutor(num_threads=3, context=graph.context)
+    executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    yield graph, node, est
+    executor.shutdown()
+    node.destroy_node()
+    graph.shutdown()
+
+
+@pytest.fixture(scope="module")
+def cloud_pub(running):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    graph, node, _ = running
+    pub = graph.node.create_publisher(PointCloud2, "/points", QoSProfile(depth=10,
+                                                                         reliability=ReliabilityPolicy.RELIABLE))
+    assert graph.spin_until(lambda: pub.get_subscription_count() > 0, 15.0), "node did not subscribe"
+    return pub
+
+
+@pytest.fixture(scope="module")
+def poses(running):
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    return Collector(running[0], PoseWithCovarianceStamped, "/pose")
+
+
+class Feeder:
+    """Publishes one message at a time and waits until the node has handled it (no skips)."""
+
+    def __init__(self, graph, node, pub):
+        self.graph, self.node, self.pub = graph, node, pub
+
+    def send(self, msg) -> None:
+        before = self.node.stats()
+        data = msg if isinstance(msg, bytes) else pointcloud_to_cdr(msg)
+        self.pub.publish(data)
+        ok = self.graph.spin_until(
+            lambda: self.node.stats()["processed"] + self.node.stats()["skipped"]
+            > before["processed"] + before["skipped"], 30.0)
+        assert ok, "the node did not handle the message"
+
+
+def _stamp(msg) -> int:
+    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+def _features(est, clouds):
+    from bevdiffloc_core.pointcloud import read_xyz
+
+    return [est.encode(read_xyz(c)) for c in clouds]
+
+
+def test_node_poses_match_the_estimator_on_the_same_tuples(running, cloud_pub, poses):
+    graph, node, est = running
+    feed = Feeder(graph, node, cloud_pub)
+    base = T0
+    clouds = [_cloud(100 + i, base + i * DT) for i in range(7)]
+    start = len(poses)
+    for c in clouds:
+        feed.send(c)
+    graph.spin_until(lambda: len(poses) >= start + 3, 10.0)
+    got = poses.messages[start:]
+    assert [_stamp(m) for m in got] == [base + i * DT for i in (4, 5, 6)]
+    feats = _features(est, clouds)
+    for m, i in zip(got, (4, 5, 6), strict=True):
+        tup = torch.stack([feats[i - 4], feats[i - 2], feats[i]])
+        ref = est.localize(tup, num_samples=8, steps=10, seed=0)
+        assert m.header.frame_id == "map"
+        assert m.pose.pose.position.x == pytest.approx(ref.x, abs=1e-3)
+        assert m.pose.pose.position.y == pytest.approx(ref.y, abs=1e-3)
+        q = m.pose.pose.orientation
+        assert 2 * math.atan2(q.z, q.w) == pytest.approx(ref.yaw, abs=1e-4)
+        cov = np.array(m.pose.covariance).reshape(6, 6)
+        assert np.all(np.isfinite(cov)) and np.all(np.linalg.eigvalsh(cov) > 0)
+        assert cov[2, 2] == cov[3, 3] == cov[4, 4] == 1e6
+
+
+def test_node_survives_every_bad_input_then_localises_good_scans(running, cloud_pub, poses):
+    graph, node, _ = running
+    feed = Feeder(graph, node, cloud_pub)
+    base = T0 + 100 * 10**9
+    for i in range(3):
+        feed.send(_cloud(200 + i, base + i * DT))
+    rejected_before = dict(node.stats()["rejected"])
+    for k, (name, msg) in enumerate(_bad_clouds(base + 3 * DT).items()):
+        feed.send(msg)
+        problem = PROBLEM[name]
+        assert node.stats()["rejected"].get(problem, 0) > rejected_before.get(problem, 0), name
+        rejected_before = dict(node.stats()["rejected"])
+        assert k >= 0
+    # Stamps going backwards: reset (warned), then the buffer fills again from there.
+    resets = node.stats()["resets"]
+    feed.send(_cloud(300, base - 50 * DT))
+    assert node.stats()["resets"] == resets + 1
+    start = len(poses)
+    good = [base + 10 * DT + i * DT for i in range(6)]
+    for i, s in enumerate(good):
+        feed.send(_cloud(400 + i, s))
+    graph.spin_until(lambda: len(poses) >= start + 2, 10.0)
+    assert [_stamp(m) for m in poses.messages[start:]] == good[4:]
+
+
+def test_skip_to_newest_never_queues_and_never_encodes_skipped_scans(running, cloud_pub):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    graph, node, est = running
+    burst = graph.node.create_publisher(PointCloud2, "/points",
+                                        QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
+    graph.spin_until(lambda: burst.get_subscription_count() > 0, 10.0)
+    calls = []
+    original = est.encode
+
+    def counting(points):
+        calls.append(len(points))
+        return original(points)
+
+    est.encode = counting
+    try:
+        before = node.stats()
+        base = T0 + 200 * 10**9
+        for i in range(15):  # 100 Hz: far faster than the model
+            burst.publish(pointcloud_to_cdr(_cloud(500 + i, base + i * DT)))
+            graph.spin_for(0.01)
+        graph.spin_until(lambda: node.stats()["frames_in"] >= before["frames_in"] + 15, 10.0)
+        graph.spin_until(lambda: node.stats()["processed"] + node.stats()["skipped"]
+                         >= node.stats()["frames_in"] - before["frames_in"] + before["processed"]
+                         + before["skipped"], 30.0)
+        after = node.stats()
+    finally:
+        est.encode = original
+        graph.node.destroy_publisher(burst)
+    arrived = after["frames_in"] - before["frames_in"]
+    processed = after["processed"] - before["processed"]
+    skipped = after["skipped"] - before["skipped"]
+    assert arrived == 15
+    assert processed + skipped == arrived and skipped >= 1
+    assert len(calls) == processed  # each processed scan encoded once, skipped ones never
+
+
+def test_runtime_parameter_updates_are_validated(running):
+    from rclpy.parameter import Parameter
+
+    _, node, _ = running
+    bad = node.set_parameters([Parameter("steps", value=0)])[0]
+    assert not bad.successful and "steps" in bad.reason
+    bad = node.set_parameters([Parameter("tuple_tolerance", value=0.5)])[0]
+    assert not bad.successful and "tuple_tolerance" in bad.reason
+    wrong_type = node.set_parameters([Parameter("num_samples", value="eight")])[0]
+    assert not wrong_type.successful
+    read_only = node.set_parameters([Parameter("device", value="cuda")])[0]
+    assert not read_only.successful
+    assert node.params.steps == 10 and node.params.device == "cpu"
+    ok = node.set_parameters([Parameter("steps", value=5)])[0]
+    assert ok.successful and node.params.steps == 5 and node.processor.params.steps == 5
+    assert node.set_parameters([Parameter("steps", value=10)])[0].successful
+
+
+def test_relocalize_service_publishes_on_initialpose_with_more_samples(running, cloud_pub):
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from std_srvs.srv import Trigger
+
+    graph, node, _ = running
+    initial = Collector(graph, PoseWithCovarianceStamped, "/initialpose")
+    client = graph.node.create_client(Trigger, "relocalize")
+    assert graph.spin_until(lambda: client.service_is_ready(), 10.0)
+    base = T0 + 300 * 10**9
+    feed = Feeder(graph, node, cloud_pub)
+    for i in range(5):
+        feed.send(_cloud(600 + i, base + i * DT))
+    future = client.call_async(Trigger.Request())
+    graph.spin_for(0.2)
+    feed.send(_cloud(605, base + 5 * DT))
+    assert graph.spin_until(future.done, 15.0)
+    res = future.result()
+    assert res.success, res.message
+    assert "16 samples" in res.message
+    assert graph.spin_until(lambda: len(initial) >= 1, 5.0)
+    assert _stamp(initial.messages[-1]) == base + 5 * DT
+    graph.node.destroy_subscription(initial.sub)
+
+
+def test_diagnostics_report_counters(running):
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    graph, node, _ = running
+    diag = Collector(graph, DiagnosticArray, "/diagnostics")
+    assert graph.spin_until(lambda: len(diag) >= 1, 5.0)
+    values = {kv.key: kv.value for kv in diag.messages[-1].status[0].values}
+    for key in ("frames_in", "frames_out", "skipped", "latency_p50_ms", "latency_p95_ms", "last_confidence"):
+        assert key in values
+    assert int(values["frames_out"]) >= 1 and int(values["frames_in"]) >= int(values["frames_out"])
+    assert "frames in" in node.status_line() and "latency p50" in node.status_line()
+    graph.node.destroy_subscription(diag.sub)
+
+
+# --------------------------------------------------------------------------- --params-file (subprocess)
+
+
+def _read_log(path) -> str:
+    return path.read_text(errors="replace") if path.exists() else ""
+
+
+def test_params_file_is_read_and_bad_values_exit_2(tmp_path, checkpoint):
+    from bevdiffloc_ros.procs import REPO_ROOT, ros_env
+
+    env = ros_env(module_domain_id(__name__ + ".params"))
+    good = tmp_path / "good.yaml"
+    good.write_text(f"/**:\n  ros__parameters:\n    checkpoint: {checkpoint}\n    steps: 3\n"
+                    "    map_frame: world\n    warmup: false\n    threads: 1\n"
+                    "    base_to_sensor: [0.5, 0.0, 1.8, 0.0, 0.0, 3.14159]\n")
+    log = tmp_path / "node.log"
+    cmd = [sys.executable, "-m", "bevdiffloc_ros.localizer", "--ros-args",
+           "--params-file", str(REPO_ROOT / "config" / "localizer.yaml"), "--params-file", str(good)]
+    proc = start_process(cmd, env=env, log_path=log)
+    try:
+        deadline = time.monotonic() + 60
+        while "listening on" not in _read_log(log) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        text = _read_log(log)
+        assert "listening on /points" in text, text
+    finally:
+        rc = stop_process(proc)
+    assert rc == 0, _read_log(log)
+    assert "steps: 3" in text and "map_frame: 'world'" in text and f"checkpoint: {checkpoint}" in text
+    assert "base_to_sensor: [0.5, 0.0, 1.8, 0.0, 0.0, 3.14159]" in text
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("/**:\n  ros__parameters:\n    steps: 0\n")
+    res = subprocess.run([sys.executable, "-m", "bevdiffloc_ros.localizer", "--ros-args", "--params-file",
+                          str(bad)], env=env, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "parameter steps" in res.stderr
+    res = subprocess.run([sys.executable, "-m", "bevdiffloc_ros.localizer", "--ros-args", "-p",
+                          "tuple_spacing:=1"], env=env, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "tuple_spacing" in res.stderr
+    res = subprocess.run([sys.executable, "-m", "bevdiffloc_ros.localizer", "--help"], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 0 and "tuple_spacing" in res.stdout
