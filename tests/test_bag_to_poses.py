@@ -20,7 +20,7 @@ import torch
 import yaml
 
 from bevdiffloc_core import batch
-from bevdiffloc_core.bags import BagWriter, Frame
+from bevdiffloc_core.bags import BagReader, BagWriter, Frame
 from bevdiffloc_core.batch import BatchOptions, localize_frames
 from bevdiffloc_core.geometry import se3_from_pose2d
 
@@ -535,3 +535,70 @@ def test_cli_bad_checkpoints_exit_2(tmp_path, tiny_checkpoint, capsys):
     rc, _, err = run_cli([*common, "--checkpoint", other], capsys)
     assert rc == 2 and "othermap.pt" in err and "another map" in err and "--checkpoint" in err
     assert not (tmp_path / "out" / "seq").exists()
+
+
+# --------------------------------------------------------------------------- round trip on the sample bag
+
+SAMPLE = ROOT / "bags" / "sample_test"
+
+
+@pytest.fixture(scope="module")
+def sample_checkpoint(tiny_checkpoint) -> Path:
+    """The shipped model when it is there, else the random-init tiny one."""
+    from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
+
+    return Path(DEFAULT_CHECKPOINT) if Path(DEFAULT_CHECKPOINT).is_file() else tiny_checkpoint
+
+
+@pytest.mark.skipif(not SAMPLE.exists(), reason="bags/sample_test is not in this checkout")
+def test_sample_bag_round_trip(tmp_path, sample_checkpoint, capsys):
+    from bevdiffloc_core.estimator import Estimator
+    from bevdiffloc_core.geometry import pose2d_of
+
+    out = tmp_path / "out"
+    argv = [SAMPLE, "--out", out, "--checkpoint", sample_checkpoint, "--threads", 2, "--no-progress"]
+    rc, text, _ = run_cli(argv, capsys)
+    assert rc == 0
+    with BagReader(SAMPLE) as reader:
+        frames = list(reader)
+        map_info = reader.map_info
+    n = len(frames)
+    assert f"sample_test: {n} scans, {n - 4} poses, 4 failed [no_tuple_yet 4]" in text
+    rows = read_csv(out / "sample_test" / "poses.csv")
+    assert len(rows) == n and [int(r["stamp_ns"]) for r in rows] == [f.stamp_ns for f in frames]
+    gt = np.array([[float(r[c]) for c in ("gt_x", "gt_y", "gt_yaw")] for r in rows])
+    np.testing.assert_allclose(gt, pose2d_of(np.stack([f.pose for f in frames])), atol=1e-9)
+    posed = [r for r in rows if r["status"] == "ok"]
+    assert [int(r["index"]) for r in posed] == list(range(4, n))
+    assert all(r["tuple"] == f"{int(r['index']) - 4};{int(r['index']) - 2};{r['index']}" for r in posed)
+
+    # the pose bag as rosbags and mcap read it = the CSV; the TUM stamps = the scans'
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+
+    from bevdiffloc_core.bags import TYPESTORE
+
+    with AnyReader([out / "sample_test" / "poses"], default_typestore=TYPESTORE) as r:
+        msgs = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages()]
+    assert [(m.pose.pose.position.x, m.pose.pose.position.y) for m in msgs] == [
+        (float(p["x"]), float(p["y"])) for p in posed]
+    with open(next((out / "sample_test" / "poses").glob("*.mcap")), "rb") as fh:
+        logs = [msg.log_time for _, _, msg in make_reader(fh).iter_messages()]
+    assert logs == [int(p["stamp_ns"]) for p in posed]
+    meta = yaml.safe_load((out / "sample_test" / "poses" / "metadata.yaml").read_text())
+    assert meta["rosbag2_bagfile_information"]["custom_data"]["bevdiffloc.sequence"] == map_info["sequence"]
+    stamps, _, _ = read_tum_like_evo(out / "sample_test" / "poses.tum")
+    assert [batch.tum_stamp(int(p["stamp_ns"])) for p in posed] == [
+        line.split()[0] for line in (out / "sample_test" / "poses.tum").read_text().splitlines()[1:]]
+    summary = json.loads((out / "sample_test" / "summary.json").read_text())
+    assert summary["metrics"]["frames"] == n - 4
+    assert (out / "sample_test" / "trajectory_yaw_error.png").stat().st_size > 0
+
+    # poses equal the Estimator's on the same tuples with the same seed (batch 1, first 14 scans)
+    est = Estimator.from_checkpoint(sample_checkpoint)
+    some = list(localize_frames(est, frames[:14], BatchOptions(batch_size=1, seed=3)))
+    feats = est.encode_batch([f.points for f in frames[:14]])
+    for r in some[4:]:
+        ref = est.localize(feats[list(r.tuple)], num_samples=8, steps=10, seed=3)
+        assert (r.estimate.x, r.estimate.y, r.estimate.yaw) == pytest.approx((ref.x, ref.y, ref.yaw), 1e-4)
+        np.testing.assert_allclose(r.estimate.samples, ref.samples, atol=1e-4)
