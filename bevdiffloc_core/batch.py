@@ -17,7 +17,10 @@ order. A scan that gets no pose carries ``status="failed"`` and one of the reaso
   before a full tuple exists**, as in the node (``tuples.TupleBuffer``) and the evaluation; such
   scans are still encoded, since later tuples use them;
 * ``tuple_frame_invalid``: one of the two past scans of the tuple failed itself (``detail`` names
-  it). No other scan stands in for it, so every pose comes from exactly the tuple the evaluation uses.
+  it). No other scan stands in for it, so every pose comes from exactly the tuple the evaluation uses;
+* ``estimator_error`` / ``non_finite_pose``: the Estimator raised ``ValueError`` for this tuple
+  (e.g. every sample non-finite; the batch is retried tuple by tuple to find it) or returned a
+  non-finite pose or covariance.
 
 The output writers (:class:`PoseBagWriter`, :class:`TumWriter`, :class:`CsvWriter`) stream results to
 files; :func:`process_bag` writes everything for one bag into a hidden ``.partial`` directory and
@@ -54,6 +57,9 @@ __all__ = [
     "TOO_FEW_POINTS",
     "NO_TUPLE_YET",
     "TUPLE_FRAME_INVALID",
+    "ESTIMATOR_ERROR",
+    "NON_FINITE_POSE",
+    "REASONS",
     "BatchOptions",
     "ScanResult",
     "BatchError",
@@ -79,7 +85,10 @@ EMPTY_CLOUD = "empty_cloud"
 TOO_FEW_POINTS = "too_few_points"
 NO_TUPLE_YET = "no_tuple_yet"
 TUPLE_FRAME_INVALID = "tuple_frame_invalid"
-REASONS = (DECODE_ERROR, EMPTY_CLOUD, TOO_FEW_POINTS, NO_TUPLE_YET, TUPLE_FRAME_INVALID)
+ESTIMATOR_ERROR = "estimator_error"
+NON_FINITE_POSE = "non_finite_pose"
+REASONS = (DECODE_ERROR, EMPTY_CLOUD, TOO_FEW_POINTS, NO_TUPLE_YET, TUPLE_FRAME_INVALID, ESTIMATOR_ERROR,
+           NON_FINITE_POSE)
 
 
 class BatchError(ValueError):
@@ -164,6 +173,10 @@ def _frame_failure(frame: Frame, min_points: int) -> tuple[str, str | None] | No
     return None
 
 
+def _finite(est: PoseEstimate) -> bool:
+    return bool(np.all(np.isfinite([est.x, est.y, est.yaw])) and np.all(np.isfinite(est.covariance)))
+
+
 def localize_frames(
     estimator: Estimator,
     frames: Iterable[Frame],
@@ -183,6 +196,8 @@ def localize_frames(
     Memory stays bounded: clouds are held only until encoded (at most ``batch_size``), features only
     while a later tuple can still use them, results only until every earlier scan is done.
     """
+    import torch
+
     opt = options or BatchOptions()
     span = (opt.tuple_size - 1) * opt.spacing
     features: dict[int, Any] = {}  # frame index -> (D,) feature, for valid encoded frames
@@ -200,18 +215,32 @@ def localize_frames(
             features[idx] = feats[k]
         to_encode.clear()
 
+    def run(chunk: list[tuple[ScanResult, tuple[int, ...]]]) -> list:
+        feats = torch.stack([torch.stack([features[j] for j in t]) for _, t in chunk])
+        return estimator.localize_batch(feats, num_samples=opt.num_samples, steps=opt.steps, seed=opt.seed)
+
     def localize(all_ready: bool) -> None:
         # Called right after encode(): every waiting tuple's frames have features by then.
         while waiting and (len(waiting) >= opt.batch_size or all_ready):
             chunk, rest = waiting[: opt.batch_size], waiting[opt.batch_size :]
-            import torch
-
-            feats = torch.stack([torch.stack([features[j] for j in t]) for _, t in chunk])
-            estimates = estimator.localize_batch(
-                feats, num_samples=opt.num_samples, steps=opt.steps, seed=opt.seed
-            )
+            try:
+                estimates = run(chunk)
+            except ValueError:  # e.g. all samples non-finite: find the tuple(s), keep the others
+                estimates = []
+                for item in chunk:
+                    try:
+                        estimates.extend(run([item]))
+                    except ValueError as exc:
+                        estimates.append(exc)
             for (row, _), est in zip(chunk, estimates, strict=True):
-                row.estimate = est
+                if isinstance(est, ValueError):
+                    row.status, row.reason, row.detail = FAILED, ESTIMATOR_ERROR, str(est)
+                elif not _finite(est):
+                    row.status, row.reason = FAILED, NON_FINITE_POSE
+                    row.detail = f"x={est.x} y={est.y} yaw={est.yaw}, covariance finite: "
+                    row.detail += str(bool(np.all(np.isfinite(est.covariance))))
+                else:
+                    row.estimate = est
                 done.add(id(row))
             waiting[:] = rest
             if on_batch is not None:
@@ -258,7 +287,7 @@ def localize_frames(
         if len(to_encode) >= opt.batch_size:
             encode()
             localize(all_ready=False)
-            prune(i + 1)
+        prune(i + 1)
         yield from drain()
     encode()
     localize(all_ready=True)

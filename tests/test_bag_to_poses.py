@@ -171,6 +171,28 @@ def test_stream_order_and_bounded_memory():
     assert [r.index for r in rest] == list(range(1, 40))
 
 
+class FlakyEstimator(ArithmeticEstimator):
+    """Raises ValueError for any batch holding the tuple of scan 6; returns a NaN pose for scan 9."""
+
+    def localize_batch(self, features, num_samples=8, steps=10, seed=None):
+        n_newest = [float(f[-1, 2]) for f in features]
+        if 200 + 7 * 6 in n_newest:
+            raise ValueError("all pose samples are non-finite (NaN/inf)")
+        out = super().localize_batch(features, num_samples, steps, seed)
+        for k, n in enumerate(n_newest):
+            if n == 200 + 7 * 9:
+                out[k].x = float("nan")
+        return out
+
+
+def test_estimator_failures_become_rows_and_spare_the_batch():
+    rows = list(localize_frames(FlakyEstimator(), make_frames(12), BatchOptions(batch_size=4)))
+    assert len(rows) == 12
+    assert rows[6].reason == "estimator_error" and rows[6].detail.startswith("all pose samples")
+    assert rows[9].reason == "non_finite_pose" and rows[9].estimate is None
+    assert [r.index for r in rows if r.ok] == [4, 5, 7, 8, 10, 11]  # the rest of the batch still posed
+
+
 def test_options_are_validated():
     with pytest.raises(batch.BatchError, match="spacing"):
         BatchOptions(spacing=0)
