@@ -519,8 +519,11 @@ class Trainer:
         )
 
     def map_info(self) -> dict:
-        """Map metadata of the training bags plus the trained area's bounds (+ 50 m margin)."""
-        info = {k: v for k, v in self.sequences[0].map_info.items() if not isinstance(v, (dict,))}
+        """Map metadata shared by the training bags (per-sequence keys dropped) plus the trained
+        area's bounds [xmin, ymin, xmax, ymax] (training positions + 50 m margin)."""
+        per_sequence = {"sequence", "split"}
+        info = {k: v for k, v in self.sequences[0].map_info.items()
+                if k not in per_sequence and all(s.map_info.get(k) == v for s in self.sequences)}
         xy = np.concatenate([s.poses[s.valid][:, :2, 3] for s in self.sequences])
         margin = 50.0
         info["bounds"] = [

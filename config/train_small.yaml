@@ -1,0 +1,48 @@
+# Small preset on the synthetic benchmark (data/synth, `make_benchmark`), sized for a 2-core CPU shared
+# with other work: about an hour of training, resumable (run the same command again after a stop).
+#   train --config config/train_small.yaml
+# The paper's recipe (AdamW 5e-4, wd 0.01, warm-up then cosine, batch 16, clip 1.0) on a shorter
+# schedule: epochs of 800 tuples drawn afresh from the ~5,300 training tuples.
+train_bags:
+  - data/synth/train_00
+  - data/synth/train_01
+  - data/synth/train_02
+  - data/synth/train_03
+out_dir: runs/small
+cache_dir: data/cache
+preset: small
+# N_R = 4 rotations (exact 90-degree MFA) instead of the preset's 8: half the step time on CPU.
+model:
+  num_rotations: 4
+mfa: true
+spacing: 2
+epochs: 45
+tuples_per_epoch: 800
+batch_size: 16
+lr: 5.0e-4
+weight_decay: 0.01
+warmup_epochs: 2
+min_lr: 0.0
+grad_clip: 1.0
+amp: true
+seed: 0
+device: auto
+threads: 1
+num_workers: 1
+checkpoint_every: 1
+checkpoint_every_steps: 0
+val_every: 5
+val_tuples: 96
+val_samples: 8
+val_steps: 10
+cache_images: true
+augment:
+  enabled: true
+  stitch_prob: 0.5        # half the tuples are stitched-map views (M = 5 scans, S = 20 frames apart)
+  map_scans: 5
+  map_stride: 20
+  tau: 2.0                # metres; test lanes lie within a few metres of the training lanes
+  center: anchor
+  yaw_uniform: true       # stitched views: yaw ~ U[0, 2 pi)
+  rotate_prob: 0.5        # real tuples turned by U(-45, 45) degrees, labels yaw - psi
+  rotate_max_deg: 45.0
