@@ -1,0 +1,114 @@
+"""End to end: replay -> the colcon-installed localizer -> a subscriber, separate processes, isolated domain.
+
+The localizer is ``install/bevdiffloc_ros/lib/bevdiffloc_ros/localizer`` (what ``ros2 run`` runs), with the
+shared-memory Fast DDS profile; the replayer plays the bag at its recorded 10 Hz; poses are recorded
+here (``bevdiffloc_ros.demo.record_live``, the live demo's own code). They are compared with the offline
+evaluation of the same bag (``demo.offline_poses``: the same Estimator, seed and past-only tuples).
+With the shipped checkpoint and ``bags/sample_test`` the metrics must agree (SR within 1 point, mean
+e_t within 5 %); without the shipped model a random-init checkpoint is used and the poses themselves
+are compared. "Poses for >= 95 % of scans" counts the scans that can have a pose at all (the offline
+evaluation's posed scans: the first 4 of a bag have no full past tuple).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from ros_helpers import module_domain_id
+
+from bevdiffloc_core.bags import BagReader, BagWriter, Frame
+from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
+from bevdiffloc_core.geometry import se3_from_pose2d
+from bevdiffloc_ros.demo import offline_poses, record_live, score
+from bevdiffloc_ros.procs import PACKAGE, REPO_ROOT
+
+INSTALLED = REPO_ROOT / "install" / PACKAGE / "lib" / PACKAGE / "localizer"
+SAMPLE = REPO_ROOT / "bags" / "sample_test"
+THREADS = 2
+
+pytestmark = pytest.mark.skipif(
+    not INSTALLED.is_file(),
+    reason=f"{INSTALLED} is absent: the colcon install is built by `make setup` (CI builds it first)")
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    """(checkpoint path, shipped?): the shipped model when present, else a random-init `small` one."""
+    if DEFAULT_CHECKPOINT.is_file():
+        return DEFAULT_CHECKPOINT, True
+    import torch
+
+    from bevdiffloc_core.checkpoint import save_checkpoint
+    from bevdiffloc_core.model.network import BEVDiffLoc
+    from bevdiffloc_core.model.posecode import PoseCodec
+    from bevdiffloc_core.model.presets import get_preset
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("e2e") / "random_small.pt"
+    save_checkpoint(path, BEVDiffLoc(get_preset("small")), pose_stats=PoseCodec([0.0, 0.0], [100.0, 100.0]),
+                    map_info={"frame_id": "map", "bounds": [-500.0, -500.0, 500.0, 500.0]})
+    return path, False
+
+
+def _sample_bag(tmp_path_factory):
+    if SAMPLE.exists():
+        return SAMPLE
+    path = tmp_path_factory.mktemp("e2e_bag") / "drive"
+    rng = np.random.default_rng(1)
+    with BagWriter(path) as w:
+        for i in range(60):
+            pts = (rng.normal(size=(6000, 3)) * [20, 20, 2]).astype(np.float32)
+            w.write(Frame(10**18 + i * 10**8, pts, se3_from_pose2d(i * 0.8, 0.0, 0.0), "velodyne"))
+    return path
+
+
+def _check_run(bag, run, offline):
+    with BagReader(bag) as reader:
+        scan_stamps = {f.stamp_ns for f in reader}
+    assert set(run.poses) <= scan_stamps  # every pose carries a scan's stamp
+    assert set(run.poses) <= set(offline)  # and only scans that can have a pose got one
+    share = len(run.poses) / len(offline)
+    assert share >= 0.95, f"live poses for {len(run.poses)} of {len(offline)} localisable scans"
+    for stamp, (x, y, yaw, cov) in run.poses.items():
+        assert np.all(np.isfinite([x, y, yaw])) and np.all(np.isfinite(cov)), stamp
+        assert np.all(np.linalg.eigvalsh(0.5 * (cov + cov.T)) > 0), stamp
+    diffs = [np.hypot(offline[s][0] - p[0], offline[s][1] - p[1]) for s, p in run.poses.items()]
+    # Same model, seed and tuple per scan: the live pose is the offline pose.
+    assert np.median(diffs) < 1e-3 and np.mean(np.array(diffs) < 1e-2) >= 0.95
+    return share
+
+
+def test_live_poses_agree_with_the_offline_evaluation(model, tmp_path_factory, tmp_path):
+    checkpoint, shipped = model
+    bag = _sample_bag(tmp_path_factory)
+    run = record_live(bag, checkpoint=checkpoint, domain_id=module_domain_id(__name__), log_dir=tmp_path,
+                      rate=1.0, threads=THREADS)
+    assert "colcon install" in run.localizer
+    offline = offline_poses(bag, checkpoint, threads=THREADS, progress=False)
+    _check_run(bag, run, offline)
+    assert int(run.diagnostics["frames_in"]) == len(run.scans)  # best effort, nothing lost in transport
+    if shipped and bag == SAMPLE:
+        live_m, *_ = score(bag, run.poses)
+        off_m, *_ = score(bag, offline)
+        assert abs(live_m["sr"] - off_m["sr"]) <= 1.0
+        assert abs(live_m["mean_t"] - off_m["mean_t"]) <= 0.05 * off_m["mean_t"]
+
+
+def test_full_size_clouds_through_the_transport_to_the_node(model, tmp_path_factory, tmp_path):
+    checkpoint, _ = model
+    path = tmp_path_factory.mktemp("e2e_big") / "big"
+    rng = np.random.default_rng(2)
+    n = 120_000  # a 128-beam sensor's sweep, 1.9 MB per message
+    with BagWriter(path) as w:
+        for i in range(20):
+            ang = rng.uniform(-np.pi, np.pi, n)
+            rad = rng.uniform(2.0, 60.0, n)
+            z = rng.uniform(-2, 4, n)
+            pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), z], 1).astype(np.float32)
+            w.write(Frame(10**18 + i * 10**8, pts, se3_from_pose2d(i * 1.0, 0.0, 0.0), "velodyne"))
+    run = record_live(path, checkpoint=checkpoint, domain_id=module_domain_id(__name__ + ".big"),
+                      log_dir=tmp_path, rate=1.0, threads=THREADS)
+    assert int(run.diagnostics["frames_in"]) == 20  # every 1.9 MB best-effort cloud arrived
+    offline = offline_poses(path, checkpoint, threads=THREADS, progress=False)
+    assert len(offline) == 16
+    _check_run(path, run, offline)
