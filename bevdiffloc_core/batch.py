@@ -312,14 +312,21 @@ def tum_stamp(stamp_ns: int) -> str:
     return f"{sec}.{nsec:09d}"
 
 
-def _cov6(cov3: np.ndarray) -> list[float]:
-    """3×3 covariance of (x, y, yaw) -> row-major 6×6 of (x, y, z, roll, pitch, yaw).
+UNKNOWN_VARIANCE = 1.0e6  # variance of the dimensions not estimated (z, roll, pitch), as the node
 
-    Off-plane terms are 0, as nav2's amcl publishes a planar estimate.
+
+def _cov6(cov3: np.ndarray) -> list[float]:
+    """3×3 covariance of (x, y, yaw) -> row-major 6×6 of (x, y, z, roll, pitch, yaw) (ROS order).
+
+    Rows/columns 0, 1, 5 take the symmetrised (x, y, yaw) block; z, roll and pitch are not estimated
+    and get :data:`UNKNOWN_VARIANCE` on the diagonal (the ROS convention for "unknown", the same as
+    the localizer node's), so the result is positive definite whenever ``cov3`` is.
     """
+    c = np.asarray(cov3, dtype=np.float64).reshape(3, 3)
     cov = np.zeros((6, 6))
     idx = np.array([0, 1, 5])
-    cov[np.ix_(idx, idx)] = np.asarray(cov3, dtype=np.float64).reshape(3, 3)
+    cov[np.ix_(idx, idx)] = 0.5 * (c + c.T)
+    cov[[2, 3, 4], [2, 3, 4]] = UNKNOWN_VARIANCE
     return cov.reshape(-1).tolist()
 
 
@@ -328,7 +335,8 @@ class PoseBagWriter:
 
     Each message carries the scan's stamp and ``frame_id`` (the map frame); position (x, y, 0),
     orientation the yaw quaternion, covariance the 6×6 expansion of the 3×3 (x, y, yaw) one. Failed
-    scans have no message (they are rows of the CSV). ``map_info`` goes into the bag's custom
+    scans have no message (they are rows of the CSV). The pose is that of the scan's frame (the
+    points' frame, like the bag's ground truth). ``map_info`` goes into the bag's custom
     metadata as ``bevdiffloc.<key>`` (JSON for non-strings). Context manager; an exception inside
     the block aborts the bag.
     """

@@ -291,7 +291,8 @@ def check_pose_bag(path: Path, posed, map_info: dict | None = None) -> None:
         assert 2 * math.atan2(q.z, q.w) == pytest.approx(r.estimate.yaw, abs=1e-9)
         cov = np.asarray(m.pose.covariance).reshape(6, 6)
         np.testing.assert_allclose(cov[np.ix_([0, 1, 5], [0, 1, 5])], r.estimate.covariance, rtol=1e-12)
-        assert np.all(cov[2:5, :] == 0)
+        np.testing.assert_array_equal(cov[2:5], np.eye(6)[2:5] * batch.UNKNOWN_VARIANCE)
+        np.testing.assert_array_equal(cov, cov.T)
     mcaps = sorted(path.glob("*.mcap"))
     assert len(mcaps) == 1
     with open(mcaps[0], "rb") as fh:
