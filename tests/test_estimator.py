@@ -1,0 +1,148 @@
+"""Estimator: pose code, densest-cluster pose, covariance, features, determinism, bounds, errors."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import bevdiffloc_core
+from bevdiffloc_core import estimator as est_mod
+from bevdiffloc_core.bev import BEVConfig
+from bevdiffloc_core.checkpoint import CheckpointError, save_checkpoint
+from bevdiffloc_core.estimator import Estimator, PoseEstimate, cluster_pose
+from bevdiffloc_core.geometry import angle_diff
+from bevdiffloc_core.model import BEVDiffLoc, ModelConfig, PoseCodec
+
+torch.set_num_threads(1)
+
+
+def tiny_model() -> BEVDiffLoc:
+    torch.manual_seed(0)
+    cfg = ModelConfig(bev=BEVConfig(half_size=8.0, resolution=0.5, leaf=0.5, saturation=5), cnn_stem=4,
+                      cnn_widths=(4, 8), cnn_blocks=(1, 1), vit_dim=16, vit_depth=1, vit_heads=2,
+                      den_dim=32, den_layers=1, den_heads=2, den_ff=64, den_time_dim=16, name="tiny")
+    return BEVDiffLoc(cfg).eval()
+
+
+@pytest.fixture(scope="module")
+def est(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    save_checkpoint(path, tiny_model(), pose_stats=PoseCodec([100.0, 50.0], [20.0, 10.0]),
+                    map_info={"frame_id": "map", "origin": [0, 0, 0], "bounds": [60.0, 20.0, 140.0, 80.0]})
+    return Estimator.from_checkpoint(path, threads=1)
+
+
+def scan(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    n = 800
+    wall_a = np.c_[rng.uniform(-7, 7, n), np.full(n, 3.0), rng.uniform(0, 3, n)]
+    wall_b = np.c_[np.full(n, -4.0 + seed), rng.uniform(-7, 7, n), rng.uniform(0, 3, n)]
+    walls = np.concatenate([wall_a, wall_b])
+    return walls.astype(np.float32)
+
+
+def test_pose_code_round_trip_and_continuity_across_the_wrap():
+    codec = PoseCodec([100.0, -20.0], [15.0, 5.0])
+    poses = np.array([[110.0, -25.0, np.pi - 1e-3], [90.0, -10.0, -np.pi + 1e-3], [100.0, -20.0, 0.5]])
+    code = codec.encode(poses)
+    np.testing.assert_allclose(code[2], [0.0, 0.0, np.cos(0.5), np.sin(0.5)], atol=1e-12)
+    back = codec.decode(code)
+    np.testing.assert_allclose(back[:, :2], poses[:, :2], atol=1e-9)
+    np.testing.assert_allclose(angle_diff(back[:, 2], poses[:, 2]), 0.0, atol=1e-9)
+    assert np.linalg.norm(code[0, 2:] - code[1, 2:]) < 3e-3  # +-pi are neighbours in code space
+    t = codec.encode(torch.as_tensor(poses))
+    np.testing.assert_allclose(t.numpy(), code, atol=1e-12)
+    np.testing.assert_allclose(codec.decode(t).numpy(), back, atol=1e-12)
+    with pytest.raises(ValueError, match="std_xy > 0"):
+        PoseCodec([0, 0], [1, 0])
+
+
+def test_cluster_pose_picks_the_densest_mode():
+    rng = np.random.default_rng(0)
+    a = np.c_[rng.normal(10, 0.2, 5), rng.normal(5, 0.2, 5), rng.normal(0.3, 0.02, 5)]
+    b = np.c_[rng.normal(-10, 0.2, 3), rng.normal(5, 0.2, 3), rng.normal(0.3, 0.02, 3)]
+    pose, members = cluster_pose(np.r_[b, a])
+    assert members.tolist() == [False] * 3 + [True] * 5
+    np.testing.assert_allclose(pose[:2], a[:, :2].mean(0), atol=1e-12)
+
+
+def test_cluster_yaw_is_circular():
+    s = np.array([[0.0, 0.0, np.pi - 0.02], [0.1, 0.0, -np.pi + 0.02], [0.0, 0.1, np.pi - 0.01],
+                  [5.0, 5.0, 0.0]])
+    pose, members = cluster_pose(s)
+    assert members.tolist() == [True, True, True, False]
+    assert abs(angle_diff(pose[2], np.pi)) < 0.01
+
+
+def test_covariance_is_positive_definite_and_finite(est):
+    same = np.tile([[100.0, 50.0, 1.0]], (8, 1))
+    e = est._estimate(same)
+    assert e.confidence == 1.0 and np.all(np.isfinite(e.covariance))
+    assert np.all(np.linalg.eigvalsh(e.covariance) > 0)
+    spread = np.array([[0.0, 0.0, 3.1], [1.0, 0.0, -3.1], [0.0, 1.0, 3.1], [1.0, 1.0, -3.1]]) + [100, 50, 0]
+    e = est._estimate(spread)
+    np.testing.assert_allclose(e.covariance[0, 0], 0.25 + 0.05 ** 2)
+    assert e.covariance[2, 2] < 0.01  # yaw deviations on the circle, not 6.2 rad
+    with pytest.raises(ValueError, match="non-finite"):
+        est._estimate(np.full((4, 3), np.nan))
+
+
+def test_encode_shapes_and_batch_equals_single(est):
+    scans = [scan(0), scan(1), scan(2)]
+    single = torch.stack([est.encode(p) for p in scans])
+    batch = est.encode_batch(scans)
+    assert single.shape == (3, 16) and single.dtype == torch.float32
+    torch.testing.assert_close(batch, single, atol=1e-5, rtol=0)
+    assert (single[0] - single[1]).abs().max() > 1e-4
+    assert est.bev(scans[0]).shape == (32, 32)
+    with pytest.raises(ValueError, match="points must be"):
+        est.encode(np.zeros((5, 2), np.float32))
+
+
+def test_localize_is_seeded_and_batch_matches_single(est):
+    f = est.encode_batch([scan(0), scan(1), scan(2)])
+    a = est.localize(f, num_samples=8, steps=10, seed=4)
+    b = est.localize(f, num_samples=8, steps=10, seed=4)
+    c = est.localize(f, num_samples=8, steps=10, seed=5)
+    assert isinstance(a, PoseEstimate) and a.samples.shape == (8, 3)
+    np.testing.assert_array_equal(a.samples, b.samples)
+    assert not np.array_equal(a.samples, c.samples)
+    assert 0.0 < a.confidence <= 1.0 and a.covariance.shape == (3, 3)
+    assert np.all(np.linalg.eigvalsh(a.covariance) > 0)
+    two = est.localize_batch(torch.stack([f, f.flip(0)]), num_samples=8, seed=4)
+    assert len(two) == 2
+    np.testing.assert_allclose(two[0].samples, a.samples, atol=1e-6)  # item 0 draws the same noise
+    with pytest.raises(ValueError, match=r"features must be \(B, 3, 16\)"):
+        est.localize_batch(torch.zeros(1, 2, 16))
+    with pytest.raises(ValueError, match="localize expects features"):
+        est.localize(torch.zeros(1, 3, 16))
+
+
+def test_in_bounds_uses_map_info(est):
+    assert est.in_bounds(100.0, 50.0) and not est.in_bounds(0.0, 50.0) and not est.in_bounds(100.0, 90.0)
+    e = est._estimate(np.tile([[10.0, 50.0, 0.0]], (4, 1)))
+    assert e.in_bounds is False
+
+
+def test_bfloat16_path_matches_float32_features(est):
+    bf = Estimator(est.model, est.meta, precision="bfloat16")
+    f32, f16 = est.encode(scan(0)), bf.encode(scan(0))
+    assert f16.dtype == torch.float32
+    assert torch.nn.functional.cosine_similarity(f32, f16, dim=0) > 0.99
+    with pytest.raises(ValueError, match="precision"):
+        Estimator(est.model, est.meta, precision="float16")
+
+
+def test_missing_default_checkpoint_is_a_clear_error(monkeypatch, tmp_path):
+    monkeypatch.setattr(est_mod, "DEFAULT_CHECKPOINT", tmp_path / "absent.pt")
+    with pytest.raises(CheckpointError, match="default checkpoint .*absent.pt is missing"):
+        Estimator.from_checkpoint(None)
+
+
+def test_package_import_is_light():
+    code = "import sys, bevdiffloc_core; print('torch' in sys.modules, 'rclpy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False"]
+    assert bevdiffloc_core.Estimator is Estimator and bevdiffloc_core.PoseEstimate is PoseEstimate
