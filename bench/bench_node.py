@@ -106,16 +106,17 @@ class Feeder:
         rclpy.shutdown(context=self.ctx)
 
 
-def _run_case(preset: str, precision: str, ckpt: Path, clouds, args, domain: int, log: Path) -> dict:
+def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, args, domain: int,
+              log: Path) -> dict:
     from bevdiffloc_core.pointcloud import make_pointcloud2, pointcloud_to_cdr
 
     feeder = Feeder(domain)
     cmd, _ = executable("localizer")
-    params = [f"checkpoint:={ckpt}", f"threads:={args.threads}", f"precision:={precision}",
+    params = [f"checkpoint:={ckpt}", f"threads:={threads}", f"precision:={precision}",
               "diagnostics_period:=0.5", "confidence_threshold:=0.0", "log_period:=1000.0"]
     loc = start_process(cmd + ["--ros-args"] + sum((["-p", p] for p in params), []), env=ros_env(domain),
                         log_path=log)
-    result = {"preset": preset, "precision": precision}
+    result = {"preset": preset, "precision": precision, "threads": threads}
     try:
         if not feeder.spin_until(lambda: loc.poll() is not None or (
                 feeder.pub.get_subscription_count() > 0 and feeder.node.count_publishers("/pose") > 0), 180):
@@ -177,28 +178,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--presets", nargs="+", default=["small", "paper"], choices=["small", "paper"])
     p.add_argument("--bf16", nargs="*", default=["paper"], help="presets also timed in bfloat16")
     p.add_argument("--frames", type=int, default=60, help="scans per measurement")
-    p.add_argument("--threads", type=int, default=2, help="torch threads of the node")
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch threads of the node")
     p.add_argument("--rate", type=float, nargs="*", default=[10.0, 20.0], help="open-loop input rates, Hz")
     p.add_argument("--bag", default=str(REPO_ROOT / "bags" / "sample_test"))
     args = p.parse_args(argv)
     clouds = _clouds(Path(args.bag), args.frames)
     print(f"bench_node: {len(clouds)} clouds ({np.mean([len(c) for c in clouds]):.0f} points avg), "
-          f"node threads {args.threads}, CPU cores {os.cpu_count()}, load {os.getloadavg()[0]:.1f}")
+          f"CPU cores {os.cpu_count()}, load {os.getloadavg()[0]:.1f}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for n, preset in enumerate(args.presets):
             ckpt = _checkpoint(preset, tmp)
             for precision in ["float32"] + (["bfloat16"] if preset in (args.bf16 or []) else []):
-                domain = 1 + (os.getpid() + 7 * n + len(rows)) % 100
-                try:
-                    rows.append(_run_case(preset, precision, ckpt, clouds, args, domain,
-                                          tmp / f"{preset}_{precision}.log"))
-                except RuntimeError as exc:
-                    print(f"{preset}/{precision}: {exc}", file=sys.stderr)
-                    return 1
-                print(rows[-1], flush=True)
-    keys = ["preset", "precision", "saturated_hz", "node_p50_ms", "node_p95_ms", "e2e_p50_ms"] + [
+                for threads in args.threads:
+                    domain = 1 + (os.getpid() + 7 * n + len(rows)) % 100
+                    try:
+                        rows.append(_run_case(preset, precision, threads, ckpt, clouds, args, domain,
+                                              tmp / f"{preset}_{precision}_{threads}.log"))
+                    except RuntimeError as exc:
+                        print(f"{preset}/{precision}/{threads}: {exc}", file=sys.stderr)
+                        return 1
+                    print(rows[-1], flush=True)
+    keys = ["preset", "precision", "threads", "saturated_hz", "node_p50_ms", "node_p95_ms", "e2e_p50_ms"] + [
         f"open_{r:g}hz" for r in args.rate]
     print("\n| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
     for r in rows:

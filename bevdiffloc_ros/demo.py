@@ -258,8 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="model checkpoint (default: the shipped model)")
     p.add_argument("--out", default=str(REPO_ROOT / "out" / "demo"), help="output folder")
     p.add_argument("--rate", type=float, default=1.0, help="replay speed factor (1 = recorded rate)")
-    p.add_argument("--threads", type=int, default=0,
-                   help="torch threads for the node and offline (0 = default)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads for the node and the offline run (default 1: robust when the CPU is "
+                        "shared with other processes; 0 = torch's default, all cores)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: from the process id)")
     p.add_argument("--no-offline", action="store_true", help="skip the offline comparison")
     p.add_argument("--venv-localizer", action="store_true",

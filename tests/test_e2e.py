@@ -24,7 +24,7 @@ from bevdiffloc_ros.procs import PACKAGE, REPO_ROOT
 
 INSTALLED = REPO_ROOT / "install" / PACKAGE / "lib" / PACKAGE / "localizer"
 SAMPLE = REPO_ROOT / "bags" / "sample_test"
-THREADS = 2
+THREADS = 1  # one torch thread per process: robust when the CPU is shared (OpenMP spin-waits otherwise)
 
 pytestmark = pytest.mark.skipif(
     not INSTALLED.is_file(),
