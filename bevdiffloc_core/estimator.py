@@ -7,7 +7,6 @@ cluster of samples, with covariance, confidence and the samples themselves.
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -94,8 +93,11 @@ class Estimator:
     Args:
         model: a trained :class:`BEVDiffLoc`; meta: the checkpoint meta (``codec``, ``map_info``).
         device: torch device; threads: ``torch.set_num_threads`` (process-wide) when given.
-        precision: "float32" or "bfloat16" (CPU autocast for the encoder and the denoiser; the DDIM
-            arithmetic and the returned features stay float32).
+        precision: "float32" or "bfloat16" (bfloat16 weights for the CNN trunk and the denoiser, see
+            :meth:`BEVDiffLoc.inference_copy`; the DDIM arithmetic and the returned features stay
+            float32). denoiser_precision: override for the denoiser alone (None = ``precision``).
+        Inference runs on ``self.net``, an inference copy of ``model`` (BatchNorm folded,
+        channels-last); ``self.model`` stays the loaded model.
         r_xy, r_yaw: cluster radii (metres, radians); cov_floor_xy, cov_floor_yaw: standard deviations
             added to the covariance diagonal (metres, radians) so it is positive definite.
     """
@@ -103,15 +105,18 @@ class Estimator:
     def __init__(self, model: BEVDiffLoc, meta: dict, device: str | torch.device = "cpu",
                  threads: int | None = None, precision: str = "float32", r_xy: float = 2.0,
                  r_yaw: float = float(np.deg2rad(10.0)), cov_floor_xy: float = 0.05,
-                 cov_floor_yaw: float = float(np.deg2rad(0.5)), seed: int = 0) -> None:
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+                 cov_floor_yaw: float = float(np.deg2rad(0.5)), seed: int = 0,
+                 denoiser_precision: str | None = None) -> None:
+        for p in (precision, denoiser_precision or precision):
+            if p not in PRECISIONS:
+                raise ValueError(f"precision must be one of {PRECISIONS}, got {p!r}")
         if threads is not None:
             if int(threads) < 1:
                 raise ValueError(f"threads must be >= 1, got {threads}")
             torch.set_num_threads(int(threads))
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
+        self.net = self.model.inference_copy(precision, denoiser_precision)
         self.meta = meta
         self.codec: PoseCodec = meta["codec"] if "codec" in meta else PoseCodec.from_dict(meta["pose_stats"])
         self.precision = precision
@@ -140,11 +145,6 @@ class Estimator:
     def map_info(self) -> dict:
         return self.meta.get("map_info", {})
 
-    def _autocast(self):
-        if self.precision == "bfloat16":
-            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
-
     # ---- features ------------------------------------------------------------------------------
     def bev(self, points: np.ndarray) -> np.ndarray:
         """points (N, 3) float32, metres, sensor frame -> BEV image (H, W) float32 in [0, 1]."""
@@ -159,8 +159,8 @@ class Estimator:
                             else images, dtype=torch.float32)
         if x.dim() == 2:
             x = x.unsqueeze(0)
-        with torch.inference_mode(), self._autocast():
-            f = self.model.encode(x.unsqueeze(1).to(self.device))
+        with torch.inference_mode():
+            f = self.net.encode(x.unsqueeze(1).to(self.device))
         return f.float()
 
     def encode(self, points: np.ndarray) -> torch.Tensor:
@@ -191,8 +191,8 @@ class Estimator:
         if f.dim() != 3 or f.shape[1:] != (t, d):
             raise ValueError(f"features must be (B, {t}, {d}) for this checkpoint, got {tuple(f.shape)}")
         gen = self._generator if seed is None else torch.Generator(device=self.device).manual_seed(int(seed))
-        with torch.inference_mode(), self._autocast():
-            codes = self.model.sample(f, num_samples, steps, generator=gen)
+        with torch.inference_mode():
+            codes = self.net.sample(f, num_samples, steps, generator=gen)
         return codes.float().cpu()
 
     def localize_batch(self, features, num_samples: int = 8, steps: int = 10,

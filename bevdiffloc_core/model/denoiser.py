@@ -68,6 +68,7 @@ class Denoiser(nn.Module):
         if features.dim() != 3 or features.shape[1] != self.tuple_size:
             raise ValueError(f"denoiser features must be (B, {self.tuple_size}, D), "
                              f"got {tuple(features.shape)}")
+        features = features.to(self.feat_in.weight.dtype)
         flag = torch.zeros(1, self.tuple_size, 1, dtype=features.dtype, device=features.device)
         flag[:, -1] = 1.0  # pivot = newest frame
         return self.feat_in(features) + self.pivot_in(flag) + self.frame_pos
@@ -79,7 +80,9 @@ class Denoiser(nn.Module):
 
     def forward_cond(self, x_k: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """Denoise with a precomputed :meth:`condition` (B, T, d); k (B,) or (1,) (broadcast)."""
-        tok = self.pose_in(harmonic_embedding(x_k, self.harmonics)) + cond + self.step_embedding(k)
+        dtype = self.pose_in.weight.dtype  # harmonics in float32 even for bfloat16 weights
+        emb = harmonic_embedding(x_k.float(), self.harmonics).to(dtype)
+        tok = self.pose_in(emb) + cond + self.step_embedding(k)
         return self.head(self.encoder(tok))
 
     def forward(self, x_k: torch.Tensor, k: torch.Tensor, features: torch.Tensor) -> torch.Tensor:

@@ -132,6 +132,7 @@ class MFA(nn.Module):
         self.image_size = int(image_size)
         self.feature_size = int(feature_size)
         self.resample_all = False
+        self.channels_last = False  # set by BEVDiffLoc.inference_copy
         if self.num_rotations == 8:
             q = math.pi / 4
             self.register_buffer("grid_img", rotation_grid(self.image_size, q), persistent=False)
@@ -147,6 +148,15 @@ class MFA(nn.Module):
             return buf.to(like.dtype)
         return rotation_grid(size, angle, dtype=like.dtype, device=like.device)
 
+    def _cnn(self, x: torch.Tensor) -> torch.Tensor:
+        """phi on a batch of images, in the trunk's dtype/memory format; float32 out."""
+        dtype = self.trunk.stem[0].weight.dtype
+        if self.channels_last:
+            x = x.to(dtype=dtype, memory_format=torch.channels_last)
+        elif x.dtype != dtype:
+            x = x.to(dtype)
+        return self.trunk(x).float()
+
     @staticmethod
     def _turn(x: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
         return F.grid_sample(x, grid.expand(x.shape[0], -1, -1, -1), mode="bilinear",
@@ -158,7 +168,7 @@ class MFA(nn.Module):
             raise ValueError(f"MFA expects images (B, 1, H, W), got shape {tuple(img.shape)}")
         n = self.num_rotations
         if n == 1:
-            feat = self.trunk(img)
+            feat = self._cnn(img)
         elif self.resample_all or n not in (2, 4, 8):
             feat = self._forward_resample(img)
         else:
@@ -174,7 +184,7 @@ class MFA(nn.Module):
         if n == 8:
             base = torch.cat([img, self._turn(img, self._grid("grid_img", img.shape[-1], math.pi / 4, img))])
         stack = torch.cat([torch.rot90(base, k, dims=(-2, -1)) for k in turns])
-        f = self.trunk(stack)
+        f = self._cnn(stack)
         nb = base.shape[0]
         back = [torch.rot90(f[i * nb:(i + 1) * nb], -k, dims=(-2, -1)) for i, k in enumerate(turns)]
         if n == 8:
@@ -190,7 +200,7 @@ class MFA(nn.Module):
         angles = [2 * math.pi * r / n for r in range(n)]
         stack = torch.cat([self._turn(img, rotation_grid(img.shape[-1], a, img.dtype, img.device))
                            for a in angles])
-        f = self.trunk(stack).chunk(n)
+        f = self._cnn(stack).chunk(n)
         back = [self._turn(fr, rotation_grid(fr.shape[-1], -a, fr.dtype, fr.device))
                 for fr, a in zip(f, angles, strict=True)]
         return torch.stack(back).amax(0)

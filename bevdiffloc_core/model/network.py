@@ -3,6 +3,8 @@ trained with the eps-prediction L1 loss (Eq. 7) and sampled with DDIM (Eq. 6).""
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -13,12 +15,35 @@ from bevdiffloc_core.model.mfa import MFA, ResNetTrunk, trunk_output_size
 from bevdiffloc_core.model.presets import ModelConfig
 from bevdiffloc_core.model.vit import ViTEncoder, init_weights
 
-__all__ = ["BEVDiffLoc", "count_parameters"]
+__all__ = ["BEVDiffLoc", "count_parameters", "fold_batchnorm"]
+
+INFERENCE_PRECISIONS = ("float32", "bfloat16")
 
 
 def count_parameters(module: nn.Module) -> int:
     """Number of parameters of a module."""
     return sum(p.numel() for p in module.parameters())
+
+
+def fold_batchnorm(module: nn.Module) -> nn.Module:
+    """Fold every eval-mode BatchNorm2d into the Conv2d registered just before it (in place).
+
+    Exact up to float rounding: y = gamma (W x + b - mu) / sqrt(var + eps) + beta is one conv with
+    scaled weights and a bias. The folded BatchNorm becomes ``nn.Identity``; the module tree changes,
+    so use it on an inference copy, never on a model that is trained or saved.
+    """
+    names = list(module._modules)
+    if not names:
+        return module
+    for prev, name in zip([None, *names[:-1]], names, strict=True):
+        child = module._modules[name]
+        before = module._modules.get(prev) if prev is not None else None
+        if isinstance(child, nn.BatchNorm2d) and isinstance(before, nn.Conv2d):
+            module._modules[prev] = torch.nn.utils.fusion.fuse_conv_bn_eval(before, child)
+            module._modules[name] = nn.Identity()
+        elif child is not None:
+            fold_batchnorm(child)
+    return module
 
 
 class BEVDiffLoc(nn.Module):
@@ -43,6 +68,32 @@ class BEVDiffLoc(nn.Module):
         with torch.no_grad():  # keep the trunc-normal init of the position embeddings
             self.vit.pos.copy_(pos)
             self.denoiser.frame_pos.copy_(fpos)
+
+    def inference_copy(self, precision: str = "float32", denoiser_precision: str | None = None) -> BEVDiffLoc:
+        """A copy for fast inference: eval mode, BatchNorm folded into the convs, channels-last convs.
+
+        precision "bfloat16": the CNN trunk (the bulk of the FLOPs, 8 rotations) runs with bfloat16
+        weights (oneDNN/AMX on recent Xeons), and so does the denoiser unless ``denoiser_precision``
+        says otherwise; the rotations, max, L2 normalisation, ViT, harmonic embedding and the DDIM
+        arithmetic stay float32. Do not train or save the copy (its module tree differs).
+        """
+        denoiser_precision = precision if denoiser_precision is None else denoiser_precision
+        for p in (precision, denoiser_precision):
+            if p not in INFERENCE_PRECISIONS:
+                raise ValueError(f"precision must be one of {INFERENCE_PRECISIONS}, got {p!r}")
+        m = copy.deepcopy(self).eval()
+        for p in m.parameters():
+            p.requires_grad_(False)
+        fold_batchnorm(m.mfa.trunk)
+        fold_batchnorm(m.vit.stem)
+        m.mfa.trunk.to(memory_format=torch.channels_last)
+        m.vit.stem.to(memory_format=torch.channels_last)
+        if precision == "bfloat16":
+            m.mfa.trunk.to(torch.bfloat16)
+        if denoiser_precision == "bfloat16":
+            m.denoiser.to(torch.bfloat16)
+        m.mfa.channels_last = True
+        return m
 
     # ---- encoder -------------------------------------------------------------------------------
     def encode(self, images: torch.Tensor) -> torch.Tensor:
@@ -100,6 +151,6 @@ class BEVDiffLoc(nn.Module):
                         dtype=torch.float32)
         for k in sched.timesteps.tolist():
             kk = torch.full((1,), k, dtype=torch.long, device=features.device)
-            eps = self.denoiser.forward_cond(x.to(cond.dtype), kk, cond).float()
+            eps = self.denoiser.forward_cond(x, kk, cond).float()
             x = sched.step(eps, k, x).prev_sample
         return x.view(b, s, t, -1)
