@@ -113,7 +113,7 @@ def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, arg
     feeder = Feeder(domain)
     cmd, _ = executable("localizer")
     params = [f"checkpoint:={ckpt}", f"threads:={threads}", f"precision:={precision}",
-              "diagnostics_period:=0.5", "confidence_threshold:=0.0", "log_period:=1000.0"]
+              "diagnostics_period:=0.1", "confidence_threshold:=0.0", "log_period:=1000.0"]
     loc = start_process(cmd + ["--ros-args"] + sum((["-p", p] for p in params), []), env=ros_env(domain),
                         log_path=log)
     result = {"preset": preset, "precision": precision, "threads": threads}
@@ -123,7 +123,7 @@ def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, arg
             raise RuntimeError(f"localizer did not start; see {log}")
         if loc.poll() is not None:
             raise RuntimeError(f"localizer exited ({loc.returncode}); see {log}")
-        feeder.spin_until(lambda: False, 0.5)
+        feeder.spin_until(lambda: "processed" in feeder.diag, 10.0)
         msgs = []
         t0 = 10**18
         for i, pts in enumerate(clouds):
@@ -135,10 +135,11 @@ def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, arg
             if k == 5:
                 start = time.perf_counter()
             sent[stamp] = time.perf_counter()
+            done_before = int(feeder.diag.get("processed", 0))
             feeder.pub.publish(data)
-            if k < 4:
-                feeder.spin_until(lambda: False, 0.5)  # buffering scans publish nothing
-            elif not feeder.spin_until(lambda s=stamp: s in feeder.received, 30.0):
+            if k < 4:  # buffering scans publish nothing: wait for the node's processed count instead
+                feeder.spin_until(lambda d=done_before: int(feeder.diag.get("processed", 0)) > d, 60.0)
+            elif not feeder.spin_until(lambda s=stamp: s in feeder.received, 60.0):
                 break
         done = [s for s, _ in msgs[5:] if s in feeder.received]
         elapsed = feeder.received[done[-1]] - start if done else float("nan")

@@ -86,7 +86,8 @@ def test_live_poses_agree_with_the_offline_evaluation(model, tmp_path_factory, t
     assert "colcon install" in run.localizer
     offline = offline_poses(bag, checkpoint, threads=THREADS, progress=False)
     _check_run(bag, run, offline)
-    assert int(run.diagnostics["frames_in"]) == len(run.scans)  # best effort, nothing lost in transport
+    # Best effort over shared memory: (almost) nothing lost in transport (over default UDP most would be).
+    assert int(run.diagnostics["frames_in"]) >= 0.95 * len(run.scans)
     if shipped and bag == SAMPLE:
         live_m, *_ = score(bag, run.poses)
         off_m, *_ = score(bag, offline)
@@ -108,7 +109,7 @@ def test_full_size_clouds_through_the_transport_to_the_node(model, tmp_path_fact
             w.write(Frame(10**18 + i * 10**8, pts, se3_from_pose2d(i * 1.0, 0.0, 0.0), "velodyne"))
     run = record_live(path, checkpoint=checkpoint, domain_id=module_domain_id(__name__ + ".big"),
                       log_dir=tmp_path, rate=1.0, threads=THREADS)
-    assert int(run.diagnostics["frames_in"]) == 20  # every 1.9 MB best-effort cloud arrived
+    assert int(run.diagnostics["frames_in"]) >= 19  # 1.9 MB best-effort clouds arrive (UDP: ~5 % do)
     offline = offline_poses(path, checkpoint, threads=THREADS, progress=False)
     assert len(offline) == 16
     _check_run(path, run, offline)

@@ -484,6 +484,27 @@ def test_relocalize_service_publishes_on_initialpose_with_more_samples(running, 
     graph.node.destroy_subscription(initial.sub)
 
 
+def test_publish_initialpose_mirrors_every_pose_when_enabled(running, cloud_pub, poses):
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from rclpy.parameter import Parameter
+
+    graph, node, _ = running
+    initial = Collector(graph, PoseWithCovarianceStamped, "/initialpose")
+    assert node.set_parameters([Parameter("publish_initialpose", value=True)])[0].successful
+    try:
+        feed = Feeder(graph, node, cloud_pub)
+        base = T0 + 400 * 10**9
+        start = len(poses)
+        for i in range(6):
+            feed.send(_cloud(700 + i, base + i * DT))
+        graph.spin_until(lambda: len(initial) >= 2 and len(poses) >= start + 2, 5.0)
+        assert [_stamp(m) for m in initial.messages] == [_stamp(m) for m in poses.messages[start:]]
+        assert [_stamp(m) for m in initial.messages] == [base + 4 * DT, base + 5 * DT]
+    finally:
+        node.set_parameters([Parameter("publish_initialpose", value=False)])
+        graph.node.destroy_subscription(initial.sub)
+
+
 def test_diagnostics_report_counters(running):
     from diagnostic_msgs.msg import DiagnosticArray
 
