@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_helpers import Collector, RosGraph, module_domain_id, start_process, stop_process
 
 from bevdiffloc_core.bags import BagWriter, Frame
@@ -19,6 +19,9 @@ T0 = 1_700_000_000 * 10**9
 N_FRAMES = 10
 N_POINTS = 120_000  # full-size cloud (1.9 MB) through the transport
 RELIABLE = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+# Best effort like sensor-data QoS (what the replayer offers for clouds), with a deep reader queue so a
+# briefly starved test process does not drop what the transport delivered.
+BEST_EFFORT = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +90,7 @@ def test_full_size_clouds_arrive_whole_with_clock_and_ground_truth(graph, bag):
     from sensor_msgs.msg import PointCloud2
 
     path, frames = bag
-    clouds = Collector(graph, PointCloud2, "/points", qos_profile_sensor_data)
+    clouds = Collector(graph, PointCloud2, "/points", BEST_EFFORT)
     poses = Collector(graph, PoseStamped, "/ground_truth", RELIABLE)
     clock = Collector(graph, Clock, "/clock", QoSProfile(depth=1000))
     try:
