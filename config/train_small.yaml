@@ -2,7 +2,7 @@
 # with other work: about an hour of training, resumable (run the same command again after a stop).
 #   train --config config/train_small.yaml
 # The paper's recipe (AdamW 5e-4, wd 0.01, warm-up then cosine, batch 16, clip 1.0) on a shorter
-# schedule: epochs of 800 tuples drawn afresh from the ~5,300 training tuples.
+# schedule: 28 epochs of 800 tuples drawn afresh from the ~5,400 training tuples.
 train_bags:
   - data/synth/train_00
   - data/synth/train_01
@@ -16,12 +16,12 @@ model:
   num_rotations: 4
 mfa: true
 spacing: 2
-epochs: 45
+epochs: 28
 tuples_per_epoch: 800
 batch_size: 16
 lr: 5.0e-4
 weight_decay: 0.01
-warmup_epochs: 2
+warmup_epochs: 1
 min_lr: 0.0
 grad_clip: 1.0
 amp: true
@@ -31,11 +31,16 @@ threads: 1
 num_workers: 1
 checkpoint_every: 1
 checkpoint_every_steps: 0
-val_every: 5
+val_every: 3
 val_tuples: 96
 val_samples: 8
 val_steps: 10
 cache_images: true
+# Auxiliary L1 regression of each frame's pose code from its feature (a head outside the model): with
+# the Eq. 7 loss alone the denoiser had not started to use the image features after 600 steps
+# (loss with shuffled features = with the true ones, SR 0 on training frames), far too slow for this
+# budget. 0 gives the paper's loss alone.
+aux_pose_weight: 1.0
 augment:
   enabled: true
   stitch_prob: 0.5        # half the tuples are stitched-map views (M = 5 scans, S = 20 frames apart)

@@ -167,6 +167,9 @@ class SequenceCache:
                 valid.append(ok)
         if not stamps:
             raise BagError(f"bag {str(bag)!r} holds no point clouds on its points topic")
+        if not any(np.isfinite(T[0, 0]) for T in poses):
+            raise BagError(f"bag {str(bag)!r} has no ground-truth pose for any scan; training needs poses "
+                           "(/ground_truth PoseStamped at the scans' stamps, see docs/ARCHITECTURE.md)")
         offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         name = str(info.get("sequence") or Path(bag).name)
         return cls(

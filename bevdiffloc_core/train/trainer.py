@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
+import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
@@ -96,6 +97,9 @@ class TrainConfig:
     weight_decay, warmup_epochs, min_lr, grad_clip: the optimisation recipe.
     checkpoint_every (epochs) / checkpoint_every_steps (0 = off): resumable state in out_dir.
     val_every (epochs, 0 = off), val_tuples, val_samples, val_steps: validation size and sampler.
+    aux_pose_weight: weight of an auxiliary L1 regression of each frame's pose code from F_P (a head
+    outside the model; 0 = the paper's Eq. 7 loss alone). init_checkpoint: start from these model
+    weights (same ModelConfig) instead of a random initialisation.
     fault_sigkill_at_step: test hook, the process SIGKILLs itself before that global step.
     """
 
@@ -130,6 +134,8 @@ class TrainConfig:
     cache_images: bool = True
     progress: bool = True
     tensorboard: bool = True
+    aux_pose_weight: float = 0.0
+    init_checkpoint: str | None = None
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     fault_sigkill_at_step: int | None = None
 
@@ -301,11 +307,19 @@ def convert_sync_batchnorm(module: nn.Module) -> nn.Module:
 
 
 class _LossModule(nn.Module):
-    """model + per-sample loss: what DDP wraps (its forward is the whole training objective)."""
+    """model + per-sample loss: what DDP wraps (its forward is the whole training objective).
 
-    def __init__(self, model: BEVDiffLoc) -> None:
+    aux_weight > 0 adds an auxiliary head (not part of the model or its checkpoint) that regresses
+    each frame's pose code from its feature F_P with an L1 loss: a direct training signal for the
+    encoder, which the Eq. 7 loss reaches only through the denoiser.
+    """
+
+    def __init__(self, model: BEVDiffLoc, aux_weight: float = 0.0) -> None:
         super().__init__()
         self.model = model
+        self.aux_weight = float(aux_weight)
+        d, p = model.config.feature_dim, model.config.pose_dim
+        self.aux = nn.Sequential(nn.Linear(d, 256), nn.ReLU(), nn.Linear(256, p)) if aux_weight > 0 else None
 
     def forward(self, images: torch.Tensor, x0: torch.Tensor, seeds: list[int]) -> torch.Tensor:
         """images (b, T, 1, H, W), x0 (b, T, 4) pose codes -> mean of the per-sample losses (Eq. 7).
@@ -320,7 +334,10 @@ class _LossModule(nn.Module):
             self.model.loss(feats[i : i + 1], x0[i : i + 1].to(feats.dtype), generator=g)
             for i, g in enumerate(gens)
         ]
-        return torch.stack(losses).float().mean()
+        loss = torch.stack(losses).float().mean()
+        if self.aux is not None:
+            loss = loss + self.aux_weight * F.l1_loss(self.aux(feats).float(), x0.float())
+        return loss
 
 
 # ------------------------------------------------------------------------------------ trainer
@@ -430,7 +447,10 @@ class Trainer:
         self.val_dataset = self._make_val_dataset(bev, cache)
         torch.manual_seed(cfg.seed)
         self.model = BEVDiffLoc(self.model_config).to(self.device)
-        self.loss_module: nn.Module = _LossModule(self.model)
+        if cfg.init_checkpoint:
+            self._init_from(cfg.init_checkpoint)
+        self.loss_module: nn.Module = _LossModule(self.model, cfg.aux_pose_weight).to(self.device)
+        self.aux_head = self.loss_module.aux
         if self.world > 1:
             self.loss_module = (
                 convert_sync_batchnorm(self.loss_module)
@@ -438,11 +458,15 @@ class Trainer:
                 else nn.SyncBatchNorm.convert_sync_batchnorm(self.loss_module)
             )
             self.model = self.loss_module.model
+            self.aux_head = self.loss_module.aux
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.loss_module = nn.parallel.DistributedDataParallel(
                 self.loss_module, device_ids=ids, broadcast_buffers=False
             )
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        params = list(self.model.parameters()) + (
+            [] if self.aux_head is None else list(self.aux_head.parameters())
+        )
+        self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         n_take = (
             len(self.dataset)
             if cfg.tuples_per_epoch is None
@@ -522,8 +546,11 @@ class Trainer:
         """Map metadata shared by the training bags (per-sequence keys dropped) plus the trained
         area's bounds [xmin, ymin, xmax, ymax] (training positions + 50 m margin)."""
         per_sequence = {"sequence", "split"}
-        info = {k: v for k, v in self.sequences[0].map_info.items()
-                if k not in per_sequence and all(s.map_info.get(k) == v for s in self.sequences)}
+        info = {
+            k: v
+            for k, v in self.sequences[0].map_info.items()
+            if k not in per_sequence and all(s.map_info.get(k) == v for s in self.sequences)
+        }
         xy = np.concatenate([s.poses[s.valid][:, :2, 3] for s in self.sequences])
         margin = 50.0
         info["bounds"] = [
@@ -535,12 +562,24 @@ class Trainer:
         info.setdefault("frame_id", str(info.get("map_frame", "map")))
         return info
 
+    def _init_from(self, path) -> None:
+        from ..checkpoint import load_checkpoint
+
+        model, meta = load_checkpoint(path)
+        if meta["config"] != self.model_config.to_dict():
+            raise TrainError(
+                f"init_checkpoint {path} has another model config than this run; "
+                f"use a checkpoint of the same preset and overrides"
+            )
+        self.model.load_state_dict(model.state_dict())
+
     # ---- state
     def state_dict(self) -> dict:
         return {
             "format": "bevdiffloc-train-state",
             "config": self.cfg.to_dict(),
             "model": self.model.state_dict(),
+            "aux_head": {} if self.aux_head is None else self.aux_head.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
@@ -599,6 +638,8 @@ class Trainer:
                 f"use another out_dir or resume=false"
             )
         self.model.load_state_dict(s["model"])
+        if self.aux_head is not None:
+            self.aux_head.load_state_dict(s["aux_head"])
         self.optimizer.load_state_dict(s["optimizer"])
         self.scheduler.load_state_dict(s["scheduler"])
         self.scaler.load_state_dict(s["scaler"])
@@ -759,7 +800,8 @@ class Trainer:
         self.scaler.scale(loss).backward()
         self.scaler.unscale_(self.optimizer)
         gnorm = torch.nn.utils.clip_grad_norm_(
-            self.model.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
+            [p for g in self.optimizer.param_groups for p in g["params"]],
+            cfg.grad_clip if cfg.grad_clip > 0 else float("inf"),
         )
         self.scaler.step(self.optimizer)
         self.scaler.update()

@@ -1,0 +1,244 @@
+"""Trainer: schedule, config, DDP equivalence (gloo, 2 ranks) and exact resume after SIGKILL."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from bevdiffloc_core.bags import BagWriter, Frame
+from bevdiffloc_core.geometry import se3_from_pose2d
+from bevdiffloc_core.train.trainer import (
+    STATE_FILE,
+    TrainConfig,
+    Trainer,
+    TrainError,
+    epoch_order,
+    load_config,
+    lr_factor,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+TINY_MODEL = {
+    "bev": {"half_size": 12.8, "resolution": 0.8, "leaf": 0.8, "saturation": 5},
+    "num_rotations": 4,
+    "cnn_stem": 4,
+    "cnn_widths": [4, 8],
+    "cnn_blocks": [1, 1],
+    "vit_dim": 16,
+    "vit_depth": 1,
+    "vit_heads": 2,
+    "vit_mlp_ratio": 2.0,
+    "vit_grid": 2,
+    "den_dim": 16,
+    "den_layers": 1,
+    "den_heads": 2,
+    "den_ff": 32,
+    "den_time_dim": 8,
+}
+
+
+def _world(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    walls = []
+    for _ in range(25):
+        c = rng.uniform(-30, 30, 2)
+        d = rng.normal(size=2)
+        t = rng.uniform(-3, 3, 300)
+        walls.append(np.column_stack([c + np.outer(t, d / np.linalg.norm(d)), rng.uniform(0, 5, 300)]))
+    return np.concatenate(walls)
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    root = tmp_path_factory.mktemp("trainbags")
+    world = _world()
+    out = []
+    for s in range(2):
+        path = root / f"seq{s}"
+        with BagWriter(path, map_info={"map_frame": "map", "sequence": f"seq{s}", "dataset": "unit"}) as w:
+            for k in range(16):
+                T = se3_from_pose2d(0.7 * k - 5, 3.0 * s, 0.05 * k + s, 1.0)
+                p = (world - T[:3, 3]) @ T[:3, :3]
+                pts = p[np.abs(p[:, :2]).max(1) < 14].astype(np.float32)
+                w.write(Frame(stamp_ns=10**9 + k * 10**8, points=pts, pose=T, frame_id="lidar"))
+        out.append(str(path))
+    return out
+
+
+def _cfg(bags, out, cache, **kw) -> dict:
+    d = {
+        "train_bags": bags,
+        "out_dir": str(out),
+        "cache_dir": str(cache),
+        "model": TINY_MODEL,
+        "epochs": 2,
+        "batch_size": 4,
+        "warmup_epochs": 1,
+        "val_every": 0,
+        "threads": 1,
+        "num_workers": 0,
+        "progress": False,
+        "tensorboard": False,
+        "augment": {"map_stride": 3, "tau": 1.0, "center": "anchor"},
+    }
+    d.update(kw)
+    return d
+
+
+def test_lr_schedule_warmup_then_cosine():
+    assert lr_factor(0, 10, 110) == pytest.approx(0.1)
+    assert lr_factor(9, 10, 110) == pytest.approx(1.0)
+    assert lr_factor(10, 10, 110) == pytest.approx(1.0)
+    assert lr_factor(60, 10, 110) == pytest.approx(0.5)
+    assert lr_factor(110, 10, 110) == pytest.approx(0.0, abs=1e-12)
+    assert lr_factor(110, 10, 110, min_ratio=0.1) == pytest.approx(0.1)
+    f = [lr_factor(s, 10, 110) for s in range(10, 111)]
+    assert all(a >= b for a, b in zip(f, f[1:], strict=False))
+
+
+def test_epoch_order_is_a_seeded_permutation_of_whole_batches():
+    a = epoch_order(50, 3, 0, None, 16)
+    assert len(a) == 48 and len(set(a.tolist())) == 48 and a.max() < 50
+    np.testing.assert_array_equal(a, epoch_order(50, 3, 0, None, 16))
+    assert not np.array_equal(a, epoch_order(50, 4, 0, None, 16))
+    assert len(epoch_order(50, 3, 0, 20, 8)) == 16
+
+
+def test_load_config_yaml_and_overrides(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text(yaml.safe_dump({"train_bags": ["a"], "epochs": 7, "augment": {"tau": 2.0}}))
+    cfg = load_config(f, ["epochs=3", "augment.enabled=false", "model.vit_depth=2", "mfa=false"])
+    assert cfg.epochs == 3 and cfg.train_bags == ["a"]
+    assert cfg.augment.tau == 2.0 and cfg.augment.enabled is False
+    mc = cfg.model_config()
+    assert mc.vit_depth == 2 and mc.num_rotations == 1  # mfa=false: plain CNN
+    with pytest.raises(TrainError, match="unknown keys"):
+        load_config(f, ["epoch=3"])
+    with pytest.raises(TrainError, match="key=value"):
+        load_config(f, ["epochs"])
+    with pytest.raises(TrainError, match="not found"):
+        load_config(tmp_path / "missing.yaml")
+
+
+def test_cli_help_and_error_exit_codes(tmp_path, capsys):
+    from bevdiffloc_core.cli import train
+
+    with pytest.raises(SystemExit) as e:
+        train.main(["--help"])
+    assert e.value.code == 0
+    assert train.main(["--train-bags", str(tmp_path / "nope"), "--out", str(tmp_path / "run")]) == 2
+    assert "error" in capsys.readouterr().err
+
+
+def test_training_lowers_the_loss_and_writes_a_loadable_checkpoint(bags, tmp_path):
+    from bevdiffloc_core.estimator import Estimator
+
+    cfg = TrainConfig.from_dict(
+        _cfg(
+            bags,
+            tmp_path / "run",
+            tmp_path / "cache",
+            epochs=4,
+            val_every=2,
+            val_tuples=6,
+            val_samples=2,
+            val_steps=2,
+        )
+    )
+    hist = Trainer(cfg).fit()
+    assert [r["epoch"] for r in hist] == [1, 2, 3, 4]
+    assert hist[-1]["loss"] < hist[0]["loss"]
+    assert "val_sr" in hist[1] and "val_sr" not in hist[0]
+    rows = (tmp_path / "run" / "train_log.csv").read_text().strip().splitlines()
+    assert len(rows) == 5 and rows[0].startswith("epoch,step,global_step,lr,loss")
+    est = Estimator.from_checkpoint(tmp_path / "run" / "model.pt")
+    assert est.config.num_rotations == 4 and est.map_info["dataset"] == "unit"
+    b = est.map_info["bounds"]
+    assert b[0] < -5 and b[2] > 5 and "sequence" not in est.map_info
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, cfg: dict, port: int, out: str) -> None:
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+        RANK=str(rank),
+        WORLD_SIZE=str(world),
+        LOCAL_RANK=str(rank),
+    )
+    import torch.distributed as dist
+
+    tr = Trainer(TrainConfig.from_dict(cfg))
+    tr.fit()
+    if rank == 0:
+        torch.save(tr.model.state_dict(), out)
+    dist.destroy_process_group()
+
+
+def test_ddp_two_ranks_half_batch_equal_one_process_full_batch(bags, tmp_path):
+    cache = tmp_path / "cache"
+    single = Trainer(TrainConfig.from_dict(_cfg(bags, tmp_path / "one", cache, checkpoint_every=0)))
+    single.fit()
+    ref = single.model.state_dict()
+    out = tmp_path / "ddp.pt"
+    cfg = _cfg(bags, tmp_path / "two", cache, checkpoint_every=0)
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, cfg, _free_port(), str(out)), nprocs=2, join=True)
+    got = torch.load(out, weights_only=True)
+    assert set(got) == set(ref)
+    for k, v in ref.items():
+        if v.is_floating_point():
+            torch.testing.assert_close(got[k], v, rtol=0, atol=1e-5, msg=k)
+    init = Trainer(TrainConfig.from_dict(_cfg(bags, tmp_path / "zero", cache, epochs=1))).model.state_dict()
+    moved = max(float((ref[k] - init[k]).abs().max()) for k in ref if ref[k].is_floating_point())
+    assert moved > 1e-3  # the runs did train (equality is not trivial)
+
+
+def test_sigkill_mid_epoch_then_resume_is_bitwise_equal(bags, tmp_path):
+    cache = tmp_path / "cache"
+    # 2 x 12 tuples / batch 4 = 6 steps an epoch; states at steps 3, 6 (epoch end), 9; killed before step 11
+    cfg = _cfg(bags, tmp_path / "killed", cache, checkpoint_every_steps=3, fault_sigkill_at_step=10)
+    f = tmp_path / "train.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    cmd = [sys.executable, "-m", "bevdiffloc_core.cli.train", "--config", str(f)]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
+    state = torch.load(tmp_path / "killed" / STATE_FILE, weights_only=True)
+    assert (state["epoch"], state["step_in_epoch"], state["global_step"]) == (1, 3, 9)  # mid-epoch
+    p = subprocess.run(
+        cmd + ["--set", "fault_sigkill_at_step=null"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert p.returncode == 0, p.stderr[-2000:]
+    resumed = torch.load(tmp_path / "killed" / STATE_FILE, weights_only=True)
+    assert resumed["global_step"] == 12
+    straight = Trainer(
+        TrainConfig.from_dict({**cfg, "out_dir": str(tmp_path / "straight"), "fault_sigkill_at_step": None})
+    )
+    straight.fit()
+    for k, v in straight.model.state_dict().items():
+        assert torch.equal(resumed["model"][k], v), k
+    opt = straight.optimizer.state_dict()["state"]
+    for i, s in opt.items():
+        assert torch.equal(resumed["optimizer"]["state"][i]["exp_avg"], s["exp_avg"])
+    log = (tmp_path / "killed" / "train_log.csv").read_text().strip().splitlines()
+    assert len(log) == 3  # header + 2 epochs, the killed epoch not duplicated
