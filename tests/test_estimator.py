@@ -146,3 +146,28 @@ def test_package_import_is_light():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False"]
     assert bevdiffloc_core.Estimator is Estimator and bevdiffloc_core.PoseEstimate is PoseEstimate
+
+
+def test_inference_copy_computes_the_same_function():
+    model = tiny_model()
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 1.5)
+    img = torch.rand(2, 1, 32, 32, generator=torch.Generator().manual_seed(0))
+    f = torch.randn(2, 3, 16, generator=torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        ref_feat = model.encode(img)
+        ref_codes = model.sample(f, 4, 10, generator=torch.Generator().manual_seed(2))
+        fast = model.inference_copy("float32")
+        assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.mfa.modules())
+        torch.testing.assert_close(fast.encode(img), ref_feat, atol=1e-5, rtol=0)
+        codes = fast.sample(f, 4, 10, generator=torch.Generator().manual_seed(2))
+        torch.testing.assert_close(codes, ref_codes, atol=1e-4, rtol=1e-4)
+        bf = model.inference_copy("bfloat16")
+        cos = torch.nn.functional.cosine_similarity(bf.encode(img), ref_feat, dim=1)
+        assert cos.min() > 0.999
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())  # the original is untouched
+    with pytest.raises(ValueError, match="precision"):
+        model.inference_copy("int8")

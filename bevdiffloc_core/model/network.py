@@ -13,7 +13,7 @@ from bevdiffloc_core.model.denoiser import Denoiser
 from bevdiffloc_core.model.diffusion import DDIMScheduler
 from bevdiffloc_core.model.mfa import MFA, ResNetTrunk, trunk_output_size
 from bevdiffloc_core.model.presets import ModelConfig
-from bevdiffloc_core.model.vit import ViTEncoder, init_weights
+from bevdiffloc_core.model.vit import FastEncoder, ViTEncoder, init_weights
 
 __all__ = ["BEVDiffLoc", "count_parameters", "fold_batchnorm"]
 
@@ -70,12 +70,15 @@ class BEVDiffLoc(nn.Module):
             self.denoiser.frame_pos.copy_(fpos)
 
     def inference_copy(self, precision: str = "float32", denoiser_precision: str | None = None) -> BEVDiffLoc:
-        """A copy for fast inference: eval mode, BatchNorm folded into the convs, channels-last convs.
+        """A copy for fast inference: eval mode, BatchNorm folded into the convs, conv+ReLU(+residual
+        add) fused into single oneDNN calls, channels-last convs, transformers with prepacked weights.
 
         precision "bfloat16": the CNN trunk (the bulk of the FLOPs, 8 rotations) runs with bfloat16
-        weights (oneDNN/AMX on recent Xeons), and so does the denoiser unless ``denoiser_precision``
-        says otherwise; the rotations, max, L2 normalisation, ViT, harmonic embedding and the DDIM
-        arithmetic stay float32. Do not train or save the copy (its module tree differs).
+        weights (oneDNN/AMX on recent Xeons), and the matrix products of the ViT and denoiser
+        transformers use prepacked bfloat16 weights (:class:`FastEncoder`; the denoiser's unless
+        ``denoiser_precision`` is "float32"). Rotations, max, L2 normalisation, LayerNorms, residual
+        streams, embeddings, heads and the DDIM arithmetic stay float32. Do not train or save the
+        copy (its module tree differs from the checkpoint's).
         """
         denoiser_precision = precision if denoiser_precision is None else denoiser_precision
         for p in (precision, denoiser_precision):
@@ -88,10 +91,11 @@ class BEVDiffLoc(nn.Module):
         fold_batchnorm(m.vit.stem)
         m.mfa.trunk.to(memory_format=torch.channels_last)
         m.vit.stem.to(memory_format=torch.channels_last)
-        if precision == "bfloat16":
-            m.mfa.trunk.to(torch.bfloat16)
-        if denoiser_precision == "bfloat16":
-            m.denoiser.to(torch.bfloat16)
+        m.mfa.trunk.fuse()
+        dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+        m.mfa.trunk.to(dtype[precision])
+        m.vit.blocks = FastEncoder(m.vit.blocks, dtype[precision])
+        m.denoiser.encoder = FastEncoder(m.denoiser.encoder, dtype[denoiser_precision])
         m.mfa.channels_last = True
         return m
 

@@ -17,7 +17,8 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["ConvStem", "GatedPool", "ViTEncoder", "init_weights"]
+__all__ = ["ConvStem", "FastEncoder", "GatedPool", "PackedLinear", "ViTEncoder", "init_weights",
+           "transformer"]
 
 
 def init_weights(module: nn.Module) -> None:
@@ -99,3 +100,88 @@ class ViTEncoder(nn.Module):
         tok = self.stem(fmap).flatten(2).transpose(1, 2)  # (B, M, d)
         tok = self.blocks(tok + self.pos)
         return self.pool(tok)
+
+
+class PackedLinear(nn.Module):
+    """Inference-only linear layer in ``dtype``; bfloat16 weights are prepacked once for oneDNN.
+
+    ``torch.ops.mkldnn._linear_pointwise`` on a prepacked weight avoids re-laying the weight out on
+    every call (about 2x faster than ``F.linear`` in bfloat16 for the small token counts here) and
+    fuses GELU. Falls back to ``F.linear`` where oneDNN bfloat16 is unavailable. Input (..., in)
+    any float dtype; output (..., out) in ``dtype``.
+    """
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor | None, dtype: torch.dtype,
+                 batch_hint: int = 64) -> None:
+        super().__init__()
+        self.dtype = dtype
+        self.weight = weight.detach().to(dtype).contiguous()
+        self.bias = None if bias is None else bias.detach().to(dtype).contiguous()
+        self.packed = self.mkl = None
+        self.batch_hint = int(batch_hint)
+        if self.weight.device.type == "cpu":
+            try:
+                if dtype == torch.bfloat16:
+                    self.packed = torch.ops.mkldnn._reorder_linear_weight(self.weight, self.batch_hint)
+                elif dtype == torch.float32 and torch.backends.mkl.is_available():
+                    self.mkl = torch.ops.mkl._mkl_reorder_linear_weight(self.weight, self.batch_hint)
+            except (RuntimeError, AttributeError):
+                self.packed = self.mkl = None
+
+    def forward(self, x: torch.Tensor, gelu: bool = False) -> torch.Tensor:
+        x = x.to(self.dtype)
+        if self.mkl is not None:
+            shape = x.shape
+            y = torch.ops.mkl._mkl_linear(x.reshape(-1, shape[-1]), self.mkl, self.weight, self.bias,
+                                          self.batch_hint)
+            y = y.view(*shape[:-1], y.shape[-1])
+            return torch.nn.functional.gelu(y) if gelu else y
+        if self.packed is not None:
+            shape = x.shape
+            y = torch.ops.mkldnn._linear_pointwise(x.reshape(-1, shape[-1]), self.packed, self.bias,
+                                                   "gelu" if gelu else "none", [], "none" if gelu else "")
+            return y.view(*shape[:-1], y.shape[-1])
+        y = torch.nn.functional.linear(x, self.weight, self.bias)
+        return torch.nn.functional.gelu(y) if gelu else y
+
+
+class FastEncoderLayer(nn.Module):
+    """Inference form of a pre-norm ``nn.TransformerEncoderLayer`` (GELU) with :class:`PackedLinear`s.
+
+    Same function: x += MHA(LN1(x)); x += FF(LN2(x)). The residual stream and LayerNorms stay
+    float32; only the matrix products run in ``dtype``.
+    """
+
+    def __init__(self, layer: nn.TransformerEncoderLayer, dtype: torch.dtype) -> None:
+        super().__init__()
+        if not layer.norm_first:
+            raise ValueError("FastEncoderLayer supports pre-norm layers only (norm_first=True)")
+        attn = layer.self_attn
+        self.heads = attn.num_heads
+        self.norm1, self.norm2 = layer.norm1, layer.norm2
+        self.qkv = PackedLinear(attn.in_proj_weight, attn.in_proj_bias, dtype)
+        self.out = PackedLinear(attn.out_proj.weight, attn.out_proj.bias, dtype)
+        self.ff1 = PackedLinear(layer.linear1.weight, layer.linear1.bias, dtype)
+        self.ff2 = PackedLinear(layer.linear2.weight, layer.linear2.bias, dtype)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        qkv = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        a = torch.nn.functional.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
+        x = x + self.out(a.transpose(1, 2).reshape(b, n, d)).float()
+        return x + self.ff2(self.ff1(self.norm2(x), gelu=True)).float()
+
+
+class FastEncoder(nn.Module):
+    """Inference form of :func:`transformer` (layers + final LayerNorm), float32 in and out."""
+
+    def __init__(self, encoder: nn.TransformerEncoder, dtype: torch.dtype) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(FastEncoderLayer(layer, dtype) for layer in encoder.layers)
+        self.norm = encoder.norm
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.float()
+        for layer in self.layers:
+            x = layer(x)
+        return self.norm(x) if self.norm is not None else x
