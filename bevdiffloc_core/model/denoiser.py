@@ -78,11 +78,15 @@ class Denoiser(nn.Module):
         emb = timestep_embedding(k, self.time_dim).to(self.time_in.weight.dtype)
         return self.time_in(self.time_mlp(emb)).unsqueeze(1)
 
-    def forward_cond(self, x_k: torch.Tensor, k: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """Denoise with a precomputed :meth:`condition` (B, T, d); k (B,) or (1,) (broadcast)."""
+    def forward_cond(self, x_k: torch.Tensor, k: torch.Tensor | None, cond: torch.Tensor,
+                     step_emb: torch.Tensor | None = None) -> torch.Tensor:
+        """Denoise with a precomputed :meth:`condition` (B, T, d); k (B,) or (1,) (broadcast), or
+        its precomputed :meth:`step_embedding` ``step_emb`` (B or 1, 1, d) with k None."""
         dtype = self.pose_in.weight.dtype  # harmonics in float32 even for bfloat16 weights
         emb = harmonic_embedding(x_k.float(), self.harmonics).to(dtype)
-        tok = self.pose_in(emb) + cond + self.step_embedding(k)
+        if step_emb is None:
+            step_emb = self.step_embedding(k)
+        tok = self.pose_in(emb) + cond + step_emb
         return self.head(self.encoder(tok))
 
     def forward(self, x_k: torch.Tensor, k: torch.Tensor, features: torch.Tensor) -> torch.Tensor:

@@ -153,8 +153,9 @@ class BEVDiffLoc(nn.Module):
         cond = self.denoiser.condition(features).repeat_interleave(s, dim=0)  # (B S, T, d)
         x = torch.randn((b * s, t, self.config.pose_dim), generator=generator, device=features.device,
                         dtype=torch.float32)
-        for k in sched.timesteps.tolist():
-            kk = torch.full((1,), k, dtype=torch.long, device=features.device)
-            eps = self.denoiser.forward_cond(x, kk, cond).float()
+        ks = sched.timesteps.tolist()
+        step_emb = self.denoiser.step_embedding(torch.tensor(ks, device=features.device))  # (n, 1, d)
+        for i, k in enumerate(ks):
+            eps = self.denoiser.forward_cond(x, None, cond, step_emb=step_emb[i:i + 1]).float()
             x = sched.step(eps, k, x).prev_sample
         return x.view(b, s, t, -1)
