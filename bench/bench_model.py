@@ -125,8 +125,25 @@ def bench_preset(name: str, repeats: int, samples: int, steps: int) -> None:
     print(f"load average now: {load()}")
 
 
-def bf16_agreement(checkpoint: str | None, samples: int, steps: int, tuples: int) -> None:
-    """Pose differences bfloat16 vs float32 on the same tuples and noise."""
+def bag_scans(bag: str, count: int, stride: int = 10) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+    """``count`` scans (every ``stride``-th frame) and their (x, y, yaw) ground truth from a bag."""
+    from bevdiffloc_core.bags import BagReader
+    from bevdiffloc_core.geometry import pose2d_of
+
+    scans, gt = [], []
+    with BagReader(bag) as reader:
+        for i, fr in enumerate(reader):
+            if i % stride or fr.error:
+                continue
+            scans.append(fr.points)
+            gt.append(None if fr.pose is None else pose2d_of(fr.pose))
+            if len(scans) == count:
+                break
+    return scans, gt
+
+
+def bf16_agreement(checkpoint: str | None, samples: int, steps: int, tuples: int, bag: str | None) -> None:
+    """Pose differences bfloat16 vs float32 on the same tuples and noise (and errors vs ground truth)."""
     if checkpoint:
         e32 = Estimator.from_checkpoint(checkpoint)
         e16 = Estimator(e32.model, e32.meta, precision="bfloat16")
@@ -137,19 +154,31 @@ def bf16_agreement(checkpoint: str | None, samples: int, steps: int, tuples: int
         meta = {"codec": PoseCodec([0.0, 0.0], [50.0, 50.0]), "map_info": {}}
         e32, e16 = Estimator(model, meta), Estimator(model, meta, precision="bfloat16")
         what = "random weights, small preset (no checkpoint given: only a numerical check)"
-    scans = [synthetic_scan(100 + i) for i in range(tuples + 2)]
+    if bag:
+        scans, gt = bag_scans(bag, tuples + 2)
+        tuples = len(scans) - 2
+        what += f", scans of {bag}"
+    else:
+        scans, gt = [synthetic_scan(100 + i) for i in range(tuples + 2)], [None] * (tuples + 2)
     f32 = e32.encode_batch(scans)
     f16 = e16.encode_batch(scans)
     cos = torch.nn.functional.cosine_similarity(f32, f16, dim=1)
-    dt, dy = [], []
+    dt, dy, err = [], [], {"float32": [], "bfloat16": []}
     for i in range(tuples):
         a = e32.localize(f32[i:i + 3], samples, steps, seed=i)
         b = e16.localize(f16[i:i + 3], samples, steps, seed=i)
         dt.append(np.hypot(a.x - b.x, a.y - b.y))
         dy.append(abs(np.rad2deg(np.angle(np.exp(1j * (a.yaw - b.yaw))))))
+        g = gt[i + 2]
+        if g is not None:
+            for name, e in (("float32", a), ("bfloat16", b)):
+                err[name].append(np.hypot(e.x - g[0], e.y - g[1]))
     print(f"\n== bfloat16 vs float32 ({what}), {tuples} tuples: feature cosine min {cos.min():.6f}; "
           f"pose difference median {np.median(dt):.3f} m / {np.median(dy):.3f} deg, "
           f"max {np.max(dt):.3f} m / {np.max(dy):.3f} deg")
+    if err["float32"]:
+        print("   error vs ground truth, median e_t: " +
+              ", ".join(f"{k} {np.median(v):.2f} m" for k, v in err.items()))
 
 
 def train_step(name: str, repeats: int) -> None:
@@ -180,13 +209,15 @@ def train_step(name: str, repeats: int) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--presets", nargs="+", default=["small", "paper"], choices=["small", "paper"])
+    ap.add_argument("--presets", nargs="*", default=["small", "paper"], choices=["small", "paper"],
+                    help="presets to time (none: skip)")
     ap.add_argument("--repeats", type=int, default=7, help="timed runs per figure (after one warm-up)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (the target machine has 2 cores)")
     ap.add_argument("--samples", type=int, default=8, help="S, DDIM samples per tuple")
     ap.add_argument("--steps", type=int, default=10, help="DDIM steps")
     ap.add_argument("--checkpoint", default=None, help="trained checkpoint for the bfloat16 accuracy check")
     ap.add_argument("--tuples", type=int, default=20, help="tuples for the bfloat16 accuracy check")
+    ap.add_argument("--bag", default=None, help="bag whose scans feed the bfloat16 accuracy check")
     ap.add_argument("--train-step", nargs="*", default=["small"], choices=["small", "paper"],
                     help="presets whose training step to time (none: skip)")
     args = ap.parse_args(argv)
@@ -196,7 +227,7 @@ def main(argv=None) -> int:
           f"(other jobs share this machine: wall figures include their load)")
     for name in args.presets:
         bench_preset(name, args.repeats, args.samples, args.steps)
-    bf16_agreement(args.checkpoint, args.samples, args.steps, args.tuples)
+    bf16_agreement(args.checkpoint, args.samples, args.steps, args.tuples, args.bag)
     for name in args.train_step:
         train_step(name, max(3, args.repeats // 2))
     print(f"\nload average at the end: {load()}")
