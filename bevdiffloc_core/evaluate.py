@@ -41,6 +41,7 @@ __all__ = [
     "plot_trajectory",
     "plot_cdf",
     "plot_calibration",
+    "plot_learning_curve",
 ]
 
 SR_POSITION_M = 2.0
@@ -395,6 +396,52 @@ def plot_calibration(path, curves: Mapping[str, tuple[np.ndarray, np.ndarray]], 
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title or "Covariance calibration")
+    return _save(fig, path)
+
+
+def plot_learning_curve(log_csv, path, *, title: str = "") -> Path:
+    """Save the training curve of a ``train_log.csv``: loss (and validation loss) per epoch, and the
+    validation SR / mean e_t where the log has them (x axis: optimiser steps)."""
+    log_csv = Path(log_csv)
+    if not log_csv.is_file():
+        raise FileNotFoundError(f"training log {log_csv} not found (written by `train` in its out_dir)")
+    with log_csv.open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"training log {log_csv} has no epochs yet")
+
+    def col(name):
+        return np.array([float(r[name]) if r.get(name) not in (None, "") else np.nan for r in rows])
+
+    step = col("global_step")
+    plt = _pyplot()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
+    a1.plot(step, col("loss"), "o-", ms=3, label="training loss")
+    v = col("val_loss")
+    if np.isfinite(v).any():
+        ok = np.isfinite(v)
+        a1.plot(step[ok], v[ok], "s--", ms=4, label="validation loss")
+    a1.set_xlabel("step")
+    a1.set_ylabel("loss")
+    a1.grid(alpha=0.3)
+    a1.legend(fontsize=8)
+    sr, et = col("val_sr"), col("val_mean_t")
+    ok = np.isfinite(sr)
+    if ok.any():
+        a2.plot(step[ok], sr[ok], "o-", c="tab:green", label="validation SR (%)")
+        a2.set_ylabel("SR (%)")
+        a2.set_ylim(0, 100)
+        b = a2.twinx()
+        b.plot(step[ok], et[ok], "s--", c="tab:red", label="validation mean e_t (m)")
+        b.set_yscale("log")
+        b.set_ylabel("mean e_t (m)")
+        a2.legend(loc="upper left", fontsize=8)
+        b.legend(loc="upper right", fontsize=8)
+    else:
+        a2.text(0.5, 0.5, "no validation yet", ha="center", va="center", transform=a2.transAxes)
+    a2.set_xlabel("step")
+    a2.grid(alpha=0.3)
+    fig.suptitle(title or "Learning curve")
     return _save(fig, path)
 
 

@@ -160,6 +160,12 @@ def test_figures_are_png_files(tmp_path):
         assert data[:8] == PNG and len(data) > 5000
     with pytest.raises(ValueError, match="mode"):
         ev.plot_trajectory(tmp_path / "z.png", gt, pred, e_t, e_y, mode="heat")
+    log = tmp_path / "train_log.csv"
+    log.write_text("epoch,step,global_step,lr,loss,val_loss,val_sr,val_mean_t\n1,5,5,1e-4,2.0,,,\n"
+                   "2,5,10,2e-4,1.5,1.6,10.0,40.0\n")
+    assert ev.plot_learning_curve(log, tmp_path / "lc.png").read_bytes()[:8] == PNG
+    with pytest.raises(FileNotFoundError, match="training log"):
+        ev.plot_learning_curve(tmp_path / "none.csv", tmp_path / "lc2.png")
 
 
 # ------------------------------------------------------------------------------------ retrieval

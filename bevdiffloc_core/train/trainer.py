@@ -884,6 +884,12 @@ class Trainer:
             for k, v in row.items():
                 if k not in ("epoch", "step") and isinstance(v, (int, float)) and math.isfinite(v):
                     self._tb.add_scalar(k, v, row["global_step"])
+        try:
+            from ..evaluate import plot_learning_curve
+
+            plot_learning_curve(path, self.out / "learning_curve.png", title=f"{self.out.name}")
+        except (OSError, ValueError) as exc:  # a figure must never stop training
+            tqdm.write(f"learning curve not drawn: {exc}")
         msg = f"epoch {row['epoch']}: loss {row['loss']:.4f}, {row['tuples_per_s']:.1f} tuples/s"
         if "val_sr" in row:
             msg += (
