@@ -15,6 +15,10 @@ input), so this buffer picks them by stamp:
   back) **resets** the buffer: the old scans are dropped and the new scan starts a fresh buffer;
 * a gap longer than ``max_gap_s`` between consecutive processed scans also resets (the robot may
   have moved arbitrarily, so older scans would give a wrong tuple);
+* optionally (``fallback_tolerance_s``), when a wanted scan is missing because it was skipped (the node
+  could not keep up) although the buffer reaches back over the whole tuple span, the nearest scan
+  at most ``fallback_tolerance_s`` away stands in for it (``last_exact`` is then False). It never
+  applies while the buffer is filling, so the first tuple comes exactly when the offline one does;
 * scans older than the tuple span (plus tolerance) are pruned, so memory stays bounded.
 """
 
@@ -51,6 +55,9 @@ class TupleBuffer:
             skipped scan, 0.1 s off, does not stand in for it, so tuples match the offline ones).
         max_gap_s: a gap between consecutive added scans longer than this resets the buffer;
             default ``(size - 1) * spacing_s + tolerance_s`` (the tuple span), ``None`` keeps the default.
+        fallback_tolerance_s: None or 0 = exact tuples only; else a stand-in scan may be up to this
+            far (inclusive, seconds; >= tolerance_s and < spacing_s) from a wanted stamp when no scan is
+            within ``tolerance_s`` and the buffer spans the whole tuple (see the module docstring).
 
     Raises:
         ValueError: for a non-positive spacing, ``size < 1``, a non-positive tolerance, a tolerance of
@@ -63,6 +70,7 @@ class TupleBuffer:
         size: int = 3,
         tolerance_s: float | None = None,
         max_gap_s: float | None = None,
+        fallback_tolerance_s: float | None = None,
     ) -> None:
         if not spacing_s > 0:
             raise ValueError(f"TupleBuffer: spacing_s must be > 0 seconds, got {spacing_s!r}")
@@ -77,16 +85,26 @@ class TupleBuffer:
         gap = span if max_gap_s is None else max_gap_s
         if not gap > 0:
             raise ValueError(f"TupleBuffer: max_gap_s must be > 0 seconds, got {max_gap_s!r}")
+        fb = float(fallback_tolerance_s or 0.0)
+        if fb and not tol <= fb < spacing_s:
+            raise ValueError(
+                f"TupleBuffer: fallback_tolerance_s must be 0 (off) or in [tolerance_s={tol}, "
+                f"spacing_s={spacing_s}) seconds, got {fallback_tolerance_s!r}"
+            )
         self.spacing_s = float(spacing_s)
         self.size = int(size)
         self.tolerance_s = float(tol)
         self.max_gap_s = float(gap)
+        self.fallback_tolerance_s = fb
         self._spacing_ns = round(spacing_s * _NS)
         self._tol_ns = round(tol * _NS)
+        self._fb_ns = round(fb * _NS)
         self._gap_ns = round(gap * _NS)
-        self._span_ns = (self.size - 1) * self._spacing_ns + self._tol_ns
+        self._span_ns = (self.size - 1) * self._spacing_ns + max(self._tol_ns, self._fb_ns)
         self._entries: list[TupleEntry] = []
         self.resets = 0
+        #: Whether the last ``select()`` that returned a tuple found every scan within ``tolerance_s``.
+        self.last_exact = True
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -140,9 +158,26 @@ class TupleBuffer:
         return [int(stamp_ns) - k * self._spacing_ns for k in range(self.size - 1, -1, -1)]
 
     def select(self) -> list[TupleEntry] | None:
-        """The tuple ending at the newest cached scan, oldest -> newest, or None if incomplete."""
+        """The tuple ending at the newest cached scan, oldest -> newest, or None if incomplete.
+
+        Exact first (every scan less than ``tolerance_s`` from its wanted stamp); else, with a fallback
+        tolerance and a buffer reaching back to the oldest wanted stamp, the stand-in tuple
+        (``last_exact`` False).
+        """
         if not self._entries:
             return None
+        sel = self._pick(self._tol_ns, inclusive=False)
+        if sel is not None:
+            self.last_exact = True
+            return sel
+        oldest_wanted = self.wanted_stamps(self._entries[-1].stamp_ns)[0]
+        if self._fb_ns and self._entries[0].stamp_ns < oldest_wanted + self._tol_ns:
+            sel = self._pick(self._fb_ns, inclusive=True)
+            if sel is not None:
+                self.last_exact = False
+        return sel
+
+    def _pick(self, tol_ns: int, inclusive: bool) -> list[TupleEntry] | None:
         picked = [self._entries[-1]]
         candidates = self._entries[:-1]
         for want in self.wanted_stamps(picked[0].stamp_ns)[-2::-1]:
@@ -152,7 +187,8 @@ class TupleBuffer:
                 if e.stamp_ns >= picked[-1].stamp_ns:
                     break
                 d = abs(e.stamp_ns - want)
-                if d < self._tol_ns and (best_d is None or d < best_d):
+                near = d <= tol_ns if inclusive else d < tol_ns
+                if near and (best_d is None or d < best_d):
                     best, best_d = e, d
             if best is None:
                 return None

@@ -12,7 +12,9 @@ at start and for every ``ros2 param set``; read-only ones are fixed at start).
 Threads: the subscription only stores the newest message (raw bytes, not even deserialised) and
 wakes a worker thread; the worker decodes, encodes and localises the newest scan. When inference
 is slower than the input, older unprocessed scans are replaced (``skipped``, never decoded or
-encoded): the queue never grows. Bad input (an undecodable message, an empty, all-NaN or oversized
+encoded): the queue never grows. A later tuple that wants a skipped scan uses its nearest neighbour
+within ``tuple_fallback_tolerance`` (``substituted``); every other pose comes from exactly the tuple
+the offline tools use. Bad input (an undecodable message, an empty, all-NaN or oversized
 cloud, a missing coordinate field, an inconsistent point_step, stamps going backwards) gives a
 rate-limited warning naming the problem; the scan is skipped and the node goes on.
 
@@ -114,6 +116,7 @@ class LocalizerNode(Node):
         self.buffering = 0
         self.rejected: dict[str, int] = {}
         self.flagged = 0
+        self.substituted = 0
         self.resets = 0
         self.latency = LatencyStats()
         self.last_confidence = float("nan")
@@ -290,6 +293,8 @@ class LocalizerNode(Node):
             self.last_confidence = float(outcome.estimate.confidence)
             if outcome.flags:
                 self.flagged += 1
+            if not outcome.exact_tuple:
+                self.substituted += 1
         if request is not None:
             request.outcome = outcome
             self._request = None
@@ -334,7 +339,8 @@ class LocalizerNode(Node):
                 "frames_in": self.frames_in, "frames_out": self.frames_out, "processed": self.processed,
                 "skipped": self.skipped,
                 "buffering": self.buffering, "rejected": dict(self.rejected), "flagged": self.flagged,
-                "resets": self.resets, "latency_p50_ms": 1e3 * self.latency.percentile(50),
+                "resets": self.resets, "substituted": self.substituted,
+                "latency_p50_ms": 1e3 * self.latency.percentile(50),
                 "latency_p95_ms": 1e3 * self.latency.percentile(95), "last_confidence": self.last_confidence,
             }
 
@@ -344,6 +350,7 @@ class LocalizerNode(Node):
         detail = f" ({', '.join(f'{k} {v}' for k, v in sorted(s['rejected'].items()))})" if rej else ""
         return (f"frames in {s['frames_in']}, out {s['frames_out']}, skipped {s['skipped']}, "
                 f"buffering {s['buffering']}, rejected {rej}{detail}, flagged {s['flagged']}, "
+                f"substituted {s['substituted']}, "
                 f"latency p50 {s['latency_p50_ms']:.0f} ms p95 {s['latency_p95_ms']:.0f} ms, "
                 f"last confidence {s['last_confidence']:.2f}")
 

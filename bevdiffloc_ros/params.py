@@ -34,6 +34,8 @@ class LocalizerParams:
     steps: DDIM steps K. num_samples: pose samples S per scan (covariance and confidence).
     tuple_spacing: seconds between the tuple's frames (0.2 s = 2 frames at 10 Hz, 4 at 20 Hz).
     tuple_tolerance: how far a cached scan may be from a wanted stamp (< tuple_spacing).
+    tuple_fallback_tolerance: when the node skipped a scan a later tuple wants, the nearest cached
+    scan at most this far away stands in (counted as ``substituted``); 0 = exact tuples only.
     device: torch device ("cpu", "cuda", "cuda:0"). threads: torch threads, 0 = torch's default.
     precision: "float32" or "bfloat16" (CPU autocast). seed: sampler seed per scan (-1 = a running
     generator; a fixed seed makes the node's poses equal the offline tool's).
@@ -63,6 +65,7 @@ class LocalizerParams:
     num_samples: int = 8
     tuple_spacing: float = 0.2
     tuple_tolerance: float = 0.05
+    tuple_fallback_tolerance: float = 0.1
     device: str = "cpu"
     threads: int = 0
     precision: str = "float32"
@@ -126,6 +129,11 @@ class LocalizerParams:
             need(_finite(value) and value > 0, name, "must be a finite number > 0")
         need(_finite(self.tuple_tolerance) and 0 < self.tuple_tolerance < self.tuple_spacing,
              "tuple_tolerance", f"must be > 0 and < tuple_spacing ({self.tuple_spacing})")
+        fb = self.tuple_fallback_tolerance
+        need(_finite(fb) and (fb == 0 or self.tuple_tolerance <= fb < self.tuple_spacing),
+             "tuple_fallback_tolerance",
+             f"must be 0 (off) or in [tuple_tolerance ({self.tuple_tolerance}), tuple_spacing "
+             f"({self.tuple_spacing}))")
         need(_finite(self.confidence_threshold) and 0 <= self.confidence_threshold <= 1,
              "confidence_threshold", "must be in [0, 1]")
         need(_finite(self.flag_covariance_scale) and self.flag_covariance_scale >= 1,
@@ -160,6 +168,7 @@ DESCRIPTIONS = {
     "num_samples": "pose samples per scan for pose, covariance and confidence (>= 1)",
     "tuple_spacing": "seconds between the 3 frames of a tuple",
     "tuple_tolerance": "largest stamp offset of a cached scan from a wanted tuple stamp, s",
+    "tuple_fallback_tolerance": "stand-in distance for a skipped tuple scan, s (0 = exact tuples only)",
     "device": "torch device: cpu, cuda, cuda:N",
     "threads": "torch CPU threads (0 = default)",
     "precision": "float32 or bfloat16",

@@ -15,6 +15,9 @@ rclpy message) into an :class:`Outcome`:
   A stamp at or before the previous scan's (a looping bag, a restarted driver) resets the buffer
   (``buffer_event`` = ``reset_backwards``, warned); so does a gap longer than the tuple span
   (``reset_gap``). The scan then starts the new buffer.
+* when the node had to skip a scan that a later tuple wants, the nearest cached scan at most
+  ``tuple_fallback_tolerance`` away stands in for it (``exact_tuple`` False; never while the buffer
+  is filling), so one skip does not cost the two later poses as well;
 * ``POSE`` with the pose of the base frame (x, y, yaw in the map frame) and its 6 x 6 covariance
   (x, y, z, roll, pitch, yaw; the (x, y, yaw) block from the samples, z/roll/pitch
   ``unknown_variance``). ``flags`` holds ``out_of_bounds`` (outside the checkpoint's trained
@@ -117,6 +120,7 @@ class Outcome:
     covariance: np.ndarray | None = None
     flags: tuple[str, ...] = ()
     num_samples: int = 0
+    exact_tuple: bool = True
     timings: dict = field(default_factory=dict)
 
 
@@ -178,13 +182,15 @@ class ScanProcessor:
         return inv_se3(se3(euler_to_matrix(roll, pitch, yaw), [x, y, z]))
 
     def _make_buffer(self, p: LocalizerParams) -> TupleBuffer:
-        return TupleBuffer(spacing_s=p.tuple_spacing, size=self.tuple_size, tolerance_s=p.tuple_tolerance)
+        return TupleBuffer(spacing_s=p.tuple_spacing, size=self.tuple_size, tolerance_s=p.tuple_tolerance,
+                           fallback_tolerance_s=p.tuple_fallback_tolerance)
 
     def set_params(self, params: LocalizerParams) -> None:
         """Apply new (validated) parameters; a new tuple spacing/tolerance empties the buffer."""
         old = self.params
         self.params = params
-        if (old.tuple_spacing, old.tuple_tolerance) != (params.tuple_spacing, params.tuple_tolerance):
+        keys = ("tuple_spacing", "tuple_tolerance", "tuple_fallback_tolerance")
+        if any(getattr(old, k) != getattr(params, k) for k in keys):
             self.buffer = self._make_buffer(params)
         self._T_sensor_base = self._extrinsic(params)
 
@@ -255,6 +261,7 @@ class ScanProcessor:
         feats = self.buffer.features()
         if feats is None:
             return out
+        out.exact_tuple = self.buffer.last_exact
         samples = int(num_samples or p.num_samples)
         est = self.estimator.localize(torch.stack(list(feats)), num_samples=samples, steps=p.steps,
                                       seed=None if p.seed < 0 else p.seed)

@@ -13,6 +13,7 @@
     num_samples: 8                  # pose samples per scan (pose = densest cluster; covariance from it)
     tuple_spacing: 0.2              # s between the tuple's 3 frames (past only: t-0.4, t-0.2, t)
     tuple_tolerance: 0.05           # s a cached scan may be off a wanted stamp
+    tuple_fallback_tolerance: 0.1   # s a stand-in may be off when the wanted scan was skipped; 0 = off
     device: cpu                     # cpu, cuda, cuda:0
     threads: 0                      # torch CPU threads, 0 = torch's default
     precision: float32              # float32 or bfloat16

@@ -63,6 +63,7 @@ def _sample_bag(tmp_path_factory):
 
 
 def _check_run(bag, run, offline):
+    """Coverage, stamps, covariances; poses equal to offline except where a skipped scan was replaced."""
     with BagReader(bag) as reader:
         scan_stamps = {f.stamp_ns for f in reader}
     assert set(run.poses) <= scan_stamps  # every pose carries a scan's stamp
@@ -72,9 +73,12 @@ def _check_run(bag, run, offline):
     for stamp, (x, y, yaw, cov) in run.poses.items():
         assert np.all(np.isfinite([x, y, yaw])) and np.all(np.isfinite(cov)), stamp
         assert np.all(np.linalg.eigvalsh(0.5 * (cov + cov.T)) > 0), stamp
-    diffs = [np.hypot(offline[s][0] - p[0], offline[s][1] - p[1]) for s, p in run.poses.items()]
-    # Same model, seed and tuple per scan: the live pose is the offline pose.
-    assert np.median(diffs) < 1e-3 and np.mean(np.array(diffs) < 1e-2) >= 0.95
+    diffs = np.array([np.hypot(offline[s][0] - p[0], offline[s][1] - p[1]) for s, p in run.poses.items()])
+    # Same model, seed and tuple per scan: the live pose is the offline pose, except for the tuples in
+    # which a scan the node skipped was replaced by its neighbour (counted by the node).
+    substituted = int(run.diagnostics["substituted"])
+    assert int((diffs > 1e-3).sum()) <= substituted, (diffs[diffs > 1e-3], substituted)
+    assert np.median(diffs) < 1e-3
     return share
 
 
@@ -107,8 +111,10 @@ def test_full_size_clouds_through_the_transport_to_the_node(model, tmp_path_fact
             z = rng.uniform(-2, 4, n)
             pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), z], 1).astype(np.float32)
             w.write(Frame(10**18 + i * 10**8, pts, se3_from_pose2d(i * 1.0, 0.0, 0.0), "velodyne"))
+    # 5 Hz: the transport of full-size clouds is what is tested here (test_replay pushes them at 10 Hz
+    # to a plain subscriber); the node's 10 Hz budget is the sample bag's test above.
     run = record_live(path, checkpoint=checkpoint, domain_id=module_domain_id(__name__ + ".big"),
-                      log_dir=tmp_path, rate=1.0, threads=THREADS)
+                      log_dir=tmp_path, rate=0.5, threads=THREADS)
     assert int(run.diagnostics["frames_in"]) >= 19  # 1.9 MB best-effort clouds arrive (UDP: ~5 % do)
     offline = offline_poses(path, checkpoint, threads=THREADS, progress=False)
     assert len(offline) == 16

@@ -241,6 +241,17 @@ def test_processor_resets_on_stamps_going_back_and_on_gaps():
     assert gap.buffer_event == "reset_gap" and gap.kind == BUFFERING
 
 
+def test_processor_substitutes_a_skipped_scan_only_with_fallback():
+    stamps = [0, 1, 2, 3, 4, 5, 7, 8]  # scan 6 skipped by the node
+    with_fb = ScanProcessor(FakeEstimator(), LocalizerParams())
+    exact = ScanProcessor(FakeEstimator(), LocalizerParams(tuple_fallback_tolerance=0.0))
+    outs = {name: [p.process(_cloud(i, T0 + i * DT)) for i in stamps] for name, p in
+            (("fb", with_fb), ("exact", exact))}
+    assert [o.kind for o in outs["exact"]] == [BUFFERING] * 4 + [POSE, POSE, POSE, BUFFERING]
+    assert [o.kind for o in outs["fb"]] == [BUFFERING] * 4 + [POSE] * 4
+    assert [o.exact_tuple for o in outs["fb"][4:]] == [True, True, True, False]
+
+
 def test_processor_flags_low_confidence_and_out_of_bounds_and_never_returns_nan():
     low = ScanProcessor(FakeEstimator(confidence=0.25), LocalizerParams(flag_covariance_scale=50.0))
     far = ScanProcessor(FakeEstimator(bounds=(100.0, 100.0, 200.0, 200.0)), LocalizerParams())

@@ -140,3 +140,39 @@ def test_default_tolerance_rejects_skipped_neighbour_at_10hz():
     assert buf.select() is None
     _feed(buf, [500, 600, 700, 800])
     assert _stamps(buf.select()) == [400, 600, 800]
+
+
+def test_fallback_stands_in_for_a_skipped_scan_but_never_while_filling():
+    buf = TupleBuffer(spacing_s=0.2, fallback_tolerance_s=0.1)
+    _feed(buf, [0, 100, 200])
+    assert buf.select() is None
+    _feed(buf, [300])  # wants 100 and -100: nothing reaches back to -100, so no early tuple
+    assert buf.select() is None
+    _feed(buf, [400])
+    assert _stamps(buf.select()) == [0, 200, 400] and buf.last_exact
+    _feed(buf, [500, 700])  # 600 skipped by the node
+    assert _stamps(buf.select()) == [300, 500, 700] and buf.last_exact
+    _feed(buf, [800])  # wants 600 (skipped): 500 and 700 are 0.1 s off -> the older stands in
+    assert _stamps(buf.select()) == [400, 500, 800] and not buf.last_exact
+    _feed(buf, [900])
+    assert _stamps(buf.select()) == [500, 700, 900] and buf.last_exact
+    _feed(buf, [1000])  # wants 800 and 600: 600 missing -> 500 (0.1 s off, older of 500/700)
+    assert _stamps(buf.select()) == [500, 800, 1000] and not buf.last_exact
+
+
+def test_fallback_after_a_reset_waits_for_a_full_span_again():
+    buf = TupleBuffer(spacing_s=0.2, fallback_tolerance_s=0.1)
+    _feed(buf, range(0, 800, 100))
+    buf.add(100 * MS, "loop")
+    _feed(buf, [200, 300, 400])
+    assert buf.select() is None  # 400 wants 200 and 0: 0 is before the fresh buffer
+    _feed(buf, [500])
+    assert _stamps(buf.select()) == [100, 300, 500] and buf.last_exact
+
+
+def test_fallback_tolerance_is_validated():
+    with pytest.raises(ValueError, match="fallback_tolerance_s"):
+        TupleBuffer(spacing_s=0.2, fallback_tolerance_s=0.01)  # below tolerance_s
+    with pytest.raises(ValueError, match="fallback_tolerance_s"):
+        TupleBuffer(spacing_s=0.2, fallback_tolerance_s=0.2)
+    assert TupleBuffer(fallback_tolerance_s=0.0).fallback_tolerance_s == 0.0
