@@ -103,7 +103,10 @@ class BatchOptions:
         spacing: frames between consecutive tuple frames (tuple = ``i - 2s, i - s, i``), >= 1.
         num_samples: pose samples S per scan drawn by the denoiser, >= 1.
         steps: DDIM steps per sample, >= 1.
-        batch_size: frames per ``encode_batch`` call and tuples per ``localize_batch`` call, >= 1.
+        batch_size: tuples per ``localize_batch`` call, >= 1 (the denoiser: where batching pays).
+        encode_batch_size: scans per ``encode_batch`` call, >= 1. Smaller than ``batch_size`` by
+            default: the encoder gains less from batching on a CPU and its activations grow with
+            the batch times the MFA rotations (about 60 MB per scan for the paper preset).
         seed: sampler seed, passed to ``localize_batch`` with every batch.
         min_points: scans with fewer finite points fail with ``too_few_points``, >= 1.
         tuple_size: frames per tuple (the model's; 3 for BEVDiffLoc).
@@ -113,12 +116,14 @@ class BatchOptions:
     num_samples: int = 8
     steps: int = 10
     batch_size: int = 32
+    encode_batch_size: int = 16
     seed: int = 0
     min_points: int = 100
     tuple_size: int = 3
 
     def __post_init__(self) -> None:
-        for name in ("spacing", "num_samples", "steps", "batch_size", "min_points", "tuple_size"):
+        for name in ("spacing", "num_samples", "steps", "batch_size", "encode_batch_size", "min_points",
+                     "tuple_size"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 1:
                 raise BatchError(f"BatchOptions.{name} must be an integer >= 1, got {value!r}")
@@ -193,8 +198,9 @@ def localize_frames(
         options: batch settings (defaults: :class:`BatchOptions`).
         on_batch: called with the number of tuples after every ``localize_batch`` call (progress).
 
-    Memory stays bounded: clouds are held only until encoded (at most ``batch_size``), features only
-    while a later tuple can still use them, results only until every earlier scan is done.
+    Memory stays bounded: clouds are held only until encoded (at most ``encode_batch_size``),
+    features only while a later tuple can still use them, results only until every earlier scan is
+    done (at most about ``batch_size + encode_batch_size`` tuples wait for the denoiser).
     """
     import torch
 
@@ -284,7 +290,7 @@ def localize_frames(
             else:
                 row.tuple = members
                 waiting.append((row, members))
-        if len(to_encode) >= opt.batch_size:
+        if len(to_encode) >= opt.encode_batch_size:
             encode()
             localize(all_ready=False)
         prune(i + 1)

@@ -144,11 +144,11 @@ def test_one_row_per_scan_with_explicit_failures():
 def test_batch_size_changes_nothing_and_batches_are_used():
     frames = make_frames(23, broken={6: "empty"})
     results = {}
-    for bs in (1, 3, 8, 64):
+    for bs, ebs in ((1, 1), (3, 5), (8, 2), (64, 64)):
         est = ArithmeticEstimator()
-        rows = list(localize_frames(est, frames, BatchOptions(batch_size=bs)))
+        rows = list(localize_frames(est, frames, BatchOptions(batch_size=bs, encode_batch_size=ebs)))
         results[bs] = [(r.index, r.reason, None if r.estimate is None else r.estimate.x) for r in rows]
-        assert max(est.encode_sizes) == min(bs, 22) and max(est.localize_sizes) <= bs
+        assert max(est.encode_sizes) == min(ebs, 22) and max(est.localize_sizes) == min(bs, 16)
         assert sum(est.encode_sizes) == 22  # every valid frame encoded exactly once (feature cache)
         assert sum(est.localize_sizes) == sum(r.ok for r in rows)
     assert results[1] == results[3] == results[8] == results[64]
@@ -164,7 +164,7 @@ def test_stream_order_and_bounded_memory():
             seen.append(f.index)
             yield f
 
-    gen = localize_frames(ArithmeticEstimator(), reading(), BatchOptions(batch_size=4))
+    gen = localize_frames(ArithmeticEstimator(), reading(), BatchOptions(batch_size=4, encode_batch_size=4))
     first = next(gen)
     assert first.index == 0 and len(seen) <= 4
     rest = list(gen)

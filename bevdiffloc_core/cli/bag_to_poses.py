@@ -36,7 +36,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-topic", default="/pose", help="topic of the output poses (default /pose)")
     p.add_argument("--samples", type=int, default=8, help="pose samples S per scan (default 8)")
     p.add_argument("--steps", type=int, default=10, help="DDIM steps (default 10)")
-    p.add_argument("--batch-size", type=int, default=32, help="frames per encoder/denoiser call (default 32)")
+    p.add_argument("--batch-size", type=int, default=32, help="tuples per denoiser call (default 32)")
+    p.add_argument(
+        "--encode-batch-size", type=int, default=16,
+        help="scans per encoder call (default 16; about 60 MB of memory per scan with the paper preset)",
+    )
     p.add_argument(
         "--spacing", type=int, default=2, help="frames between tuple frames: tuple i-2s, i-s, i (default 2)"
     )
@@ -57,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         options = BatchOptions(
             spacing=args.spacing, num_samples=args.samples, steps=args.steps, batch_size=args.batch_size,
-            seed=args.seed, min_points=args.min_points,
+            encode_batch_size=args.encode_batch_size, seed=args.seed, min_points=args.min_points,
         )
         _check_bags(args.bags, output_name)
     except BatchError as exc:
