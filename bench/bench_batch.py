@@ -5,8 +5,9 @@ For each preset (random-init weights saved as a real checkpoint and loaded throu
 
 * **node-like**: what the live node does per scan at saturation: ``encode`` the new scan (its
   feature is cached) and ``localize`` the tuple of cached features ``(i-4, i-2, i)``, batch 1;
-* **batch B**: ``localize_frames`` with ``batch_size=B``: ``encode_batch`` of B scans, then
-  ``localize_batch`` of B tuples (the same tuples, the same cache).
+* **batch B**: ``localize_frames`` with ``batch_size=B`` (``localize_batch`` of B tuples) and
+  ``encode_batch_size=min(B, 16)`` (``encode_batch`` of that many scans): the same tuples, the same
+  feature cache.
 
 Frames/s = scans processed / wall time (the first 2s scans only get encoded, in both). Also printed:
 the encoder alone and the denoiser alone per frame at each batch size, to show where batching
@@ -89,13 +90,14 @@ def batched(est: Estimator, frames: list[Frame], opt: BatchOptions) -> float:
     return dt
 
 
-def parts(est: Estimator, frames: list[Frame], b: int, opt: BatchOptions) -> tuple[float, float]:
-    """(encoder, denoiser) s/frame at batch ``b``: encode_batch of b scans, localize_batch of b tuples."""
-    clouds = [f.points for f in frames[:b]]
+def parts(est: Estimator, frames: list[Frame], opt: BatchOptions) -> tuple[float, float]:
+    """(encoder, denoiser) s/frame: one encode_batch of ``opt.encode_batch_size`` scans, one
+    localize_batch of ``opt.batch_size`` tuples."""
+    eb, b = opt.encode_batch_size, opt.batch_size
     t0 = time.perf_counter()
-    feats = est.encode_batch(clouds)
-    t_enc = (time.perf_counter() - t0) / b
-    tuples = torch.stack([feats[[k, k, k]] for k in range(b)])
+    feats = est.encode_batch([frames[k % len(frames)].points for k in range(eb)])
+    t_enc = (time.perf_counter() - t0) / eb
+    tuples = torch.stack([feats[[k % eb] * 3] for k in range(b)])
     t0 = time.perf_counter()
     est.localize_batch(tuples, opt.num_samples, opt.steps, seed=opt.seed)
     return t_enc, (time.perf_counter() - t0) / b
@@ -112,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--encode-max", type=int, default=16, help="largest encoder batch (default 16)")
     args = p.parse_args(argv)
 
     print(f"CPU: {os.cpu_count()} cores visible, torch {torch.__version__}, {args.threads} threads, "
@@ -121,19 +124,21 @@ def main(argv: list[str] | None = None) -> int:
             est = make_estimator(preset, Path(tmp), args.threads)
             n = args.frames if preset == "small" else args.frames_paper
             frames = synthetic_frames(n, args.points)
-            opt = BatchOptions(num_samples=args.samples, steps=args.steps, batch_size=1)
+            opt = BatchOptions(num_samples=args.samples, steps=args.steps, batch_size=1, encode_batch_size=1)
             params = sum(q.numel() for q in est.model.parameters()) / 1e6
             size = est.config.bev.size
             print(f"\n== preset {preset} ({params:.1f} M parameters, BEV {size} px), {n} scans ==")
             batched(est, frames[:6], opt)  # warm-up (allocator, kernels)
             base = min(node_like(est, frames, opt) for _ in range(args.repeats))
             print(f"{'mode':<14}{'frames/s':>10}{'x node':>8}{'enc ms/f':>10}{'den ms/f':>10}")
-            enc1, den1 = np.min([parts(est, frames, 1, opt) for _ in range(args.repeats)], axis=0)
+            enc1, den1 = np.min([parts(est, frames, opt) for _ in range(args.repeats)], axis=0)
             print(f"{'node-like':<14}{n / base:>10.2f}{1.0:>8.2f}{1e3 * enc1:>10.1f}{1e3 * den1:>10.1f}")
             for b in args.batch_sizes:
-                ob = BatchOptions(num_samples=args.samples, steps=args.steps, batch_size=b)
+                eb = min(b, args.encode_max)
+                ob = BatchOptions(num_samples=args.samples, steps=args.steps, batch_size=b,
+                                  encode_batch_size=eb)
                 dt = min(batched(est, frames, ob) for _ in range(args.repeats))
-                enc, den = np.min([parts(est, frames, min(b, n), ob) for _ in range(args.repeats)], axis=0)
+                enc, den = np.min([parts(est, frames, ob) for _ in range(args.repeats)], axis=0)
                 row = f"{n / dt:>10.2f}{base / dt:>8.2f}{1e3 * enc:>10.1f}{1e3 * den:>10.1f}"
                 print(f"{f'batch {b}':<14}{row}")
     return 0
