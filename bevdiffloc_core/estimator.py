@@ -192,7 +192,7 @@ class Estimator:
             raise ValueError(f"features must be (B, {t}, {d}) for this checkpoint, got {tuple(f.shape)}")
         gen = self._generator if seed is None else torch.Generator(device=self.device).manual_seed(int(seed))
         with torch.inference_mode():
-            codes = self.net.sample(f, num_samples, steps, generator=gen)
+            codes = self.net.sample(f, num_samples, steps, generator=gen, clip_range=self.clip_range)
         return codes.float().cpu()
 
     def localize_batch(self, features, num_samples: int = 8, steps: int = 10,
@@ -215,6 +215,18 @@ class Estimator:
         return PoseEstimate(x=x, y=y, yaw=float(_wrap(yaw)), covariance=cov,
                             confidence=float(members.sum()) / len(samples), samples=samples,
                             in_bounds=self.in_bounds(x, y))
+
+    @property
+    def clip_range(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(lo, hi) of the pose code inside the trained area (``map_info['bounds']``), cos/sin in
+        [-1, 1]: DDIM's x0 estimates are clamped to it (None when the checkpoint has no bounds)."""
+        b = self.map_info.get("bounds")
+        if not b:
+            return None
+        m, s = self.codec.mean_xy, self.codec.std_xy
+        lo = torch.tensor([(b[0] - m[0]) / s[0], (b[1] - m[1]) / s[1], -1.0, -1.0], dtype=torch.float32)
+        hi = torch.tensor([(b[2] - m[0]) / s[0], (b[3] - m[1]) / s[1], 1.0, 1.0], dtype=torch.float32)
+        return lo.to(self.device), hi.to(self.device)
 
     def in_bounds(self, x: float, y: float) -> bool:
         """Whether (x, y) lies inside ``map_info['bounds']`` = [xmin, ymin, xmax, ymax] (True if unknown)."""

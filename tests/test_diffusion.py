@@ -97,3 +97,29 @@ def test_invalid_schedule_is_rejected():
         DDIMScheduler(100, 0.2, 0.1)
     with pytest.raises(ValueError, match="num_train_timesteps"):
         DDIMScheduler(0)
+
+
+def test_clip_range_clamps_x0_and_keeps_the_update_consistent():
+    sched = DDIMScheduler()
+    sched.set_timesteps(10)
+    g = torch.Generator().manual_seed(3)
+    x0 = torch.tensor([[0.3, -0.2, 0.6, 0.8]])
+    eps = torch.randn((1, 4), generator=g, dtype=torch.float64).float()
+    k = 99
+    x_k = sched.add_noise(x0, eps, torch.tensor([k]))
+    lo, hi = torch.tensor([-1.0, -1.0, -1.0, -1.0]), torch.tensor([1.0, 1.0, 1.0, 1.0])
+    # an exact noise oracle inside the range: clipping changes nothing
+    plain = sched.step(eps, k, x_k)
+    clipped = sched.step(eps, k, x_k, clip_range=(lo, hi))
+    torch.testing.assert_close(clipped.prev_sample, plain.prev_sample, atol=1e-5, rtol=0)
+    # a wrong noise estimate throws x0_hat far outside: it is clamped, and the next sample is the
+    # DDIM update of the clamped x0 with the noise that explains x_k from it
+    bad = eps + 0.8
+    out = sched.step(bad, k, x_k, clip_range=(lo, hi))
+    x0_raw = sched.step(bad, k, x_k).pred_original_sample
+    assert (x0_raw.abs() > 1.0).any()
+    assert bool(((out.pred_original_sample >= lo) & (out.pred_original_sample <= hi)).all())
+    ab_t, ab_p = sched.alpha_bar(k), sched.alpha_bar(sched.prev_timestep(k))
+    eps_c = (x_k - ab_t ** 0.5 * out.pred_original_sample) / (1 - ab_t) ** 0.5
+    torch.testing.assert_close(out.prev_sample, ab_p ** 0.5 * out.pred_original_sample
+                               + (1 - ab_p) ** 0.5 * eps_c, atol=1e-5, rtol=0)

@@ -82,18 +82,31 @@ class DDIMScheduler:
         return (ab.sqrt() * original.double() + (1 - ab).sqrt() * noise.double()).to(original.dtype)
 
     def step(self, model_output: torch.Tensor, timestep: int, sample: torch.Tensor, eta: float = 0.0,
-             generator: torch.Generator | None = None) -> DDIMStepOutput:
+             generator: torch.Generator | None = None,
+             clip_range: tuple[torch.Tensor, torch.Tensor] | None = None) -> DDIMStepOutput:
         """Eq. 6 DDIM update from k to the next scheduled k' (abar_{k'} = 1 after the last step).
 
         x0_hat = (t_k - sqrt(1 - abar_k) eps_hat) / sqrt(abar_k)
         t_{k'} = sqrt(abar_{k'}) x0_hat + sqrt(1 - abar_{k'} - sigma^2) eps_hat + sigma z
         with sigma = eta sqrt((1 - abar_{k'}) / (1 - abar_k)) sqrt(1 - abar_k / abar_{k'}) (eta = 0:
         deterministic, the paper's Eq. 6). model_output, sample: same shape; timestep: a scheduled k.
+
+        clip_range: optional (lo, hi), broadcastable to the sample's last dimension: x0_hat is clamped
+        to the support of the data (diffusers' ``clip_sample``; for poses: the trained area and
+        cos/sin in [-1, 1]) and eps_hat recomputed from the clamped x0_hat, so the update stays
+        consistent. At the top of the chain sqrt(abar_k) is small (0.075 at k = 99) and an eps error
+        of e moves x0_hat by e / 0.075; clamping keeps such early estimates inside the map. None:
+        the plain Eq. 6 update.
         """
         t = int(timestep)
         ab_t = self.alpha_bar(t)
         ab_p = self.alpha_bar(self.prev_timestep(t))
         x0 = (sample - (1.0 - ab_t) ** 0.5 * model_output) / ab_t ** 0.5
+        if clip_range is not None:
+            lo, hi = (torch.as_tensor(v, dtype=x0.dtype, device=x0.device) for v in clip_range)
+            x0 = torch.maximum(torch.minimum(x0, hi), lo)
+            if ab_t < 1.0:
+                model_output = (sample - ab_t ** 0.5 * x0) / (1.0 - ab_t) ** 0.5
         sigma = 0.0
         if eta > 0.0:
             sigma = eta * ((1 - ab_p) / (1 - ab_t) * (1 - ab_t / ab_p)) ** 0.5

@@ -137,12 +137,14 @@ class BEVDiffLoc(nn.Module):
     # ---- sampler -------------------------------------------------------------------------------
     @torch.no_grad()
     def sample(self, features: torch.Tensor, num_samples: int = 8, steps: int = 10,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+               generator: torch.Generator | None = None,
+               clip_range: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """DDIM sampling (Eq. 6, eta = 0, trailing steps) of S pose-code tuples per feature tuple.
 
         features (B, T, D) -> x_0 (B, S, T, P), the x_0 estimate of the last network call. All B x S
         chains go through the denoiser in one batch per step; the feature part of the tokens is
         computed once. Noise t_K ~ N(0, I) from ``generator`` (float32, on the features' device).
+        clip_range: (lo, hi) per pose-code dimension, see :meth:`DDIMScheduler.step`.
         """
         b, t, _ = features.shape
         s = int(num_samples)
@@ -157,5 +159,5 @@ class BEVDiffLoc(nn.Module):
         step_emb = self.denoiser.step_embedding(torch.tensor(ks, device=features.device))  # (n, 1, d)
         for i, k in enumerate(ks):
             eps = self.denoiser.forward_cond(x, None, cond, step_emb=step_emb[i:i + 1]).float()
-            x = sched.step(eps, k, x).prev_sample
+            x = sched.step(eps, k, x, clip_range=clip_range).prev_sample
         return x.view(b, s, t, -1)
