@@ -430,7 +430,7 @@ def test_cli_two_bags_real_estimator(tmp_path, tiny_checkpoint, capsys):
     assert "a: 11 scans, 5 poses, 6 failed [empty_cloud 1, no_tuple_yet 4, tuple_frame_invalid 1]" in text
     assert "b: 6 scans, 2 poses, 4 failed [no_tuple_yet 4]" in text
     assert "total: 2 bags, 17 scans, 7 poses, 10 failed" in text
-    assert "sr" in text  # the metrics of bag a
+    assert "SR " in text and "over 5 scans" in text  # the metrics of bag a
     rows = read_csv(out / "a" / "poses.csv")
     assert [int(r["index"]) for r in rows] == list(range(11))
     # at batch 1 every pose is exactly Estimator.localize on the tuple (i-4, i-2, i) with the seed
@@ -551,6 +551,9 @@ def test_cli_bad_checkpoints_exit_2(tmp_path, tiny_checkpoint, capsys):
     torch.save(payload, tmp_path / "mismatch.pt")
     rc, _, err = run_cli([*common, "--checkpoint", tmp_path / "mismatch.pt"], capsys)
     assert rc == 2 and "mismatch.pt" in err and "do not match" in err
+
+    rc, _, err = run_cli([*common, "--checkpoint", tiny_checkpoint, "--threads", 0], capsys)
+    assert rc == 2 and "tiny.pt" in err and "--threads" in err
 
     est = Estimator.from_checkpoint(tiny_checkpoint)
     other = save_checkpoint(tmp_path / "othermap.pt", est.model, pose_stats=est.codec,

@@ -74,7 +74,15 @@ def main(argv: list[str] | None = None) -> int:
 
     checkpoint = Path(args.checkpoint) if args.checkpoint is not None else Path(DEFAULT_CHECKPOINT)
     try:
-        estimator = Estimator.from_checkpoint(checkpoint, device=args.device, threads=args.threads)
+        try:
+            estimator = Estimator.from_checkpoint(checkpoint, device=args.device, threads=args.threads)
+        except CheckpointError:
+            raise
+        except (ValueError, RuntimeError) as exc:  # bad --threads, unknown or unavailable --device
+            raise BatchError(
+                f"cannot run checkpoint {checkpoint} on device {args.device!r} with threads {args.threads}: "
+                f"{exc}. Fix: check --device (e.g. cpu, cuda) and --threads (>= 1)."
+            ) from exc
         size = int(getattr(estimator.config, "tuple_size", options.tuple_size))
         if size != options.tuple_size:
             options = BatchOptions(**{**options.__dict__, "tuple_size": size})
@@ -96,8 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"total: {len(summaries)} bags, {scans} scans, {posed} poses, {scans - posed} failed")
     for s in summaries:
         if s.metrics:
-            print(f"{s.bag}: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
-                                            for k, v in s.metrics.items()))
+            m = s.metrics
+            print(f"{s.bag}: SR {m['sr']:.1f} %, e_t mean {m['mean_t']:.2f} / median {m['median_t']:.2f} m, "
+                  f"e_y mean {m['mean_y']:.2f} / median {m['median_y']:.2f} deg over {m['frames']} scans "
+                  f"(table and figures in {s.output})")
     return 0
 
 
