@@ -31,6 +31,7 @@ redoes exactly the bags that are not complete.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import os
@@ -619,8 +620,9 @@ def process_bag(
     ``poses.tum``, ``poses.csv`` (one row per scan), ``summary.json``; with ground truth also
     ``evaluation.md``, ``trajectory_success.png``, ``trajectory_yaw_error.png``, ``error_cdf.png``.
     Everything is written into ``out_root/.<bag name>.partial/`` and renamed when complete. A
-    complete output with the same settings is kept (``skipped``); with other settings it is an
-    error unless ``overwrite``. A left-over ``.partial`` directory (an interrupted run) is removed.
+    complete output with the same settings (options, topics, checkpoint path and SHA-256) is kept
+    (``skipped``); with other settings it is an error unless ``overwrite``. A left-over
+    ``.partial`` directory (an interrupted run) is removed.
 
     Raises:
         BagError: the bag cannot be read (from ``bags.BagReader``).
@@ -638,6 +640,8 @@ def process_bag(
     partial = out_root / f".{name}.partial"
     settings = {**asdict(opt), "pose_topic": pose_topic, "points_topic": points_topic}
     settings["checkpoint"] = checkpoint
+    if checkpoint is not None and Path(checkpoint).is_file():  # a retrained model at the same path
+        settings["checkpoint_sha256"] = _sha256(Path(checkpoint))
     if final.exists():
         old = _read_summary(final)
         same = old is not None and old.get("settings") == settings and old.get("bag") == str(bag)
@@ -709,6 +713,14 @@ def process_bag(
         shutil.rmtree(partial, ignore_errors=True)
         raise
     return summary
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _read_summary(final: Path) -> dict | None:

@@ -479,7 +479,9 @@ def _bag_with_undecodable_cloud(path: Path, frames: list[Frame], bad: int) -> Pa
 
 def test_cli_batched_run_matches_row_count_and_rerun_skips(tmp_path, tiny_checkpoint, capsys):
     bag = _bag_with_undecodable_cloud(tmp_path / "seq", make_frames(20, broken={12: "few"}), bad=3)
-    argv = [bag, "--out", tmp_path / "out", "--checkpoint", tiny_checkpoint, "--batch-size", 8,
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(tiny_checkpoint.read_bytes())
+    argv = [bag, "--out", tmp_path / "out", "--checkpoint", ckpt, "--batch-size", 8,
             "--threads", 1, "--no-progress", "--min-points", 50]
     rc, text, _ = run_cli(argv, capsys)
     assert rc == 0 and "seq: 20 scans, 11 poses, 9 failed" in text
@@ -490,6 +492,14 @@ def test_cli_batched_run_matches_row_count_and_rerun_skips(tmp_path, tiny_checkp
     assert rows[3]["reason"] == "decode_error" and "PointCloud2" in rows[3]["detail"]
     rc, text, _ = run_cli(argv, capsys)
     assert rc == 0 and "already complete, skipped" in text
+    payload = torch.load(ckpt, weights_only=True)  # retrained model at the same path: not skipped
+    weights = payload["state_dict"]
+    payload["state_dict"] = {k: v + 0.01 if v.is_floating_point() else v for k, v in weights.items()}
+    torch.save(payload, ckpt)
+    rc, _, err = run_cli(argv, capsys)
+    assert rc == 2 and "--overwrite" in err
+    rc, text, _ = run_cli([*argv, "--overwrite"], capsys)
+    assert rc == 0 and "seq: 20 scans, 11 poses" in text and "skipped" not in text
 
 
 def _raw_bag(path: Path, topics: dict[str, str]) -> Path:
