@@ -2,7 +2,7 @@
 # with other work: about an hour of training, resumable (run the same command again after a stop).
 #   train --config config/train_small.yaml
 # The paper's recipe (AdamW 5e-4, wd 0.01, warm-up then cosine, batch 16, clip 1.0) on a shorter
-# schedule: 28 epochs of 800 tuples drawn afresh from the ~5,400 training tuples.
+# schedule: 45 epochs of 1,600 tuples drawn afresh from the ~5,400 training tuples.
 train_bags:
   - data/synth/train_00
   - data/synth/train_01
@@ -11,13 +11,17 @@ train_bags:
 out_dir: runs/small
 cache_dir: data/cache
 preset: small
-# N_R = 4 rotations (exact 90-degree MFA) instead of the preset's 8: half the step time on CPU.
+# N_R = 1 (plain CNN, the preset's modules without the rotation set) instead of the preset's 8: about
+# 3x less CPU per step. With N_R = 4 (exact 90-degree MFA) the encoder had learnt no position after 500
+# steps (1.7 s each); learning to place 5,400 frames needs several thousand steps, which only the
+# plain CNN reaches in this budget. Rotation robustness comes from the augmentation (real scans turned
+# by up to 180 degrees, stitched views at uniform yaw).
 model:
-  num_rotations: 4
+  num_rotations: 1
 mfa: true
 spacing: 2
-epochs: 28
-tuples_per_epoch: 800
+epochs: 45
+tuples_per_epoch: 1600
 batch_size: 16
 lr: 5.0e-4
 weight_decay: 0.01
@@ -31,8 +35,8 @@ threads: 1
 num_workers: 1
 checkpoint_every: 1
 checkpoint_every_steps: 0
-val_every: 3
-val_tuples: 96
+val_every: 5
+val_tuples: 64
 val_samples: 8
 val_steps: 10
 cache_images: true
@@ -43,11 +47,11 @@ cache_images: true
 aux_pose_weight: 1.0
 augment:
   enabled: true
-  stitch_prob: 0.5        # half the tuples are stitched-map views (M = 5 scans, S = 20 frames apart)
+  stitch_prob: 0.3        # stitched-map views (M = 5 scans, S = 20 frames apart)
   map_scans: 5
   map_stride: 20
   tau: 2.0                # metres; test lanes lie within a few metres of the training lanes
   center: anchor
   yaw_uniform: true       # stitched views: yaw ~ U[0, 2 pi)
-  rotate_prob: 0.5        # real tuples turned by U(-45, 45) degrees, labels yaw - psi
-  rotate_max_deg: 45.0
+  rotate_prob: 0.6        # real tuples turned by U(-180, 180) degrees, labels yaw - psi
+  rotate_max_deg: 180.0

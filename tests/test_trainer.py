@@ -158,13 +158,40 @@ def test_training_lowers_the_loss_and_writes_a_loadable_checkpoint(bags, tmp_pat
     hist = Trainer(cfg).fit()
     assert [r["epoch"] for r in hist] == [1, 2, 3, 4]
     assert hist[-1]["loss"] < hist[0]["loss"]
-    assert "val_sr" in hist[1] and "val_sr" not in hist[0]
+    assert "val_sr" in hist[1] and "val_sr" not in hist[2] and "val_sr" in hist[3]  # every 2 epochs
     rows = (tmp_path / "run" / "train_log.csv").read_text().strip().splitlines()
     assert len(rows) == 5 and rows[0].startswith("epoch,step,global_step,lr,loss")
     est = Estimator.from_checkpoint(tmp_path / "run" / "model.pt")
     assert est.config.num_rotations == 4 and est.map_info["dataset"] == "unit"
     b = est.map_info["bounds"]
     assert b[0] < -5 and b[2] > 5 and "sequence" not in est.map_info
+
+
+def test_auxiliary_head_stays_out_of_the_checkpoint_and_init_checkpoint_loads_weights(bags, tmp_path):
+    cfg = _cfg(bags, tmp_path / "aux", tmp_path / "cache", epochs=1, aux_pose_weight=1.0)
+    tr = Trainer(TrainConfig.from_dict(cfg))
+    tr.fit()
+    state = torch.load(tmp_path / "aux" / STATE_FILE, weights_only=True)
+    assert set(state["aux_head"]) == {"0.weight", "0.bias", "2.weight", "2.bias"}
+    ckpt = torch.load(tmp_path / "aux" / "model.pt", weights_only=True)
+    assert set(ckpt["state_dict"]) == set(tr.model.state_dict())  # the model only
+    # the optimiser updates the head too
+    assert len(tr.optimizer.param_groups[0]["params"]) == len(list(tr.model.parameters())) + 4
+    warm = Trainer(
+        TrainConfig.from_dict(
+            {**cfg, "out_dir": str(tmp_path / "warm"), "init_checkpoint": str(tmp_path / "aux" / "model.pt")}
+        )
+    )
+    for k, v in warm.model.state_dict().items():
+        assert torch.equal(v, ckpt["state_dict"][k].to(v.dtype)), k
+    other = {
+        **cfg,
+        "out_dir": str(tmp_path / "x"),
+        "init_checkpoint": str(tmp_path / "aux" / "model.pt"),
+        "mfa": False,
+    }
+    with pytest.raises(TrainError, match="another model config"):
+        Trainer(TrainConfig.from_dict(other))
 
 
 def _free_port() -> int:
