@@ -14,8 +14,10 @@ the encoder alone and the denoiser alone per frame at each batch size, to show w
 pays. Scans are synthetic: ``--points`` points over a street-like scene within the BEV range (the
 cost of the BEV image grows with the points, that of the networks does not).
 
-The CPU is shared: each figure is the best of ``--repeats`` runs. Run:
-``python bench/bench_batch.py [--presets small paper] [--batch-sizes 1 8 32] [--threads 2]``.
+The CPU is shared: each figure is the best of ``--repeats`` runs, with one torch thread by default
+(with two threads on two busy cores, spinning thread pools make the figures swing several-fold).
+Run: ``python bench/bench_batch.py [--presets small paper] [--batch-sizes 1 8 32] [--threads 1]``
+(about 6 minutes on 2 cores).
 """
 
 from __future__ import annotations
@@ -112,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--points", type=int, default=30000, help="points per synthetic scan")
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: on a shared 2-core machine 2 threads oversubscribe)")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--encode-max", type=int, default=16, help="largest encoder batch (default 16)")
     args = p.parse_args(argv)

@@ -592,7 +592,7 @@ def test_sample_bag_round_trip(tmp_path, sample_checkpoint, capsys):
     from bevdiffloc_core.geometry import pose2d_of
 
     out = tmp_path / "out"
-    argv = [SAMPLE, "--out", out, "--checkpoint", sample_checkpoint, "--threads", 2, "--no-progress"]
+    argv = [SAMPLE, "--out", out, "--checkpoint", sample_checkpoint, "--threads", 1, "--no-progress"]
     rc, text, _ = run_cli(argv, capsys)
     assert rc == 0
     with BagReader(SAMPLE) as reader:
