@@ -420,7 +420,7 @@ class TumWriter:
     """TUM trajectory file: ``stamp_s x y z qx qy qz qw`` per posed scan (evo's ``tum`` format).
 
     A ``#`` header line names the columns (evo skips comment lines). Stamps in seconds with all
-    nine nanosecond digits; z = 0; failed scans have no line.
+    nine nanosecond digits, positions in metres to the micrometre, z = 0; failed scans have no line.
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -442,7 +442,7 @@ class TumWriter:
             return
         e = result.estimate
         q = yaw_to_quat(float(e.yaw))
-        vals = " ".join(f"{v:.9g}" for v in (float(e.x), float(e.y), 0.0, *q))
+        vals = f"{float(e.x):.6f} {float(e.y):.6f} 0.0 " + " ".join(f"{v:.9f}" for v in q)
         self._fh.write(f"{tum_stamp(result.stamp_ns)} {vals}\n")
         self.count += 1
 

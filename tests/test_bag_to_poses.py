@@ -228,7 +228,7 @@ def test_tum_file(tmp_path):
     text = (tmp_path / "p.tum").read_text().splitlines()[1].split()[0]
     assert text == batch.tum_stamp(posed[0].stamp_ns) == "1.400000007"  # exact ns, not float-rounded
     np.testing.assert_allclose(stamps, [r.stamp_ns * 1e-9 for r in posed])
-    np.testing.assert_allclose(xyz[:, :2], [[r.estimate.x, r.estimate.y] for r in posed], rtol=1e-8)
+    np.testing.assert_allclose(xyz[:, :2], [[r.estimate.x, r.estimate.y] for r in posed], rtol=0, atol=5e-7)
     yaw = 2 * np.arctan2(wxyz[:, 3], wxyz[:, 0])
     np.testing.assert_allclose(yaw, [r.estimate.yaw for r in posed], atol=1e-8)
     np.testing.assert_allclose(np.linalg.norm(wxyz, axis=1), 1.0)
