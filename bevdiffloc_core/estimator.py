@@ -7,6 +7,7 @@ cluster of samples, with covariance, confidence and the samples themselves.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,23 +185,34 @@ class Estimator:
         return self.localize_batch(f.unsqueeze(0), num_samples, steps, seed)[0]
 
     def sample_codes(self, features, num_samples: int = 8, steps: int = 10,
-                     seed: int | None = None) -> torch.Tensor:
+                     seed: int | Sequence[int] | None = None) -> torch.Tensor:
         """Raw DDIM samples: features (B, T, D) -> pose codes (B, S, T, 4) float32 (CPU)."""
         f = torch.as_tensor(features, dtype=torch.float32).to(self.device)
         t, d = self.config.tuple_size, self.config.feature_dim
         if f.dim() != 3 or f.shape[1:] != (t, d):
             raise ValueError(f"features must be (B, {t}, {d}) for this checkpoint, got {tuple(f.shape)}")
-        gen = self._generator if seed is None else torch.Generator(device=self.device).manual_seed(int(seed))
+        noise = None
+        if seed is not None:
+            # one generator per tuple: a tuple's samples do not depend on which tuples share its batch,
+            # so localize_batch(F, seed=s)[b] == localize(F[b], seed=s) (node, batch tool, evaluation)
+            seeds = [int(seed)] * f.shape[0] if np.ndim(seed) == 0 else [int(v) for v in seed]
+            if len(seeds) != f.shape[0]:
+                raise ValueError(f"seed must be an int or one int per tuple ({f.shape[0]}), got {len(seeds)}")
+            shape = (int(num_samples), t, self.config.pose_dim)
+            noise = torch.stack([torch.randn(shape, generator=torch.Generator().manual_seed(v))
+                                 for v in seeds])
         with torch.inference_mode():
-            codes = self.net.sample(f, num_samples, steps, generator=gen, clip_range=self.clip_range)
+            codes = self.net.sample(f, num_samples, steps, generator=self._generator,
+                                    clip_range=self.clip_range, noise=noise)
         return codes.float().cpu()
 
     def localize_batch(self, features, num_samples: int = 8, steps: int = 10,
-                       seed: int | None = None) -> list[PoseEstimate]:
+                       seed: int | Sequence[int] | None = None) -> list[PoseEstimate]:
         """Features (B, T, D) -> B estimates; B x S chains share one denoiser pass per DDIM step.
 
         seed None: draw from the estimator's own generator (seeded at construction, so a run is
-        reproducible); an int: a fresh generator with that seed (same input -> same output).
+        reproducible); an int: every tuple's starting noise from a fresh generator with that seed (same
+        tuple -> same output, whatever else is in the batch); a sequence: one seed per tuple.
         """
         codes = self.sample_codes(features, num_samples, steps, seed)
         poses = self.codec.decode(codes[:, :, -1].double().numpy())  # newest frame, (B, S, 3)

@@ -113,7 +113,15 @@ def test_localize_is_seeded_and_batch_matches_single(est):
     assert np.all(np.linalg.eigvalsh(a.covariance) > 0)
     two = est.localize_batch(torch.stack([f, f.flip(0)]), num_samples=8, seed=4)
     assert len(two) == 2
-    np.testing.assert_allclose(two[0].samples, a.samples, atol=1e-6)  # item 0 draws the same noise
+    np.testing.assert_allclose(two[0].samples, a.samples, atol=1e-6)
+    # every tuple of a batch gets the result it gets alone: batch composition never changes a pose
+    g = f.flip(0)
+    alone = est.localize(g, num_samples=8, steps=10, seed=4)
+    np.testing.assert_allclose(two[1].samples, alone.samples, atol=1e-5)
+    mixed = est.localize_batch(torch.stack([g, f]), num_samples=8, seed=[4, 5])
+    np.testing.assert_allclose(mixed[1].samples, c.samples, atol=1e-5)
+    with pytest.raises(ValueError, match="one int per tuple"):
+        est.localize_batch(torch.stack([f, g]), seed=[1, 2, 3])
     with pytest.raises(ValueError, match=r"features must be \(B, 3, 16\)"):
         est.localize_batch(torch.zeros(1, 2, 16))
     with pytest.raises(ValueError, match="localize expects features"):

@@ -138,13 +138,15 @@ class BEVDiffLoc(nn.Module):
     @torch.no_grad()
     def sample(self, features: torch.Tensor, num_samples: int = 8, steps: int = 10,
                generator: torch.Generator | None = None,
-               clip_range: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+               clip_range: tuple[torch.Tensor, torch.Tensor] | None = None,
+               noise: torch.Tensor | None = None) -> torch.Tensor:
         """DDIM sampling (Eq. 6, eta = 0, trailing steps) of S pose-code tuples per feature tuple.
 
         features (B, T, D) -> x_0 (B, S, T, P), the x_0 estimate of the last network call. All B x S
         chains go through the denoiser in one batch per step; the feature part of the tokens is
         computed once. Noise t_K ~ N(0, I) from ``generator`` (float32, on the features' device).
         clip_range: (lo, hi) per pose-code dimension, see :meth:`DDIMScheduler.step`.
+        noise: optional t_K (B, S, T, P) to start from instead of drawing it from ``generator``.
         """
         b, t, _ = features.shape
         s = int(num_samples)
@@ -153,8 +155,14 @@ class BEVDiffLoc(nn.Module):
         sched = self.scheduler
         sched.set_timesteps(steps)
         cond = self.denoiser.condition(features).repeat_interleave(s, dim=0)  # (B S, T, d)
-        x = torch.randn((b * s, t, self.config.pose_dim), generator=generator, device=features.device,
-                        dtype=torch.float32)
+        if noise is not None:
+            if tuple(noise.shape) != (b, s, t, self.config.pose_dim):
+                raise ValueError(f"noise must be (B, S, T, P) = {(b, s, t, self.config.pose_dim)}, "
+                                 f"got {tuple(noise.shape)}")
+            x = noise.reshape(b * s, t, -1).to(device=features.device, dtype=torch.float32)
+        else:
+            x = torch.randn((b * s, t, self.config.pose_dim), generator=generator, device=features.device,
+                            dtype=torch.float32)
         ks = sched.timesteps.tolist()
         step_emb = self.denoiser.step_embedding(torch.tensor(ks, device=features.device))  # (n, 1, d)
         for i, k in enumerate(ks):
