@@ -2,7 +2,7 @@
 # with other work: about an hour of training, resumable (run the same command again after a stop).
 #   train --config config/train_small.yaml
 # The paper's recipe (AdamW 5e-4, wd 0.01, warm-up then cosine, batch 16, clip 1.0) on a shorter
-# schedule: 45 epochs of 1,600 tuples drawn afresh from the ~5,400 training tuples.
+# schedule: 50 epochs of 1,600 tuples drawn afresh from the ~5,400 training tuples.
 train_bags:
   - data/synth/train_00
   - data/synth/train_01
@@ -20,7 +20,7 @@ model:
   num_rotations: 1
 mfa: true
 spacing: 2
-epochs: 45
+epochs: 50
 tuples_per_epoch: 1600
 batch_size: 16
 lr: 5.0e-4

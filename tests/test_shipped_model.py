@@ -1,0 +1,58 @@
+"""The shipped checkpoint still localises the committed sample bag.
+
+`bevdiffloc_core/models/bevdiffloc_small_synth.pt` (trained with `config/train_small.yaml`, report in
+`docs/results/synth_small/`) on `bags/sample_test` (150 scans of the benchmark's test_00) through the
+batch path (Estimator, past-only tuples i-4, i-2, i, 8 samples, 10 DDIM steps, seed 0). A change to
+the simulator, the BEV, the model or the sampler that breaks localisation fails here.
+
+Thresholds. SR: the SR measured on this bag when the checkpoint was committed minus 5 points, or
+80 %, whichever is lower. The committed checkpoint is under-trained (CPU budget, see the report):
+it measured SR 0.0 % here, so the SR bound is vacuous (-5 %); the test therefore also bounds the
+median position error at 1.5 x the measured 37.3 m (56 m) and the median yaw error at 2 x the
+measured 6.3 deg (12.6 deg); a barely trained network (600 steps) scored 640 m / 56 deg (mean)
+here. Raise the *_MEASURED values whenever a better checkpoint is committed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "bags" / "sample_test"
+# measured when the checkpoint was committed (docs/results/synth_small/report.md, "Sample bag")
+SR_MEASURED = 0.0  # percent
+MEDIAN_T_MEASURED = 37.27  # metres
+MEDIAN_Y_MEASURED = 6.31  # degrees
+SR_THRESHOLD = min(SR_MEASURED - 5.0, 80.0)
+
+
+@pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file() or not SAMPLE.is_dir(), reason="shipped files missing")
+def test_shipped_checkpoint_localises_the_sample_bag():
+    import torch
+
+    from bevdiffloc_core.bags import BagReader
+    from bevdiffloc_core.batch import BatchOptions, localize_frames
+    from bevdiffloc_core.estimator import Estimator
+    from bevdiffloc_core.evaluate import pose_errors, summarise
+
+    torch.manual_seed(0)
+    est = Estimator.from_checkpoint(None, threads=2)
+    assert est.map_info.get("dataset") == "bevdiffloc-synth"
+    with BagReader(SAMPLE) as reader:
+        rows = [r for r in localize_frames(est, reader, BatchOptions(batch_size=50, seed=0)) if r.ok]
+    assert len(rows) == 146  # 150 scans, the first 4 have no past tuple
+    pred = np.array([[r.estimate.x, r.estimate.y, r.estimate.yaw] for r in rows])
+    gt = np.stack([r.gt for r in rows])
+    s = summarise(*pose_errors(pred, gt))
+    assert s.sr >= SR_THRESHOLD, f"SR {s.sr:.1f} % < {SR_THRESHOLD} % (measured {SR_MEASURED} %)"
+    assert s.median_t <= 1.5 * MEDIAN_T_MEASURED, (
+        f"median e_t {s.median_t:.1f} m (measured {MEDIAN_T_MEASURED})"
+    )
+    assert s.median_y <= 2.0 * MEDIAN_Y_MEASURED, (
+        f"median e_y {s.median_y:.1f} deg (measured {MEDIAN_Y_MEASURED})"
+    )
