@@ -9,10 +9,12 @@ carries the scan's stamp), computed from the past-only tuple of scans at ``t, t 
 full, after a gap and when stamps jump back). Parameters: ``params.LocalizerParams`` (validated
 at start and for every ``ros2 param set``; read-only ones are fixed at start).
 
-Threads: the subscription only stores the newest message (raw bytes, not even deserialised) and
-wakes a worker thread; the worker decodes, encodes and localises the newest scan. When inference
-is slower than the input, older unprocessed scans are replaced (``skipped``, never decoded or
-encoded): the queue never grows. A later tuple that wants a skipped scan uses its nearest neighbour
+Threads: the subscription only stores the message (raw bytes, not even deserialised) in a queue
+of at most ``MAX_PENDING`` (2) scans and wakes a worker thread; the worker decodes, encodes and
+localises them in stamp order. Two slots absorb delivery jitter (two scans arriving within one
+inference time) without losing either; when inference is slower than the input for longer, the
+oldest unprocessed scan is dropped (``skipped``, never decoded or encoded): the queue never grows.
+A later tuple that wants a skipped scan uses its nearest neighbour
 within ``tuple_fallback_tolerance`` (``substituted``); every other pose comes from exactly the tuple
 the offline tools use. Bad input (an undecodable message, an empty, all-NaN or oversized
 cloud, a missing coordinate field, an inconsistent point_step, stamps going backwards) gives a
@@ -31,6 +33,7 @@ inflated covariance and a warning. TF is not broadcast (tf2 is not on PyPI); see
 from __future__ import annotations
 
 import argparse
+import collections
 import sys
 import threading
 import time
@@ -60,6 +63,7 @@ from bevdiffloc_ros.pipeline import (
 __all__ = ["LocalizerNode", "main"]
 
 NODE_NAME = "localizer"
+MAX_PENDING = 2  # scans waiting for the worker; more: the oldest is skipped
 
 
 @dataclass
@@ -107,7 +111,7 @@ class LocalizerNode(Node):
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._pending: tuple[bytes, float] | None = None
+        self._pending: collections.deque[tuple[bytes, float]] = collections.deque()
         self._request: _Request | None = None
         self.frames_in = 0
         self.frames_out = 0
@@ -201,9 +205,10 @@ class LocalizerNode(Node):
         with self._lock:
             self.frames_in += 1
             self._last_input = now
-            if self._pending is not None:
+            if len(self._pending) >= MAX_PENDING:
+                self._pending.popleft()
                 self.skipped += 1
-            self._pending = (raw, now)
+            self._pending.append((raw, now))
         self._wake.set()
 
     def _work(self) -> None:
@@ -211,8 +216,9 @@ class LocalizerNode(Node):
             if not self._wake.wait(timeout=0.1):
                 continue
             with self._lock:
-                item, self._pending = self._pending, None
-                self._wake.clear()
+                item = self._pending.popleft() if self._pending else None
+                if not self._pending:
+                    self._wake.clear()
             if item is not None:
                 try:
                     self._handle(*item)
