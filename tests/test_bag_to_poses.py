@@ -423,7 +423,7 @@ def test_cli_two_bags_real_estimator(tmp_path, tiny_checkpoint, capsys):
     a = write_bag(tmp_path / "a", make_frames(11, broken={7: "empty"}))
     b = write_bag(tmp_path / "b", make_frames(6, with_gt=False), storage="sqlite3")
     out = tmp_path / "out"
-    argv = [a, b, "--out", out, "--checkpoint", tiny_checkpoint, "--batch-size", 1, "--threads", 1,
+    argv = [a, b, "--out", out, "--checkpoint", tiny_checkpoint, "--batch-size", 3, "--threads", 1,
             "--seed", 4, "--no-progress"]
     rc, text, _ = run_cli(argv, capsys)
     assert rc == 0
@@ -433,7 +433,7 @@ def test_cli_two_bags_real_estimator(tmp_path, tiny_checkpoint, capsys):
     assert "SR " in text and "over 5 scans" in text  # the metrics of bag a
     rows = read_csv(out / "a" / "poses.csv")
     assert [int(r["index"]) for r in rows] == list(range(11))
-    # at batch 1 every pose is exactly Estimator.localize on the tuple (i-4, i-2, i) with the seed
+    # batched, every pose is Estimator.localize on the tuple (i-4, i-2, i) with the seed
     est = Estimator.from_checkpoint(tiny_checkpoint)
     frames = make_frames(11)
     feats = est.encode_batch([f.points for f in frames])
@@ -630,9 +630,9 @@ def test_sample_bag_round_trip(tmp_path, sample_checkpoint, capsys):
     assert summary["metrics"]["frames"] == n - 4
     assert (out / "sample_test" / "trajectory_yaw_error.png").stat().st_size > 0
 
-    # poses equal the Estimator's on the same tuples with the same seed (batch 1, first 14 scans)
+    # poses equal the Estimator's on the same tuples with the same seed, batched (first 14 scans)
     est = Estimator.from_checkpoint(sample_checkpoint)
-    some = list(localize_frames(est, frames[:14], BatchOptions(batch_size=1, seed=3)))
+    some = list(localize_frames(est, frames[:14], BatchOptions(batch_size=4, seed=3)))
     feats = est.encode_batch([f.points for f in frames[:14]])
     for r in some[4:]:
         ref = est.localize(feats[list(r.tuple)], num_samples=8, steps=10, seed=3)
