@@ -25,7 +25,8 @@ def _executables() -> list[str]:
     """Executable names declared in setup.py's EXECUTABLES dict (parsed, not imported)."""
     tree = ast.parse((ROOT / "setup.py").read_text())
     for node in ast.walk(tree):
-        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "EXECUTABLES" for t in node.targets):
+        targets = getattr(node, "targets", [])
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "EXECUTABLES" for t in targets):
             return [k.value for k in node.value.keys]
     raise RuntimeError("setup.py has no EXECUTABLES dict")
 
