@@ -124,6 +124,7 @@ class Estimator:
         self.r_xy, self.r_yaw = float(r_xy), float(r_yaw)
         self.cov_floor = np.diag([cov_floor_xy ** 2, cov_floor_xy ** 2, cov_floor_yaw ** 2])
         self._generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.clip_range = self._clip_range()
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: str | torch.device = "cpu",
@@ -228,10 +229,10 @@ class Estimator:
                             confidence=float(members.sum()) / len(samples), samples=samples,
                             in_bounds=self.in_bounds(x, y))
 
-    @property
-    def clip_range(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+    def _clip_range(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """(lo, hi) of the pose code inside the trained area (``map_info['bounds']``), cos/sin in
-        [-1, 1]: DDIM's x0 estimates are clamped to it (None when the checkpoint has no bounds)."""
+        [-1, 1]: DDIM's x0 estimates are clamped to it (None when the checkpoint has no bounds).
+        Computed once at construction (``self.clip_range``), not per call."""
         b = self.map_info.get("bounds")
         if not b:
             return None

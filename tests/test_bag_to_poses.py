@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,7 @@ import yaml
 from bevdiffloc_core import batch
 from bevdiffloc_core.bags import BagReader, BagWriter, Frame
 from bevdiffloc_core.batch import BatchOptions, localize_frames
+from bevdiffloc_core.estimator import PoseEstimate
 from bevdiffloc_core.geometry import se3_from_pose2d
 
 torch.set_num_threads(1)
@@ -29,17 +29,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 # --------------------------------------------------------------------------- fixtures and helpers
-
-
-@dataclass
-class FakePose:
-    x: float
-    y: float
-    yaw: float
-    covariance: np.ndarray
-    confidence: float
-    samples: np.ndarray
-    in_bounds: bool
 
 
 class ArithmeticEstimator:
@@ -71,7 +60,7 @@ class ArithmeticEstimator:
         for f in features:
             x, y, yaw = self.pose_of(f)
             cov = np.diag([0.1, 0.2, 0.01]) + 0.01
-            out.append(FakePose(x, y, yaw, cov, 0.75, np.zeros((num_samples, 3)), True))
+            out.append(PoseEstimate(x, y, yaw, cov, 0.75, np.zeros((num_samples, 3)), True))
         return out
 
 
@@ -449,7 +438,7 @@ def test_cli_two_bags_real_estimator(tmp_path, tiny_checkpoint, capsys):
 
     def result(r: dict) -> batch.ScanResult:
         cov = np.array([float(r[n]) for n in names]).reshape(3, 3)
-        est = FakePose(float(r["x"]), float(r["y"]), float(r["yaw"]), cov, float(r["confidence"]),
+        est = PoseEstimate(float(r["x"]), float(r["y"]), float(r["yaw"]), cov, float(r["confidence"]),
                        np.zeros((8, 3)), r["in_bounds"] == "1")
         return batch.ScanResult(int(r["index"]), int(r["stamp_ns"]), "ok", estimate=est)
 
