@@ -640,6 +640,9 @@ def process_bag(
     partial = out_root / f".{name}.partial"
     settings = {**asdict(opt), "pose_topic": pose_topic, "points_topic": points_topic}
     settings["checkpoint"] = checkpoint
+    precision = getattr(estimator, "precision", "float32")
+    if precision != "float32":  # float32 outputs keep the settings they were written with
+        settings["precision"] = precision
     if checkpoint is not None and Path(checkpoint).is_file():  # a retrained model at the same path
         settings["checkpoint_sha256"] = _sha256(Path(checkpoint))
     if final.exists():

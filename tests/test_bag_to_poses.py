@@ -489,6 +489,10 @@ def test_cli_batched_run_matches_row_count_and_rerun_skips(tmp_path, tiny_checkp
     assert rc == 2 and "--overwrite" in err
     rc, text, _ = run_cli([*argv, "--overwrite"], capsys)
     assert rc == 0 and "seq: 20 scans, 11 poses" in text and "skipped" not in text
+    rc, _, err = run_cli([*argv, "--precision", "bfloat16"], capsys)  # other precision: not "complete"
+    assert rc == 2 and "--overwrite" in err
+    rc, text, _ = run_cli([*argv, "--precision", "bfloat16", "--overwrite"], capsys)
+    assert rc == 0 and "seq: 20 scans, 11 poses" in text
 
 
 def _raw_bag(path: Path, topics: dict[str, str]) -> Path:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -315,4 +316,13 @@ def test_evaluate_cli(tmp_path):
         "calibration.png",
     ):
         assert (out / name).read_bytes()[:8] == PNG
+    assert json.loads((out / "summary.json").read_text())["precision"] == "float32"
+    out16 = tmp_path / "eval_bf16"
+    args16 = ["--checkpoint", str(ckpt), "--bags", bags[1], "--out", str(out16), "--samples", "2",
+              "--steps", "2", "--no-progress", "--threads", "1", "--precision", "bfloat16"]
+    assert cli.main(args16) == 0
+    rows16 = ev.read_frame_csv(out16 / "frames.csv")
+    assert [r["index"] for r in rows16] == [r["index"] for r in rows]
+    assert json.loads((out16 / "summary.json").read_text())["precision"] == "bfloat16"
+    assert "bfloat16" in (out16 / "evaluation.md").read_text()
     assert cli.main(["--checkpoint", str(tmp_path / "missing.pt"), "--bags", bags[1], "--out", str(out)]) == 2

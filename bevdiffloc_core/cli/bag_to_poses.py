@@ -48,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+                   help="inference precision (default float32; bfloat16: faster on CPUs with AMX)")
     p.add_argument("--overwrite", action="store_true", help="replace outputs made with other settings")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -75,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = Path(args.checkpoint) if args.checkpoint is not None else Path(DEFAULT_CHECKPOINT)
     try:
         try:
-            estimator = Estimator.from_checkpoint(checkpoint, device=args.device, threads=args.threads)
+            estimator = Estimator.from_checkpoint(checkpoint, device=args.device, threads=args.threads,
+                                                   precision=args.precision)
         except CheckpointError:
             raise
         except (ValueError, RuntimeError) as exc:  # bad --threads, unknown or unavailable --device

@@ -47,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--every", type=int, default=1, help="evaluate every k-th frame (all frames are encoded)")
     p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+                   help="inference precision (default float32; bfloat16: see Estimator)")
     p.add_argument(
         "--retrieval-bags",
         nargs="*",
@@ -212,7 +214,7 @@ def _run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    est = Estimator.from_checkpoint(args.checkpoint, threads=args.threads)
+    est = Estimator.from_checkpoint(args.checkpoint, threads=args.threads, precision=args.precision)
     res = evaluate_bags(
         est,
         args.bags,
@@ -238,6 +240,7 @@ def _run(args) -> int:
         "samples": args.samples,
         "steps": args.steps,
         "spacing": args.spacing,
+        "precision": args.precision,
         "model_seconds": t_model,
         "methods": {},
     }
@@ -298,7 +301,8 @@ def _run(args) -> int:
     text.append(
         f"Evaluated frames: {', '.join(f'{n} {methods[args.method_name][n].frames}' for n in seqs)}; "
         f"left out (no complete tuple / ground truth, or --every): {skipped}. "
-        f"{args.samples} samples, {args.steps} DDIM steps, tuple spacing {args.spacing}.\n"
+        f"{args.samples} samples, {args.steps} DDIM steps, tuple spacing {args.spacing}, "
+        f"{args.precision}.\n"
     )
     (out / "evaluation.md").write_text("\n".join(text), encoding="utf-8")
     (out / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
