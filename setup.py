@@ -29,7 +29,9 @@ EXECUTABLES = {
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=["bevdiffloc_core", "bevdiffloc_core.*", "bevdiffloc_ros", "bevdiffloc_ros.*"]),
+    packages=find_packages(
+        include=["bevdiffloc_core", "bevdiffloc_core.*", "bevdiffloc_ros", "bevdiffloc_ros.*"]
+    ),
     package_data={"bevdiffloc_core": ["models/*.pt", "models/*.json"], "bevdiffloc_ros": ["config/*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
