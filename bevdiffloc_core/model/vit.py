@@ -164,9 +164,17 @@ class FastEncoderLayer(nn.Module):
         self.ff1 = PackedLinear(layer.linear1.weight, layer.linear1.bias, dtype)
         self.ff2 = PackedLinear(layer.linear2.weight, layer.linear2.bias, dtype)
 
+    # Sequences up to this length attend in float32 even with bfloat16 weights: for the denoiser's
+    # 3-token tuples oneDNN's float32 attention kernel is 2-4x faster than its bfloat16 one (measured
+    # on AVX512/AMX), while for the ViT's 64 tokens bfloat16 is faster.
+    FLOAT32_ATTENTION_MAX_TOKENS = 16
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, n, d = x.shape
-        qkv = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        qkv = self.qkv(self.norm1(x))
+        if n <= self.FLOAT32_ATTENTION_MAX_TOKENS:
+            qkv = qkv.float()
+        qkv = qkv.view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
         a = torch.nn.functional.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
         x = x + self.out(a.transpose(1, 2).reshape(b, n, d)).float()
         return x + self.ff2(self.ff1(self.norm2(x), gelu=True)).float()
