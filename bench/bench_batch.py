@@ -16,7 +16,8 @@ cost of the BEV image grows with the points, that of the networks does not).
 
 The CPU is shared: each figure is the best of ``--repeats`` runs, with one torch thread by default
 (with two threads on two busy cores, spinning thread pools make the figures swing several-fold).
-Run: ``python bench/bench_batch.py [--presets small paper] [--batch-sizes 1 8 32] [--threads 1]``
+Run: ``python bench/bench_batch.py [--presets small paper] [--batch-sizes 1 8 32] [--threads 1]
+[--precision float32 bfloat16]``
 (about 6 minutes on 2 cores).
 """
 
@@ -61,12 +62,12 @@ def synthetic_frames(n: int, points: int, seed: int = 0) -> list[Frame]:
     return frames
 
 
-def make_estimator(preset: str, tmp: Path, threads: int) -> Estimator:
+def make_estimator(preset: str, tmp: Path, threads: int, precision: str = "float32") -> Estimator:
     torch.manual_seed(0)
     model = BEVDiffLoc(get_preset(preset))
     path = save_checkpoint(tmp / f"{preset}.pt", model, pose_stats=PoseCodec([0.0, 0.0], [50.0, 50.0]),
                            map_info={"frame_id": "map", "origin": [0.0, 0.0, 0.0]})
-    return Estimator.from_checkpoint(path, threads=threads)
+    return Estimator.from_checkpoint(path, threads=threads, precision=precision)
 
 
 def node_like(est: Estimator, frames: list[Frame], opt: BatchOptions) -> float:
@@ -118,19 +119,22 @@ def main(argv: list[str] | None = None) -> int:
                    help="torch threads (default 1: on a shared 2-core machine 2 threads oversubscribe)")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--encode-max", type=int, default=16, help="largest encoder batch (default 16)")
+    p.add_argument("--precision", nargs="+", default=["float32"], choices=["float32", "bfloat16"],
+                   help="inference precisions to time (node-like and batched always use the same one)")
     args = p.parse_args(argv)
 
     print(f"CPU: {os.cpu_count()} cores visible, torch {torch.__version__}, {args.threads} threads, "
           f"S={args.samples}, steps={args.steps}, {args.points} points/scan")
     with tempfile.TemporaryDirectory() as tmp:
-        for preset in args.presets:
-            est = make_estimator(preset, Path(tmp), args.threads)
+        for preset, precision in [(a, b) for a in args.presets for b in args.precision]:
+            est = make_estimator(preset, Path(tmp), args.threads, precision)
             n = args.frames if preset == "small" else args.frames_paper
             frames = synthetic_frames(n, args.points)
             opt = BatchOptions(num_samples=args.samples, steps=args.steps, batch_size=1, encode_batch_size=1)
             params = sum(q.numel() for q in est.model.parameters()) / 1e6
             size = est.config.bev.size
-            print(f"\n== preset {preset} ({params:.1f} M parameters, BEV {size} px), {n} scans ==")
+            print(f"\n== preset {preset} {precision} ({params:.1f} M parameters, BEV {size} px), "
+                  f"{n} scans ==")
             batched(est, frames[:6], opt)  # warm-up (allocator, kernels)
             base = min(node_like(est, frames, opt) for _ in range(args.repeats))
             print(f"{'mode':<14}{'frames/s':>10}{'x node':>8}{'enc ms/f':>10}{'den ms/f':>10}")
