@@ -14,6 +14,7 @@ publish -> pose received. Results are printed as a table (nothing is asserted).
 
     python bench/bench_node.py                       # small and paper, float32 (+ paper bfloat16)
     python bench/bench_node.py --presets small --frames 100 --threads 2
+    python bench/bench_node.py --presets --checkpoint bevdiffloc_core/models/bevdiffloc_small_synth.pt
 """
 
 from __future__ import annotations
@@ -176,8 +177,11 @@ def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, arg
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--presets", nargs="+", default=["small", "paper"], choices=["small", "paper"])
-    p.add_argument("--bf16", nargs="*", default=["paper"], help="presets also timed in bfloat16")
+    p.add_argument("--presets", nargs="*", default=["small", "paper"], choices=["small", "paper"])
+    p.add_argument("--checkpoint", nargs="*", default=[],
+                   help="trained checkpoints to time as well (labelled by file stem), e.g. the shipped model")
+    p.add_argument("--bf16", nargs="*", default=["paper"],
+                   help="presets (or checkpoint stems) also timed in bfloat16")
     p.add_argument("--frames", type=int, default=60, help="scans per measurement")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch threads of the node")
     p.add_argument("--rate", type=float, nargs="*", default=[10.0, 20.0], help="open-loop input rates, Hz")
@@ -189,8 +193,14 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        for n, preset in enumerate(args.presets):
-            ckpt = _checkpoint(preset, tmp)
+        cases = [(preset, None) for preset in args.presets]
+        cases += [(Path(c).stem, Path(c)) for c in args.checkpoint]
+        for n, (preset, ckpt) in enumerate(cases):
+            if ckpt is None:
+                ckpt = _checkpoint(preset, tmp)
+            elif not ckpt.is_file():
+                print(f"bench_node: no checkpoint {ckpt}", file=sys.stderr)
+                return 2
             for precision in ["float32"] + (["bfloat16"] if preset in (args.bf16 or []) else []):
                 for threads in args.threads:
                     domain = 1 + (os.getpid() + 7 * n + len(rows)) % 100
