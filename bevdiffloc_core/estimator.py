@@ -19,9 +19,23 @@ from bevdiffloc_core.geometry import wrap_angle as _wrap
 from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.posecode import PoseCodec
 
-__all__ = ["Estimator", "PoseEstimate", "cluster_pose", "PRECISIONS"]
+__all__ = ["Estimator", "PoseEstimate", "cluster_pose", "PRECISIONS", "THREAD_POLICIES", "HEAVY_OP_MACS"]
 
 PRECISIONS = ("float32", "bfloat16")
+THREAD_POLICIES = ("auto", "fixed")
+# A stage whose typical operation (one conv of the first CNN layer, one transformer projection)
+# has fewer multiply-accumulates than this runs on one thread under the "auto" policy. Measured on
+# a 2-core AVX512/AMX CPU (OMP_WAIT_POLICY=PASSIVE): a second thread costs more in fork/join and
+# wake-ups than it saves below about 2e8 (the small preset's whole per-frame path, the ViT and the
+# denoiser of either preset at batch 1: 1 thread is 1.2-3.7x faster) and pays above it (the paper
+# preset's CNN: 1.8x faster on 2 threads).
+HEAVY_OP_MACS = 2.0e8
+
+
+def _set_threads(n: int | None) -> None:
+    """``torch.set_num_threads(n)`` unless n is None or already the count (changing it costs ~50 us)."""
+    if n is not None and n != torch.get_num_threads():
+        torch.set_num_threads(n)
 
 
 @dataclass
@@ -93,7 +107,15 @@ class Estimator:
 
     Args:
         model: a trained :class:`BEVDiffLoc`; meta: the checkpoint meta (``codec``, ``map_info``).
-        device: torch device; threads: ``torch.set_num_threads`` (process-wide) when given.
+        device: torch device. threads: the most CPU threads a stage may use (None: torch's default
+            at construction). thread_policy "auto" (default): each stage of a call (CNN, ViT,
+            denoiser) runs on ``threads`` threads if its typical operation is heavy (at least
+            ``HEAVY_OP_MACS`` multiply-accumulates), else on one: small matrices lose more to thread
+            fork/join than they gain. Under "auto" the estimator sets ``torch.set_num_threads``
+            before each stage and leaves it there (restoring it after every stage would cost more
+            than the choice saves at batch 1): give other torch work in the same process its own
+            count, or use "fixed": every stage on ``threads``, set once at construction (nothing is
+            set when ``threads`` is None).
         precision: "float32" or "bfloat16" (bfloat16 weights for the CNN trunk and the denoiser, see
             :meth:`BEVDiffLoc.inference_copy`; the DDIM arithmetic and the returned features stay
             float32). denoiser_precision: override for the denoiser alone (None = ``precision``).
@@ -107,14 +129,19 @@ class Estimator:
                  threads: int | None = None, precision: str = "float32", r_xy: float = 2.0,
                  r_yaw: float = float(np.deg2rad(10.0)), cov_floor_xy: float = 0.05,
                  cov_floor_yaw: float = float(np.deg2rad(0.5)), seed: int = 0,
-                 denoiser_precision: str | None = None) -> None:
+                 denoiser_precision: str | None = None, thread_policy: str = "auto") -> None:
         for p in (precision, denoiser_precision or precision):
             if p not in PRECISIONS:
                 raise ValueError(f"precision must be one of {PRECISIONS}, got {p!r}")
+        if thread_policy not in THREAD_POLICIES:
+            raise ValueError(f"thread_policy must be one of {THREAD_POLICIES}, got {thread_policy!r}")
         if threads is not None:
             if int(threads) < 1:
                 raise ValueError(f"threads must be >= 1, got {threads}")
-            torch.set_num_threads(int(threads))
+            if thread_policy == "fixed":
+                torch.set_num_threads(int(threads))
+        self.threads = int(threads) if threads is not None else torch.get_num_threads()
+        self.thread_policy = thread_policy
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.net = self.model.inference_copy(precision, denoiser_precision)
@@ -161,9 +188,32 @@ class Estimator:
                             else images, dtype=torch.float32)
         if x.dim() == 2:
             x = x.unsqueeze(0)
+        x = x.unsqueeze(1).to(self.device)
         with torch.inference_mode():
-            f = self.net.encode(x.unsqueeze(1).to(self.device))
+            self.net.check_images(x)
+            _set_threads(self.stage_threads("cnn", x.shape[0]))
+            m = self.net.mfa(x)
+            _set_threads(self.stage_threads("vit", x.shape[0]))
+            f = self.net.vit(m)
         return f.float()
+
+    def stage_threads(self, stage: str, batch: int, num_samples: int = 1) -> int | None:
+        """Threads for one network stage ("cnn", "vit", "denoiser") of a call on ``batch`` frames or
+        tuples (x ``num_samples`` for the denoiser) under the thread policy; None = leave as is
+        ("fixed" policy, or not on the CPU)."""
+        if self.thread_policy == "fixed" or self.device.type != "cpu":
+            return None
+        c = self.config
+        if stage == "cnn":
+            side = c.bev.size / 4.0  # the first residual layer's resolution (stem conv /2, max-pool /2)
+            macs = batch * c.num_rotations * side * side * c.cnn_widths[0] ** 2 * 9
+        elif stage == "vit":
+            macs = batch * c.vit_grid ** 2 * c.vit_dim * 3 * c.vit_dim
+        elif stage == "denoiser":
+            macs = batch * num_samples * c.tuple_size * c.den_dim * 3 * c.den_dim
+        else:
+            raise ValueError(f"unknown stage {stage!r}; one of cnn, vit, denoiser")
+        return self.threads if macs >= HEAVY_OP_MACS else 1
 
     def encode(self, points: np.ndarray) -> torch.Tensor:
         """One scan (N, 3) -> feature F_P (D,) float32 (cache it: each frame is encoded once)."""
@@ -202,6 +252,7 @@ class Estimator:
             shape = (int(num_samples), t, self.config.pose_dim)
             noise = torch.stack([torch.randn(shape, generator=torch.Generator().manual_seed(v))
                                  for v in seeds])
+        _set_threads(self.stage_threads("denoiser", f.shape[0], int(num_samples)))
         with torch.inference_mode():
             codes = self.net.sample(f, num_samples, steps, generator=self._generator,
                                     clip_range=self.clip_range, noise=noise)

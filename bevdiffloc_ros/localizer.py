@@ -32,6 +32,13 @@ inflated covariance and a warning. TF is not broadcast (tf2 is not on PyPI); see
 
 from __future__ import annotations
 
+import os
+
+# OpenMP threads that sleep at barriers instead of spinning, unless the user chose otherwise: on a
+# robot the node shares its cores with drivers, and spinning threads that compete for cores make
+# multi-threaded stages many times slower (measured). Must be set before torch loads OpenMP.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import argparse
 import collections
 import sys

@@ -36,7 +36,9 @@ class LocalizerParams:
     tuple_tolerance: how far a cached scan may be from a wanted stamp (< tuple_spacing).
     tuple_fallback_tolerance: when the node skipped a scan a later tuple wants, the nearest cached
     scan at most this far away stands in (counted as ``substituted``); 0 = exact tuples only.
-    device: torch device ("cpu", "cuda", "cuda:0"). threads: torch threads, 0 = torch's default.
+    device: torch device ("cpu", "cuda", "cuda:0"). threads: the most torch CPU threads a
+    stage may use, 0 = torch's default (all cores); stages too light to gain from a second thread run
+    on one (``Estimator`` thread policy "auto").
     precision: "float32" or "bfloat16" (CPU autocast). seed: sampler seed per scan (-1 = a running
     generator; a fixed seed makes the node's poses equal the offline tool's).
     min_points: scans with fewer finite points are skipped. max_points: larger clouds are skipped
@@ -170,7 +172,7 @@ DESCRIPTIONS = {
     "tuple_tolerance": "largest stamp offset of a cached scan from a wanted tuple stamp, s",
     "tuple_fallback_tolerance": "stand-in distance for a skipped tuple scan, s (0 = exact tuples only)",
     "device": "torch device: cpu, cuda, cuda:N",
-    "threads": "torch CPU threads (0 = default)",
+    "threads": "most torch CPU threads per stage (0 = all cores; light stages use one)",
     "precision": "float32 or bfloat16",
     "seed": "sampler seed per scan (-1 = running generator)",
     "min_points": "scans with fewer finite points are skipped",

@@ -179,3 +179,49 @@ def test_inference_copy_computes_the_same_function():
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())  # the original is untouched
     with pytest.raises(ValueError, match="precision"):
         model.inference_copy("int8")
+
+
+def test_thread_policy_auto_picks_one_thread_for_light_stages_and_all_for_heavy_ones():
+    from bevdiffloc_core.model import get_preset
+
+    def policy(preset: str, threads: int = 2, policy: str = "auto") -> Estimator:
+        e = Estimator.__new__(Estimator)  # stage_threads only needs the config, the policy and the device
+        e.model, e.threads, e.thread_policy, e.device = BEVDiffLoc.__new__(BEVDiffLoc), threads, policy, \
+            torch.device("cpu")
+        e.model.config = get_preset(preset)
+        return e
+
+    small, paper = policy("small"), policy("paper")
+    # measured on 2 cores: one thread is faster for every small-preset stage and for the transformers
+    # at batch 1; the paper CNN (8 rotations of 250 x 250) is faster on two
+    assert [small.stage_threads(s, 1, 8) for s in ("cnn", "vit", "denoiser")] == [1, 1, 1]
+    assert [paper.stage_threads(s, 1, 8) for s in ("cnn", "vit", "denoiser")] == [2, 1, 1]
+    assert small.stage_threads("cnn", 16) == 2 and paper.stage_threads("vit", 16) == 2
+    assert paper.stage_threads("denoiser", 32, 8) == 2
+    assert policy("paper", 1).stage_threads("cnn", 1) == 1
+    assert policy("paper", policy="fixed").stage_threads("cnn", 1) is None
+    with pytest.raises(ValueError, match="unknown stage"):
+        small.stage_threads("mfa", 1)
+
+
+def test_thread_policies_give_the_same_poses_and_fixed_leaves_the_thread_count(tmp_path):
+    path = save_checkpoint(tmp_path / "tiny.pt", tiny_model(), pose_stats=PoseCodec([0.0, 0.0], [10.0, 10.0]),
+                           map_info={"frame_id": "map"})
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        fixed = Estimator.from_checkpoint(path, thread_policy="fixed")
+        f_fixed = torch.stack([fixed.encode(scan(k)) for k in range(3)])
+        p_fixed = fixed.localize(f_fixed, 4, 3, seed=1)
+        assert torch.get_num_threads() == 2  # "fixed" with threads=None never touches the count
+        auto = Estimator.from_checkpoint(path, threads=2)  # default policy "auto"
+        assert auto.thread_policy == "auto" and auto.threads == 2
+        f_auto = torch.stack([auto.encode(scan(k)) for k in range(3)])
+        assert torch.get_num_threads() == 1  # tiny model: every stage is light -> one thread
+        p_auto = auto.localize(f_auto, 4, 3, seed=1)
+        torch.testing.assert_close(f_auto, f_fixed, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(p_auto.samples, p_fixed.samples, rtol=1e-4, atol=1e-4)
+        with pytest.raises(ValueError, match="thread_policy"):
+            Estimator.from_checkpoint(path, thread_policy="fast")
+    finally:
+        torch.set_num_threads(before)

@@ -100,12 +100,16 @@ class BEVDiffLoc(nn.Module):
         return m
 
     # ---- encoder -------------------------------------------------------------------------------
-    def encode(self, images: torch.Tensor) -> torch.Tensor:
-        """BEV images (B, 1, H, W) in [0, 1] -> F_P (B, D)."""
+    def check_images(self, images: torch.Tensor) -> None:
+        """Raise ValueError unless ``images`` is a (B, 1, H, W) batch of this model's BEV size."""
         size = self.config.bev.size
         if images.dim() != 4 or images.shape[1] != 1 or images.shape[-2:] != (size, size):
             raise ValueError(f"encode expects BEV images (B, 1, {size}, {size}) for preset "
                              f"{self.config.name!r}, got {tuple(images.shape)}")
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """BEV images (B, 1, H, W) in [0, 1] -> F_P (B, D)."""
+        self.check_images(images)
         return self.vit(self.mfa(images))
 
     # ---- denoiser ------------------------------------------------------------------------------

@@ -821,7 +821,8 @@ class Trainer:
     def _validate_local(self) -> dict:
         cfg = self.cfg
         ds = self.val_dataset
-        est = Estimator(self.model, {"codec": self.codec, "map_info": {}}, device=self.device, seed=cfg.seed)
+        est = Estimator(self.model, {"codec": self.codec, "map_info": {}}, device=self.device, seed=cfg.seed,
+                        thread_policy="fixed")  # leaves the training's thread count alone
         losses, preds, gts = [], [], []
         for start in range(0, len(ds), 32):
             items = [ds[k] for k in range(start, min(start + 32, len(ds)))]
