@@ -6,25 +6,30 @@ For each preset (random-init weights saved as a real checkpoint and loaded throu
 * **node-like**: what the live node does per scan at saturation: ``encode`` the new scan (its
   feature is cached) and ``localize`` the tuple of cached features ``(i-4, i-2, i)``, batch 1;
 * **batch B**: ``localize_frames`` with ``batch_size=B`` (``localize_batch`` of B tuples) and
-  ``encode_batch_size=min(B, 16)`` (``encode_batch`` of that many scans): the same tuples, the same
-  feature cache.
+  ``encode_batch_size=min(B, hint)`` (``encode_batch`` of that many scans; hint =
+  ``Estimator.encode_batch_hint()``, 16 for the small preset, 1 for paper, or ``--encode-max``): the
+  same tuples, the same feature cache. Both use the Estimator's default per-stage thread policy.
 
 Frames/s = scans processed / wall time (the first 2s scans only get encoded, in both). Also printed:
 the encoder alone and the denoiser alone per frame at each batch size, to show where batching
 pays. Scans are synthetic: ``--points`` points over a street-like scene within the BEV range (the
 cost of the BEV image grows with the points, that of the networks does not).
 
-The CPU is shared: each figure is the best of ``--repeats`` runs, with one torch thread by default
-(with two threads on two busy cores, spinning thread pools make the figures swing several-fold).
-Run: ``python bench/bench_batch.py [--presets small paper] [--batch-sizes 1 8 32] [--threads 1]
+Each figure is the best of ``--repeats`` runs. ``--threads`` (default: all cores) is the most
+threads a stage may use; the Estimator runs light stages on one (thread policy "auto"), and
+OpenMP threads sleep at barriers (``OMP_WAIT_POLICY=PASSIVE`` unless set), as in the node.
+Run: ``python bench/bench_batch.py [--presets small paper] [--batch-sizes 1 8 32] [--threads 2]
 [--precision float32 bfloat16]``
 (about 6 minutes on 2 cores).
 """
 
 from __future__ import annotations
 
-import argparse
 import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP
+
+import argparse
 import tempfile
 import time
 from pathlib import Path
@@ -115,10 +120,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--points", type=int, default=30000, help="points per synthetic scan")
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch threads (default 1: on a shared 2-core machine 2 threads oversubscribe)")
+    p.add_argument("--threads", type=int, default=os.cpu_count(),
+                   help="most torch threads per stage (default: all cores; light stages use one)")
     p.add_argument("--repeats", type=int, default=2)
-    p.add_argument("--encode-max", type=int, default=16, help="largest encoder batch (default 16)")
+    p.add_argument("--encode-max", type=int, default=None,
+                   help="largest encoder batch (default: Estimator.encode_batch_hint())")
     p.add_argument("--precision", nargs="+", default=["float32"], choices=["float32", "bfloat16"],
                    help="inference precisions to time (node-like and batched always use the same one)")
     args = p.parse_args(argv)
@@ -141,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
             enc1, den1 = np.min([parts(est, frames, opt) for _ in range(args.repeats)], axis=0)
             print(f"{'node-like':<14}{n / base:>10.2f}{1.0:>8.2f}{1e3 * enc1:>10.1f}{1e3 * den1:>10.1f}")
             for b in args.batch_sizes:
-                eb = min(b, args.encode_max)
+                eb = min(b, args.encode_max or est.encode_batch_hint())
                 ob = BatchOptions(num_samples=args.samples, steps=args.steps, batch_size=b,
                                   encode_batch_size=eb)
                 dt = min(batched(est, frames, ob) for _ in range(args.repeats))

@@ -105,9 +105,11 @@ class BatchOptions:
         num_samples: pose samples S per scan drawn by the denoiser, >= 1.
         steps: DDIM steps per sample, >= 1.
         batch_size: tuples per ``localize_batch`` call, >= 1 (the denoiser: where batching pays).
-        encode_batch_size: scans per ``encode_batch`` call, >= 1. Smaller than ``batch_size`` by
-            default: the encoder gains less from batching on a CPU and its activations grow with
-            the batch times the MFA rotations (about 60 MB per scan for the paper preset).
+        encode_batch_size: scans per ``encode_batch`` call, >= 1, or None (default): the estimator's
+            ``encode_batch_hint()`` (16 for the small preset, 1 for the paper preset). The encoder
+            gains less from batching on a CPU than the denoiser, and its activations grow with the
+            batch times the MFA rotations: with the paper preset (about 60 MB per scan) a batch of
+            16 was 1.2-1.6x slower per scan than one scan at a time (measured).
         seed: sampler seed, passed to ``localize_batch`` with every batch.
         min_points: scans with fewer finite points fail with ``too_few_points``, >= 1.
         tuple_size: frames per tuple (the model's; 3 for BEVDiffLoc).
@@ -117,7 +119,7 @@ class BatchOptions:
     num_samples: int = 8
     steps: int = 10
     batch_size: int = 32
-    encode_batch_size: int = 16
+    encode_batch_size: int | None = None
     seed: int = 0
     min_points: int = 100
     tuple_size: int = 3
@@ -126,6 +128,8 @@ class BatchOptions:
         for name in ("spacing", "num_samples", "steps", "batch_size", "encode_batch_size", "min_points",
                      "tuple_size"):
             value = getattr(self, name)
+            if value is None and name == "encode_batch_size":
+                continue
             if isinstance(value, bool) or int(value) != value or value < 1:
                 raise BatchError(f"BatchOptions.{name} must be an integer >= 1, got {value!r}")
 
@@ -206,6 +210,10 @@ def localize_frames(
     import torch
 
     opt = options or BatchOptions()
+    encode_batch_size = opt.encode_batch_size
+    if encode_batch_size is None:
+        hint = getattr(estimator, "encode_batch_hint", None)
+        encode_batch_size = int(hint()) if callable(hint) else 16
     span = (opt.tuple_size - 1) * opt.spacing
     features: dict[int, Any] = {}  # frame index -> (D,) feature, for valid encoded frames
     failed: dict[int, str] = {}  # frame index -> own failure reason, for recent frames
@@ -291,7 +299,7 @@ def localize_frames(
             else:
                 row.tuple = members
                 waiting.append((row, members))
-        if len(to_encode) >= opt.encode_batch_size:
+        if len(to_encode) >= encode_batch_size:
             encode()
             localize(all_ready=False)
         prune(i + 1)
@@ -638,7 +646,10 @@ def process_bag(
     name = output_name(bag)
     final = out_root / name
     partial = out_root / f".{name}.partial"
-    settings = {**asdict(opt), "pose_topic": pose_topic, "points_topic": points_topic}
+    # batch sizes are not settings: they do not change a single pose (tested), only the speed
+    speed_only = ("batch_size", "encode_batch_size")
+    settings = {k: v for k, v in asdict(opt).items() if k not in speed_only}
+    settings.update(pose_topic=pose_topic, points_topic=points_topic)
     settings["checkpoint"] = checkpoint
     precision = getattr(estimator, "precision", "float32")
     if precision != "float32":  # float32 outputs keep the settings they were written with
@@ -647,7 +658,8 @@ def process_bag(
         settings["checkpoint_sha256"] = _sha256(Path(checkpoint))
     if final.exists():
         old = _read_summary(final)
-        same = old is not None and old.get("settings") == settings and old.get("bag") == str(bag)
+        old_settings = {k: v for k, v in (old or {}).get("settings", {}).items() if k not in speed_only}
+        same = old is not None and old_settings == settings and old.get("bag") == str(bag)
         if same and not overwrite:
             summary = BagSummary(**{k: v for k, v in old.items() if k in BagSummary.__dataclass_fields__})
             summary.skipped = True

@@ -197,6 +197,17 @@ class Estimator:
             f = self.net.vit(m)
         return f.float()
 
+    ENCODE_BATCH_BYTES = 32 * 2 ** 20
+
+    def encode_batch_hint(self, max_batch: int = 16) -> int:
+        """Scans per ``encode_batch`` call for offline work: as many as keep the first CNN layer's
+        float32 activations (scans x N_R rotations x stem channels x (size / 2)^2) within 32 MiB,
+        between 1 and ``max_batch``: 16 for the small preset, 1 for the paper preset (whose batched
+        encoder was slower per scan than one scan at a time, measured)."""
+        c = self.config
+        per_scan = c.num_rotations * c.cnn_stem * (c.bev.size / 2.0) ** 2 * 4
+        return int(max(1, min(max_batch, self.ENCODE_BATCH_BYTES // per_scan)))
+
     def stage_threads(self, stage: str, batch: int, num_samples: int = 1) -> int | None:
         """Threads for one network stage ("cnn", "vit", "denoiser") of a call on ``batch`` frames or
         tuples (x ``num_samples`` for the denoiser) under the thread policy; None = leave as is

@@ -15,7 +15,7 @@
     tuple_tolerance: 0.05           # s a cached scan may be off a wanted stamp
     tuple_fallback_tolerance: 0.1   # s a stand-in may be off when the wanted scan was skipped; 0 = off
     device: cpu                     # cpu, cuda, cuda:0
-    threads: 0                      # torch CPU threads, 0 = torch's default
+    threads: 0                      # most torch CPU threads per stage, 0 = all cores (light stages use 1)
     precision: float32              # float32 or bfloat16
     seed: 0                         # sampler seed per scan; -1 = running generator
     min_points: 100                 # fewer finite points: scan skipped

@@ -141,6 +141,15 @@ def test_batch_size_changes_nothing_and_batches_are_used():
         assert sum(est.encode_sizes) == 22  # every valid frame encoded exactly once (feature cache)
         assert sum(est.localize_sizes) == sum(r.ok for r in rows)
     assert results[1] == results[3] == results[8] == results[64]
+    # encode_batch_size None: the estimator's hint (16 when it has none)
+    est = ArithmeticEstimator()
+    list(localize_frames(est, frames, BatchOptions(batch_size=8)))
+    assert max(est.encode_sizes) == 16
+    est = ArithmeticEstimator()
+    est.encode_batch_hint = lambda: 4
+    rows = list(localize_frames(est, frames, BatchOptions(batch_size=8)))
+    assert max(est.encode_sizes) == 4
+    assert [(r.index, r.reason, None if r.estimate is None else r.estimate.x) for r in rows] == results[1]
 
 
 def test_stream_order_and_bounded_memory():

@@ -202,6 +202,8 @@ def test_thread_policy_auto_picks_one_thread_for_light_stages_and_all_for_heavy_
     assert policy("paper", policy="fixed").stage_threads("cnn", 1) is None
     with pytest.raises(ValueError, match="unknown stage"):
         small.stage_threads("mfa", 1)
+    # offline encoder batches: 16 small-preset scans, but paper-preset scans one at a time
+    assert small.encode_batch_hint() == 16 and paper.encode_batch_hint() == 1
 
 
 def test_thread_policies_give_the_same_poses_and_fixed_leaves_the_thread_count(tmp_path):

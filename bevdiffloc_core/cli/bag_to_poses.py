@@ -38,8 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=10, help="DDIM steps (default 10)")
     p.add_argument("--batch-size", type=int, default=32, help="tuples per denoiser call (default 32)")
     p.add_argument(
-        "--encode-batch-size", type=int, default=16,
-        help="scans per encoder call (default 16; about 60 MB of memory per scan with the paper preset)",
+        "--encode-batch-size", type=int, default=None,
+        help="scans per encoder call (default: the model's hint, 16 for the small preset, 1 for paper)",
     )
     p.add_argument(
         "--spacing", type=int, default=2, help="frames between tuple frames: tuple i-2s, i-s, i (default 2)"
