@@ -14,6 +14,10 @@ of at most ``MAX_PENDING`` (2) scans and wakes a worker thread; the worker decod
 localises them in stamp order. Two slots absorb delivery jitter (two scans arriving within one
 inference time) without losing either; when inference is slower than the input for longer, the
 oldest unprocessed scan is dropped (``skipped``, never decoded or encoded): the queue never grows.
+With ``pipelined`` (default) the worker only decodes and encodes; a second worker denoises the
+newest ready tuple, so scan k + 1 is encoded while scan k is denoised (torch releases the GIL in
+both). A ready tuple replaced by a newer one before the denoiser took it is counted as
+``superseded`` (the scan was encoded and cached, so later tuples still use it; it got no pose).
 A later tuple that wants a skipped scan uses its nearest neighbour
 within ``tuple_fallback_tolerance`` (``substituted``); every other pose comes from exactly the tuple
 the offline tools use. Bad input (an undecodable message, an empty, all-NaN or oversized
@@ -119,6 +123,8 @@ class LocalizerNode(Node):
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._pending: collections.deque[tuple[bytes, float]] = collections.deque()
+        self._ready: tuple[Outcome, float, _Request | None] | None = None  # for the denoise worker
+        self._ready_wake = threading.Event()
         self._request: _Request | None = None
         self.frames_in = 0
         self.frames_out = 0
@@ -128,6 +134,9 @@ class LocalizerNode(Node):
         self.rejected: dict[str, int] = {}
         self.flagged = 0
         self.substituted = 0
+        self.superseded = 0
+        self.tuples_ready = 0  # tuples handed to the denoiser stage
+        self.tuples_done = 0  # of those: localised (published or rejected) or superseded
         self.resets = 0
         self.latency = LatencyStats()
         self.last_confidence = float("nan")
@@ -164,6 +173,11 @@ class LocalizerNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._worker = threading.Thread(target=self._work, name="localizer-worker", daemon=True)
         self._worker.start()
+        self._denoiser = None
+        if self.params.pipelined:
+            self._denoiser = threading.Thread(target=self._denoise_work, name="localizer-denoiser",
+                                              daemon=True)
+            self._denoiser.start()
         self.get_logger().info(
             f"listening on {self.subscription.topic_name} ({self.params.qos}), publishing "
             f"{self.pose_pub.topic_name} in frame {self.params.map_frame!r}")
@@ -233,6 +247,17 @@ class LocalizerNode(Node):
                     with self._lock:
                         self.processed += 1
 
+    def _denoise_work(self) -> None:
+        """Second stage of the pipelined node: localise the newest READY tuple, then publish."""
+        while not self._stop.is_set():
+            if not self._ready_wake.wait(timeout=0.1):
+                continue
+            with self._lock:
+                item, self._ready = self._ready, None
+                self._ready_wake.clear()
+            if item is not None:
+                self._finish(*item)
+
     def _warn_once(self, key: str, text: str) -> None:
         ok, held = self._warn.allow(key)
         if ok:
@@ -254,7 +279,7 @@ class LocalizerNode(Node):
         try:
             with self._lock:
                 processor = self.processor
-            outcome = processor.process(msg, num_samples=samples)
+            outcome = processor.prepare(msg, num_samples=samples)
         except Exception as exc:  # noqa: BLE001 - a failing scan must not stop the node
             self._count_reject("internal_error")
             self._warn_once("internal_error", f"scan at {stamp_ns_of(msg)} ns failed: {exc!r}; skipped")
@@ -269,14 +294,47 @@ class LocalizerNode(Node):
                 self._warn_once("stamp_gap", f"gap before scan {outcome.stamp_ns} ns is longer than the "
                                 "tuple span: tuple buffer reset")
         if outcome.kind == REJECTED:
-            self._count_reject(outcome.problem)
-            self._warn_once(outcome.problem, f"skipped scan at {outcome.stamp_ns} ns on "
-                            f"{self.subscription.topic_name}: {outcome.problem}: {outcome.detail}")
+            self._reject(outcome)
             return
         if outcome.kind == BUFFERING:
             self.buffering += 1
             return
-        self._publish(outcome, arrival, request)
+        with self._lock:
+            self.tuples_ready += 1
+        if self._denoiser is None:
+            self._finish(outcome, arrival, request)
+            return
+        with self._lock:
+            if self._ready is not None:  # the denoiser is still busy: the newer tuple replaces it
+                self.superseded += 1
+                self.tuples_done += 1
+            self._ready = (outcome, arrival, request)
+        self._ready_wake.set()
+
+    def _finish(self, outcome: Outcome, arrival: float, request: _Request | None) -> None:
+        """Localise a READY outcome and publish it (or count why not)."""
+        try:
+            with self._lock:
+                processor = self.processor
+            try:
+                outcome = processor.finish(outcome)
+            except Exception as exc:  # noqa: BLE001 - a failing scan must not stop the node
+                self._count_reject("internal_error")
+                self._warn_once("internal_error", f"scan at {outcome.stamp_ns} ns failed: {exc!r}; skipped")
+                return
+            self.last_outcome = outcome
+            if outcome.kind == REJECTED:
+                self._reject(outcome)
+            elif outcome.kind == POSE:
+                self._publish(outcome, arrival, request)
+        finally:
+            with self._lock:
+                self.tuples_done += 1
+
+    def _reject(self, outcome: Outcome) -> None:
+        self._count_reject(outcome.problem)
+        self._warn_once(outcome.problem, f"skipped scan at {outcome.stamp_ns} ns on "
+                        f"{self.subscription.topic_name}: {outcome.problem}: {outcome.detail}")
 
     def _count_reject(self, problem: str) -> None:
         with self._lock:
@@ -352,7 +410,8 @@ class LocalizerNode(Node):
                 "frames_in": self.frames_in, "frames_out": self.frames_out, "processed": self.processed,
                 "skipped": self.skipped,
                 "buffering": self.buffering, "rejected": dict(self.rejected), "flagged": self.flagged,
-                "resets": self.resets, "substituted": self.substituted,
+                "resets": self.resets, "substituted": self.substituted, "superseded": self.superseded,
+                "tuples_ready": self.tuples_ready, "tuples_done": self.tuples_done,
                 "latency_p50_ms": 1e3 * self.latency.percentile(50),
                 "latency_p95_ms": 1e3 * self.latency.percentile(95), "last_confidence": self.last_confidence,
             }
@@ -363,7 +422,7 @@ class LocalizerNode(Node):
         detail = f" ({', '.join(f'{k} {v}' for k, v in sorted(s['rejected'].items()))})" if rej else ""
         return (f"frames in {s['frames_in']}, out {s['frames_out']}, skipped {s['skipped']}, "
                 f"buffering {s['buffering']}, rejected {rej}{detail}, flagged {s['flagged']}, "
-                f"substituted {s['substituted']}, "
+                f"substituted {s['substituted']}, superseded {s['superseded']}, "
                 f"latency p50 {s['latency_p50_ms']:.0f} ms p95 {s['latency_p95_ms']:.0f} ms, "
                 f"last confidence {s['last_confidence']:.2f}")
 
@@ -398,12 +457,14 @@ class LocalizerNode(Node):
         self.diag_pub.publish(msg)
 
     def destroy_node(self) -> None:
-        """Stop the worker thread, then destroy the node."""
+        """Stop the worker threads, then destroy the node."""
         self._stop.set()
         self._wake.set()
-        worker = getattr(self, "_worker", None)
-        if worker is not None and worker.is_alive():
-            worker.join(timeout=10.0)
+        if hasattr(self, "_ready_wake"):
+            self._ready_wake.set()
+        for worker in (getattr(self, "_worker", None), getattr(self, "_denoiser", None)):
+            if worker is not None and worker.is_alive():
+                worker.join(timeout=10.0)
         super().destroy_node()
 
 

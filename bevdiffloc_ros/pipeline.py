@@ -25,6 +25,11 @@ rclpy message) into an :class:`Outcome`:
   by ``flag_covariance_scale``.
 
 Each processed scan is encoded exactly once; its feature is cached in the tuple buffer.
+
+:meth:`ScanProcessor.process` is :meth:`~ScanProcessor.prepare` (decode, encode, tuple: ``READY``
+with the tuple's features when one exists) followed by :meth:`~ScanProcessor.finish` (the DDIM
+samples, the pose, its covariance and flags); the node runs the two in separate threads so that
+one scan is encoded while the previous one is denoised.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ from bevdiffloc_ros.params import LocalizerParams
 
 __all__ = [
     "POSE",
+    "READY",
     "BUFFERING",
     "REJECTED",
     "Outcome",
@@ -56,6 +62,7 @@ __all__ = [
 ]
 
 POSE = "pose"
+READY = "ready"  # a tuple's features are ready for the denoiser (prepare -> finish)
 BUFFERING = "buffering"
 REJECTED = "rejected"
 
@@ -122,6 +129,7 @@ class Outcome:
     num_samples: int = 0
     exact_tuple: bool = True
     timings: dict = field(default_factory=dict)
+    features: object | None = None  # READY: the tuple's features (T, D), oldest -> newest
 
 
 class RateLimiter:
@@ -244,6 +252,11 @@ class ScanProcessor:
 
     def process(self, msg, num_samples: int | None = None) -> Outcome:
         """Decode, check, encode, cache, and localise when a tuple exists (see the module docstring)."""
+        return self.finish(self.prepare(msg, num_samples))
+
+    def prepare(self, msg, num_samples: int | None = None) -> Outcome:
+        """Decode, check, encode and cache one scan: REJECTED, BUFFERING, or READY with the tuple's
+        ``features`` and ``num_samples`` set for :meth:`finish` (only this step touches the buffer)."""
         import torch
 
         p = self.params
@@ -261,9 +274,20 @@ class ScanProcessor:
         feats = self.buffer.features()
         if feats is None:
             return out
+        out.kind, out.features = READY, torch.stack(list(feats))
         out.exact_tuple = self.buffer.last_exact
-        samples = int(num_samples or p.num_samples)
-        est = self.estimator.localize(torch.stack(list(feats)), num_samples=samples, steps=p.steps,
+        out.num_samples = int(num_samples or p.num_samples)
+        return out
+
+    def finish(self, out: Outcome) -> Outcome:
+        """Localise a READY outcome (any other is returned as it is): POSE, or REJECTED when the
+        model's pose or covariance is not finite. Safe to run in another thread than prepare."""
+        if out.kind != READY:
+            return out
+        p = self.params
+        t2 = time.perf_counter()
+        feats, out.features = out.features, None
+        est = self.estimator.localize(feats, num_samples=out.num_samples, steps=p.steps,
                                       seed=None if p.seed < 0 else p.seed)
         out.timings["localize"] = time.perf_counter() - t2
         cov3 = np.asarray(est.covariance, dtype=np.float64)
@@ -286,5 +310,5 @@ class ScanProcessor:
             out.detail = "the covariance overflowed; nothing published"
             return out
         out.kind, out.estimate, out.pose, out.covariance = POSE, est, pose, cov6
-        out.flags, out.num_samples = tuple(flags), samples
+        out.flags = tuple(flags)
         return out

@@ -30,6 +30,7 @@
     relocalize_samples: 32          # samples for the relocalize service (std_srvs/Trigger)
     relocalize_timeout: 5.0         # s the service waits for the next localised scan
     warmup: true                    # run the model once at start
+    pipelined: true                 # encode the next scan while the previous one is denoised
     diagnostics_period: 1.0         # s between /diagnostics messages
     log_period: 10.0                # s between status log lines
     warn_period: 5.0                # s between repeated warnings of one kind

@@ -349,10 +349,12 @@ class Feeder:
         before = self.node.stats()
         data = msg if isinstance(msg, bytes) else pointcloud_to_cdr(msg)
         self.pub.publish(data)
-        ok = self.graph.spin_until(
-            lambda: self.node.stats()["processed"] + self.node.stats()["skipped"]
-            > before["processed"] + before["skipped"], 30.0)
-        assert ok, "the node did not handle the message"
+        def handled() -> bool:  # taken from the queue (or skipped), and its tuple (if any) localised
+            s = self.node.stats()
+            return (s["processed"] + s["skipped"] > before["processed"] + before["skipped"]
+                    and s["tuples_done"] == s["tuples_ready"])
+
+        assert self.graph.spin_until(handled, 30.0), "the node did not handle the message"
 
 
 def _stamp(msg) -> int:
@@ -426,8 +428,9 @@ def test_skip_to_newest_never_queues_and_never_encodes_skipped_scans(running, cl
     calls = []
     original = est.encode
 
-    def counting(points):
-        calls.append(len(points))
+    def counting(points):  # 20 ms a scan: slower than the 100 Hz input even for the pipelined node,
+        calls.append(len(points))  # whose encoder stage is what takes scans from the input queue
+        time.sleep(0.02)
         return original(points)
 
     est.encode = counting
@@ -451,6 +454,50 @@ def test_skip_to_newest_never_queues_and_never_encodes_skipped_scans(running, cl
     assert arrived == 15
     assert processed + skipped == arrived and skipped >= 1
     assert len(calls) == processed  # each processed scan encoded once, skipped ones never
+
+
+def test_pipelined_denoiser_takes_the_newest_tuple_and_counts_superseded_ones(running, poses):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    graph, node, est = running
+    assert node.params.pipelined and node._denoiser is not None and node._denoiser.is_alive()
+    burst = graph.node.create_publisher(PointCloud2, "/points",
+                                        QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
+    graph.spin_until(lambda: burst.get_subscription_count() > 0, 10.0)
+    original = est.localize
+
+    def slow(*args, **kwargs):  # the denoiser stage takes 80 ms, the encoder stays fast
+        time.sleep(0.08)
+        return original(*args, **kwargs)
+
+    for _ in range(30):  # let an earlier test's last tuple finish: no new pose for 0.3 s
+        out_before = node.stats()["frames_out"]
+        graph.spin_for(0.3)
+        if node.stats()["frames_out"] == out_before:
+            break
+    est.localize = slow
+    try:
+        before = node.stats()
+        start = len(poses)
+        base = T0 + 300 * 10**9
+        stamps = [base + i * DT for i in range(16)]
+        for i, stamp in enumerate(stamps):  # 50 Hz input (stamps 0.1 s apart, like a 10 Hz bag at 5x)
+            burst.publish(pointcloud_to_cdr(_cloud(600 + i, stamp)))
+            graph.spin_for(0.02)
+        graph.spin_until(lambda: node.stats()["processed"] >= before["processed"] + 16, 20.0)
+        graph.spin_until(lambda: len(poses) > start and _stamp(poses.messages[-1]) == stamps[-1], 20.0)
+        after = node.stats()
+    finally:
+        est.localize = original
+        graph.node.destroy_publisher(burst)
+    got = [_stamp(m) for m in poses.messages[start:]]
+    assert after["processed"] - before["processed"] == 16  # encoding kept up: no input skips
+    superseded = after["superseded"] - before["superseded"]
+    assert superseded >= 1  # the slow denoiser dropped older ready tuples instead of queueing them
+    assert got[-1] == stamps[-1]  # and always went on with the newest
+    assert got == sorted(got) and set(got) <= set(stamps[4:])
+    assert len(got) + superseded == 12  # each of the 12 ready tuples: one pose, or superseded
 
 
 def test_runtime_parameter_updates_are_validated(running):
