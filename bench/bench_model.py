@@ -5,7 +5,9 @@ steps with S samples (one batched DDIM run). "before" = the reference-equivalent
 rotation resampled with grid_sample, BatchNorm unfolded, and all 3 frames of the tuple recomputed
 for each tuple. "after" = the Estimator's path: exact rot90 rotations (one 45-degree resampling),
 one batched CNN call, BatchNorm folded, channels-last, features cached per frame (one new frame per
-tuple). bfloat16 = the same with bfloat16 weights for the CNN trunk and the denoiser.
+tuple). bfloat16 = the same with bfloat16 weights for the CNN trunk and the denoiser. Each stage
+is timed on 1 thread and on ``--threads``; the per-frame figure with the Estimator's thread
+policies: "fixed" (every stage on that many threads) and "auto" (light stages on one thread).
 
 Also: bfloat16-vs-float32 agreement of the poses (trained checkpoint with --checkpoint, else
 random weights) and the training step (forward + backward + AdamW, 16 tuples = 48 images).
@@ -70,7 +72,7 @@ def load() -> str:
     return " ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
-def bench_preset(name: str, repeats: int, samples: int, steps: int) -> None:
+def bench_preset(name: str, repeats: int, samples: int, steps: int, threads: int) -> None:
     cfg = get_preset(name)
     torch.manual_seed(0)
     model = BEVDiffLoc(cfg).eval()
@@ -80,28 +82,40 @@ def bench_preset(name: str, repeats: int, samples: int, steps: int) -> None:
           f"ViT {parts['vit']:.2f} M, denoiser {parts['denoiser']:.2f} M; reference implementation: 41.2 M), "
           f"BEV {cfg.bev.size}^2, N_R {cfg.num_rotations}, S {samples}, {steps} steps")
     meta = {"codec": PoseCodec([0.0, 0.0], [50.0, 50.0]), "map_info": {}}
-    est = {p: Estimator(model, meta, precision=p) for p in ("float32", "bfloat16")}
+    est = {p: Estimator(model, meta, precision=p, threads=threads, thread_policy="fixed")
+           for p in ("float32", "bfloat16")}
     scans = [synthetic_scan(i) for i in range(3)]
     imgs = torch.as_tensor(np.stack([est["float32"].bev(p) for p in scans])).unsqueeze(1)
     img1 = imgs[:1]
     feats = est["float32"].encode_batch(scans)[None]  # (1, 3, D)
     ref = model  # the reference-style path runs on the unmodified model
+    counts = sorted({1, threads})
     rows: list[tuple[str, dict]] = []
+
+    def at(label: str, fn, n_threads: int) -> None:
+        torch.set_num_threads(n_threads)
+        rows.append((f"{label}, {n_threads} thr", timeit(fn, repeats)))
+
     with torch.inference_mode():
         rows.append(("BEV projection (1 scan)", timeit(lambda: est["float32"].bev(scans[0]), repeats)))
         ref.mfa.resample_all = True
-        rows.append(("MFA before (resample all 8, BN unfolded)", timeit(lambda: ref.mfa(img1), repeats)))
+        at("MFA before (resample all 8, BN unfolded)", lambda: ref.mfa(img1), threads)
         ref.mfa.resample_all = False
-        rows.append(("MFA exact rot90, unfolded", timeit(lambda: ref.mfa(img1), repeats)))
+        at("MFA exact rot90, unfolded", lambda: ref.mfa(img1), threads)
         for p in ("float32", "bfloat16"):
             net = est[p].net
-            rows.append((f"MFA after {p}", timeit(lambda net=net: net.mfa(img1), repeats)))
+            for c in counts:
+                at(f"MFA after {p}", lambda net=net: net.mfa(img1), c)
         fmap = model.mfa(img1)
-        rows.append(("ViT + gated pooling", timeit(lambda: est["float32"].net.vit(fmap), repeats)))
         for p in ("float32", "bfloat16"):
             net = est[p].net
-            rows.append((f"denoiser x{steps} steps, S={samples}, {p}",
-                         timeit(lambda net=net: net.sample(feats, samples, steps), repeats)))
+            for c in counts:
+                at(f"ViT + gated pooling {p}", lambda net=net: net.vit(fmap), c)
+        for p in ("float32", "bfloat16"):
+            net = est[p].net
+            for c in counts:
+                at(f"denoiser x{steps} steps, S={samples}, {p}",
+                   lambda net=net: net.sample(feats, samples, steps), c)
 
         def before():
             ref.mfa.resample_all = True
@@ -110,18 +124,22 @@ def bench_preset(name: str, repeats: int, samples: int, steps: int) -> None:
             ref.mfa.resample_all = False
             return ref.sample(f[None], samples, steps)
 
-        rows.append(("per tuple BEFORE: 3 frames recomputed, resample all, fp32", timeit(before, repeats)))
+        at("per tuple BEFORE: 3 frames recomputed, resample all, fp32", before, threads)
         for p in ("float32", "bfloat16"):
-            e = est[p]
+            for policy, c in [("fixed", c) for c in counts] + [("auto", threads)]:
+                torch.set_num_threads(threads)
+                e = Estimator(model, meta, precision=p, threads=c, thread_policy=policy)
 
-            def after(e=e):
-                f_new = e.encode(scans[2])  # the other two frames are cached
-                return e.localize(torch.stack([feats[0, 0], feats[0, 1], f_new]), samples, steps)
+                def after(e=e):
+                    f_new = e.encode(scans[2])  # the other two frames are cached
+                    return e.localize(torch.stack([feats[0, 0], feats[0, 1], f_new]), samples, steps)
 
-            rows.append((f"per new frame AFTER (cached features), {p}", timeit(after, repeats)))
-    print(f"{'stage':62s} {'min ms':>8s} {'med ms':>8s} {'cpu ms':>8s}")
+                rows.append((f"per new frame AFTER (cached features), {p}, {policy} {c} thr",
+                             timeit(after, repeats)))
+    torch.set_num_threads(threads)
+    print(f"{'stage':66s} {'min ms':>8s} {'med ms':>8s} {'cpu ms':>8s}")
     for label, r in rows:
-        print(f"{label:62s} {fmt(r)}")
+        print(f"{label:66s} {fmt(r)}")
     print(f"load average now: {load()}")
 
 
@@ -212,7 +230,8 @@ def main(argv=None) -> int:
     ap.add_argument("--presets", nargs="*", default=["small", "paper"], choices=["small", "paper"],
                     help="presets to time (none: skip)")
     ap.add_argument("--repeats", type=int, default=7, help="timed runs per figure (after one warm-up)")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads (the target machine has 2 cores)")
+    ap.add_argument("--threads", type=int, default=2,
+                    help="most torch threads (2-core target machine); stages are timed at 1 and at this")
     ap.add_argument("--samples", type=int, default=8, help="S, DDIM samples per tuple")
     ap.add_argument("--steps", type=int, default=10, help="DDIM steps")
     ap.add_argument("--checkpoint", default=None, help="trained checkpoint for the bfloat16 accuracy check")
@@ -226,7 +245,7 @@ def main(argv=None) -> int:
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, load average {load()} "
           f"(other jobs share this machine: wall figures include their load)")
     for name in args.presets:
-        bench_preset(name, args.repeats, args.samples, args.steps)
+        bench_preset(name, args.repeats, args.samples, args.steps, args.threads)
     bf16_agreement(args.checkpoint, args.samples, args.steps, args.tuples, args.bag)
     for name in args.train_step:
         train_step(name, max(3, args.repeats // 2))

@@ -7,7 +7,10 @@ venv's), with the shared-memory transport on an isolated domain, and this script
 * saturated (closed loop): the next scan is published as soon as the previous one's pose arrives, so
   the node never idles and never skips: frames/s = the node's maximum sustained rate;
 * open loop at the sensor rate (``--rate`` Hz, default 10 and 20): frames in/out, skips (scans
-  replaced before processing) and the share of localisable scans that got a pose.
+  replaced before processing), superseded tuples (encoded, but replaced before the denoiser took
+  them; pipelined node) and the share of localisable scans that got a pose. The closed loop cannot
+  show what pipelining gains (there is never a second scan to encode while one is denoised); the
+  open loop at the sensor rate can.
 
 Latency is the node's own arrival -> publish time (p50/p95 from /diagnostics) and, measured here,
 publish -> pose received. Results are printed as a table (nothing is asserted).
@@ -108,16 +111,17 @@ class Feeder:
 
 
 def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, args, domain: int,
-              log: Path) -> dict:
+              log: Path, pipelined: bool = True) -> dict:
     from bevdiffloc_core.pointcloud import make_pointcloud2, pointcloud_to_cdr
 
     feeder = Feeder(domain)
     cmd, _ = executable("localizer")
     params = [f"checkpoint:={ckpt}", f"threads:={threads}", f"precision:={precision}",
+              f"pipelined:={'true' if pipelined else 'false'}",
               "diagnostics_period:=0.1", "confidence_threshold:=0.0", "log_period:=1000.0"]
     loc = start_process(cmd + ["--ros-args"] + sum((["-p", p] for p in params), []), env=ros_env(domain),
                         log_path=log)
-    result = {"preset": preset, "precision": precision, "threads": threads}
+    result = {"preset": preset, "precision": precision, "threads": threads, "pipelined": pipelined}
     try:
         if not feeder.spin_until(lambda: loc.poll() is not None or (
                 feeder.pub.get_subscription_count() > 0 and feeder.node.count_publishers("/pose") > 0), 180):
@@ -166,9 +170,10 @@ def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, arg
             posable = len(clouds) - round(0.4 * rate)
             got = len(feeder.received) - got_before
             skipped = int(feeder.diag.get("skipped", 0)) - int(before.get("skipped", 0))
+            superseded = int(feeder.diag.get("superseded", 0)) - int(before.get("superseded", 0))
             frames_in = int(feeder.diag.get("frames_in", 0)) - int(before.get("frames_in", 0))
             result[f"open_{rate:g}hz"] = (f"in {frames_in}/{len(clouds)}, out {got}/{posable}, "
-                                          f"skipped {skipped}")
+                                          f"skipped {skipped}, superseded {superseded}")
     finally:
         stop_process(loc)
         feeder.close()
@@ -183,7 +188,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bf16", nargs="*", default=["paper"],
                    help="presets (or checkpoint stems) also timed in bfloat16")
     p.add_argument("--frames", type=int, default=60, help="scans per measurement")
-    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch threads of the node")
+    p.add_argument("--threads", type=int, nargs="+", default=[0, 1],
+                   help="the node's threads parameter (0 = all cores, light stages on one)")
+    p.add_argument("--pipelined", nargs="+", default=["true", "false"], choices=["true", "false"],
+                   help="the node's pipelined parameter (encode and denoise in two threads)")
     p.add_argument("--rate", type=float, nargs="*", default=[10.0, 20.0], help="open-loop input rates, Hz")
     p.add_argument("--bag", default=str(REPO_ROOT / "bags" / "sample_test"))
     args = p.parse_args(argv)
@@ -202,16 +210,17 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"bench_node: no checkpoint {ckpt}", file=sys.stderr)
                 return 2
             for precision in ["float32"] + (["bfloat16"] if preset in (args.bf16 or []) else []):
-                for threads in args.threads:
+                for threads, pipe in [(t, q == "true") for t in args.threads for q in args.pipelined]:
                     domain = 1 + (os.getpid() + 7 * n + len(rows)) % 100
                     try:
                         rows.append(_run_case(preset, precision, threads, ckpt, clouds, args, domain,
-                                              tmp / f"{preset}_{precision}_{threads}.log"))
+                                              tmp / f"{preset}_{precision}_{threads}_{pipe}.log", pipe))
                     except RuntimeError as exc:
                         print(f"{preset}/{precision}/{threads}: {exc}", file=sys.stderr)
                         return 1
                     print(rows[-1], flush=True)
-    keys = ["preset", "precision", "threads", "saturated_hz", "node_p50_ms", "node_p95_ms", "e2e_p50_ms"] + [
+    keys = ["preset", "precision", "threads", "pipelined", "saturated_hz", "node_p50_ms", "node_p95_ms",
+            "e2e_p50_ms"] + [
         f"open_{r:g}hz" for r in args.rate]
     print("\n| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
     for r in rows:
