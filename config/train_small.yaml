@@ -29,6 +29,7 @@ warmup_epochs: 1
 min_lr: 0.0
 grad_clip: 1.0
 amp: true
+cpu_bf16: false           # bfloat16 autocast on the CPU: faster on AVX512-BF16/AMX CPUs, accuracy not compared
 seed: 0
 device: auto
 threads: 1

@@ -269,3 +269,36 @@ def test_sigkill_mid_epoch_then_resume_is_bitwise_equal(bags, tmp_path):
         assert torch.equal(resumed["optimizer"]["state"][i]["exp_avg"], s["exp_avg"])
     log = (tmp_path / "killed" / "train_log.csv").read_text().strip().splitlines()
     assert len(log) == 3  # header + 2 epochs, the killed epoch not duplicated
+
+
+def test_cpu_bf16_autocast_trains_in_bfloat16_and_old_states_still_resume(bags, tmp_path, monkeypatch):
+    seen = []
+    original = torch.nn.functional.linear
+
+    def spy(x, *args, **kwargs):  # which dtype the matrix products run in
+        seen.append(x.dtype)
+        return original(x, *args, **kwargs)
+
+    base = _cfg(bags, tmp_path / "run", tmp_path / "cache", epochs=1, val_every=0)
+    monkeypatch.setattr(torch.nn.functional, "linear", spy)
+    t16 = Trainer(TrainConfig.from_dict({**base, "cpu_bf16": True, "out_dir": str(tmp_path / "bf16")}))
+    hist = t16.fit()
+    assert torch.bfloat16 in seen and np.isfinite(hist[-1]["loss"])
+    seen.clear()
+    t32 = Trainer(TrainConfig.from_dict({**base, "out_dir": str(tmp_path / "fp32")}))
+    t32.fit()
+    assert torch.bfloat16 not in seen
+    p16 = torch.cat([p.detach().flatten() for p in t16.model.parameters()])
+    p32 = torch.cat([p.detach().flatten() for p in t32.model.parameters()])
+    assert not torch.equal(p16, p32)  # the option changes the arithmetic...
+    assert (p16 - p32).abs().max() < 0.05  # ...not the training
+    # a state written before the option existed (no cpu_bf16 key) resumes as a float32 run
+    state_path = tmp_path / "fp32" / "last_state.pt"
+    state = torch.load(state_path, weights_only=True)
+    del state["config"]["cpu_bf16"]
+    torch.save(state, state_path)
+    hist = Trainer(TrainConfig.from_dict({**base, "out_dir": str(tmp_path / "fp32"), "epochs": 2})).fit()
+    assert [r["epoch"] for r in hist] == [1, 2]
+    with pytest.raises(TrainError, match="cpu_bf16"):
+        Trainer(TrainConfig.from_dict({**base, "out_dir": str(tmp_path / "fp32"), "epochs": 3,
+                                       "cpu_bf16": True})).fit()

@@ -100,6 +100,10 @@ class TrainConfig:
     aux_pose_weight: weight of an auxiliary L1 regression of each frame's pose code from F_P (a head
     outside the model; 0 = the paper's Eq. 7 loss alone). init_checkpoint: start from these model
     weights (same ModelConfig) instead of a random initialisation.
+    cpu_bf16: bfloat16 autocast of the forward pass when training on the CPU (``amp`` is CUDA's fp16
+    autocast and is ignored on the CPU). Off by default: faster on CPUs with AVX512-BF16/AMX (a
+    small-preset step with MFA N_R = 8: 0.7 s instead of 1.0 s, measured), but a run with it has not
+    been compared for accuracy with a float32 run.
     fault_sigkill_at_step: test hook, the process SIGKILLs itself before that global step.
     """
 
@@ -136,6 +140,7 @@ class TrainConfig:
     tensorboard: bool = True
     aux_pose_weight: float = 0.0
     init_checkpoint: str | None = None
+    cpu_bf16: bool = False
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     fault_sigkill_at_step: int | None = None
 
@@ -484,6 +489,7 @@ class Trainer:
             self.optimizer, lambda s: lr_factor(s, warm, self.total_steps, ratio)
         )
         self.use_amp = bool(cfg.amp and self.device.type == "cuda")
+        self.use_cpu_bf16 = bool(cfg.cpu_bf16 and self.device.type == "cpu")
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         self._acc = [0.0, 0.0, 0, 0.0]  # this epoch so far: loss sum, grad-norm sum, steps, seconds
@@ -670,6 +676,7 @@ class Trainer:
             "epochs",
             "device",
         }
+        d = {"cpu_bf16": False, **d}  # states written before the option existed trained in float32
         return {k: v for k, v in d.items() if k not in skip}
 
     # ---- training
@@ -795,7 +802,9 @@ class Trainer:
         images = batch["images"].to(self.device, non_blocking=True)
         x0 = self.codec.encode(batch["poses"].double()).float().to(self.device)
         self.optimizer.zero_grad(set_to_none=True)
-        with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.use_amp):
+        dtype = torch.bfloat16 if self.use_cpu_bf16 else torch.float16
+        autocast = self.use_amp or self.use_cpu_bf16
+        with torch.autocast(device_type=self.device.type, dtype=dtype, enabled=autocast):
             loss = self.loss_module(images, x0, batch["seed"])
         self.scaler.scale(loss).backward()
         self.scaler.unscale_(self.optimizer)
