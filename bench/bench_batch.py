@@ -5,7 +5,8 @@ For each preset (random-init weights saved as a real checkpoint and loaded throu
 
 * **node-like**: what the live node does per scan at saturation: ``encode`` the new scan (its
   feature is cached) and ``localize`` the tuple of cached features ``(i-4, i-2, i)``, batch 1;
-* **batch B**: ``localize_frames`` with ``batch_size=B`` (``localize_batch`` of B tuples) and
+* **batch B** (and **batch B pipe**: with the denoiser in a second thread, the default of
+  ``bag_to_poses``): ``localize_frames`` with ``batch_size=B`` (``localize_batch`` of B tuples) and
   ``encode_batch_size=min(B, hint)`` (``encode_batch`` of that many scans; hint =
   ``Estimator.encode_batch_hint()``, 16 for the small preset, 1 for paper, or ``--encode-max``): the
   same tuples, the same feature cache. Both use the Estimator's default per-stage thread policy.
@@ -146,14 +147,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{'mode':<14}{'frames/s':>10}{'x node':>8}{'enc ms/f':>10}{'den ms/f':>10}")
             enc1, den1 = np.min([parts(est, frames, opt) for _ in range(args.repeats)], axis=0)
             print(f"{'node-like':<14}{n / base:>10.2f}{1.0:>8.2f}{1e3 * enc1:>10.1f}{1e3 * den1:>10.1f}")
-            for b in args.batch_sizes:
+            for b, pipe in [(b, p) for b in args.batch_sizes for p in (False, True)]:
                 eb = min(b, args.encode_max or est.encode_batch_hint())
                 ob = BatchOptions(num_samples=args.samples, steps=args.steps, batch_size=b,
-                                  encode_batch_size=eb)
+                                  encode_batch_size=eb, pipelined=pipe)
                 dt = min(batched(est, frames, ob) for _ in range(args.repeats))
                 enc, den = np.min([parts(est, frames, ob) for _ in range(args.repeats)], axis=0)
                 row = f"{n / dt:>10.2f}{base / dt:>8.2f}{1e3 * enc:>10.1f}{1e3 * den:>10.1f}"
-                print(f"{f'batch {b}':<14}{row}")
+                print(f"{f'batch {b}' + (' pipe' if pipe else ''):<14}{row}")
     return 0
 
 

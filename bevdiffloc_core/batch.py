@@ -38,6 +38,7 @@ import os
 import shutil
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -111,6 +112,8 @@ class BatchOptions:
             batch times the MFA rotations: with the paper preset (about 60 MB per scan) a batch of
             16 was 1.2-1.6x slower per scan than one scan at a time (measured).
         seed: sampler seed, passed to ``localize_batch`` with every batch.
+        pipelined: run the denoiser in a second thread, so the next scans are read and encoded while
+            a batch of tuples is denoised (at most two batches in flight). Poses are the same.
         min_points: scans with fewer finite points fail with ``too_few_points``, >= 1.
         tuple_size: frames per tuple (the model's; 3 for BEVDiffLoc).
     """
@@ -123,6 +126,7 @@ class BatchOptions:
     seed: int = 0
     min_points: int = 100
     tuple_size: int = 3
+    pipelined: bool = True
 
     def __post_init__(self) -> None:
         for name in ("spacing", "num_samples", "steps", "batch_size", "encode_batch_size", "min_points",
@@ -230,36 +234,58 @@ def localize_frames(
             features[idx] = feats[k]
         to_encode.clear()
 
-    def run(chunk: list[tuple[ScanResult, tuple[int, ...]]]) -> list:
-        feats = torch.stack([torch.stack([features[j] for j in t]) for _, t in chunk])
+    def run(feats) -> list:
         return estimator.localize_batch(feats, num_samples=opt.num_samples, steps=opt.steps, seed=opt.seed)
+
+    def denoise(feats) -> list:
+        """Estimates of a stacked batch (B, T, D); a ValueError (e.g. all samples non-finite) is
+        narrowed down to its tuple(s) and returned in their place, the others keep their poses."""
+        try:
+            return run(feats)
+        except ValueError:
+            estimates = []
+            for k in range(len(feats)):
+                try:
+                    estimates.extend(run(feats[k : k + 1]))
+                except ValueError as exc:
+                    estimates.append(exc)
+            return estimates
+
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="denoiser") if opt.pipelined else None
+    jobs: deque[tuple[list, Future]] = deque()  # submitted batches, oldest first (at most 2)
+
+    def collect(block: bool) -> None:
+        while jobs and (block or jobs[0][1].done()):
+            chunk, fut = jobs.popleft()
+            finish(chunk, fut.result())
 
     def localize(all_ready: bool) -> None:
         # Called right after encode(): every waiting tuple's frames have features by then.
         while waiting and (len(waiting) >= opt.batch_size or all_ready):
             chunk, rest = waiting[: opt.batch_size], waiting[opt.batch_size :]
-            try:
-                estimates = run(chunk)
-            except ValueError:  # e.g. all samples non-finite: find the tuple(s), keep the others
-                estimates = []
-                for item in chunk:
-                    try:
-                        estimates.extend(run([item]))
-                    except ValueError as exc:
-                        estimates.append(exc)
-            for (row, _), est in zip(chunk, estimates, strict=True):
-                if isinstance(est, ValueError):
-                    row.status, row.reason, row.detail = FAILED, ESTIMATOR_ERROR, str(est)
-                elif not _finite(est):
-                    row.status, row.reason = FAILED, NON_FINITE_POSE
-                    row.detail = f"x={est.x} y={est.y} yaw={est.yaw}, covariance finite: "
-                    row.detail += str(bool(np.all(np.isfinite(est.covariance))))
-                else:
-                    row.estimate = est
-                done.add(id(row))
+            feats = torch.stack([torch.stack([features[j] for j in t]) for _, t in chunk])  # a copy
             waiting[:] = rest
-            if on_batch is not None:
-                on_batch(len(chunk))
+            if pool is None:
+                finish(chunk, denoise(feats))
+                continue
+            jobs.append((chunk, pool.submit(denoise, feats)))
+            while len(jobs) > 2:  # bounded: wait for the oldest batch
+                chunk0, fut = jobs.popleft()
+                finish(chunk0, fut.result())
+
+    def finish(chunk: list[tuple[ScanResult, tuple[int, ...]]], estimates: list) -> None:
+        for (row, _), est in zip(chunk, estimates, strict=True):
+            if isinstance(est, ValueError):
+                row.status, row.reason, row.detail = FAILED, ESTIMATOR_ERROR, str(est)
+            elif not _finite(est):
+                row.status, row.reason = FAILED, NON_FINITE_POSE
+                row.detail = f"x={est.x} y={est.y} yaw={est.yaw}, covariance finite: "
+                row.detail += str(bool(np.all(np.isfinite(est.covariance))))
+            else:
+                row.estimate = est
+            done.add(id(row))
+        if on_batch is not None:
+            on_batch(len(chunk))
 
     def prune(next_index: int) -> None:
         keep_from = next_index - span
@@ -275,40 +301,46 @@ def localize_frames(
             done.discard(id(row))
             yield row
 
-    for i, frame in enumerate(frames):
-        gt = None if frame.pose is None else pose2d_of(np.asarray(frame.pose, dtype=np.float64))
-        row = ScanResult(index=i, stamp_ns=int(frame.stamp_ns), status=OK, gt=gt)
-        rows.append(row)
-        own = _frame_failure(frame, opt.min_points)
-        if own is not None:
-            row.status, (row.reason, row.detail) = FAILED, own
-            failed[i] = own[0]
-            done.add(id(row))
-        else:
-            to_encode.append((i, np.asarray(frame.points, dtype=np.float32)))
-            members = tuple_indices(i, opt.spacing, opt.tuple_size)
-            bad = [] if members is None else [j for j in members[:-1] if j in failed]
-            if members is None:
-                row.status, row.reason = FAILED, NO_TUPLE_YET
-                row.detail = f"first pose at scan {span} (spacing {opt.spacing})"
-                done.add(id(row))
-            elif bad:
-                row.status, row.reason, row.tuple = FAILED, TUPLE_FRAME_INVALID, members
-                row.detail = "; ".join(f"scan {j}: {failed[j]}" for j in bad)
+    try:
+        for i, frame in enumerate(frames):
+            gt = None if frame.pose is None else pose2d_of(np.asarray(frame.pose, dtype=np.float64))
+            row = ScanResult(index=i, stamp_ns=int(frame.stamp_ns), status=OK, gt=gt)
+            rows.append(row)
+            own = _frame_failure(frame, opt.min_points)
+            if own is not None:
+                row.status, (row.reason, row.detail) = FAILED, own
+                failed[i] = own[0]
                 done.add(id(row))
             else:
-                row.tuple = members
-                waiting.append((row, members))
-        if len(to_encode) >= encode_batch_size:
-            encode()
-            localize(all_ready=False)
-        prune(i + 1)
+                to_encode.append((i, np.asarray(frame.points, dtype=np.float32)))
+                members = tuple_indices(i, opt.spacing, opt.tuple_size)
+                bad = [] if members is None else [j for j in members[:-1] if j in failed]
+                if members is None:
+                    row.status, row.reason = FAILED, NO_TUPLE_YET
+                    row.detail = f"first pose at scan {span} (spacing {opt.spacing})"
+                    done.add(id(row))
+                elif bad:
+                    row.status, row.reason, row.tuple = FAILED, TUPLE_FRAME_INVALID, members
+                    row.detail = "; ".join(f"scan {j}: {failed[j]}" for j in bad)
+                    done.add(id(row))
+                else:
+                    row.tuple = members
+                    waiting.append((row, members))
+            if len(to_encode) >= encode_batch_size:
+                encode()
+                localize(all_ready=False)
+            collect(block=False)
+            prune(i + 1)
+            yield from drain()
+        encode()
+        localize(all_ready=True)
+        collect(block=True)
         yield from drain()
-    encode()
-    localize(all_ready=True)
-    yield from drain()
-    if rows:  # every row is final once all tuples are denoised
-        raise RuntimeError(f"localize_frames: {len(rows)} results left undone (internal error)")
+        if rows:  # every row is final once all tuples are denoised
+            raise RuntimeError(f"localize_frames: {len(rows)} results left undone (internal error)")
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -646,8 +678,8 @@ def process_bag(
     name = output_name(bag)
     final = out_root / name
     partial = out_root / f".{name}.partial"
-    # batch sizes are not settings: they do not change a single pose (tested), only the speed
-    speed_only = ("batch_size", "encode_batch_size")
+    # batch sizes and pipelining are not settings: they do not change a pose (tested), only the speed
+    speed_only = ("batch_size", "encode_batch_size", "pipelined")
     settings = {k: v for k, v in asdict(opt).items() if k not in speed_only}
     settings.update(pose_topic=pose_topic, points_topic=points_topic)
     settings["checkpoint"] = checkpoint

@@ -133,14 +133,15 @@ def test_one_row_per_scan_with_explicit_failures():
 def test_batch_size_changes_nothing_and_batches_are_used():
     frames = make_frames(23, broken={6: "empty"})
     results = {}
-    for bs, ebs in ((1, 1), (3, 5), (8, 2), (64, 64)):
+    for bs, ebs, pipe in ((1, 1, True), (3, 5, False), (8, 2, True), (64, 64, False), (2, 3, True)):
         est = ArithmeticEstimator()
-        rows = list(localize_frames(est, frames, BatchOptions(batch_size=bs, encode_batch_size=ebs)))
+        opt = BatchOptions(batch_size=bs, encode_batch_size=ebs, pipelined=pipe)
+        rows = list(localize_frames(est, frames, opt))
         results[bs] = [(r.index, r.reason, None if r.estimate is None else r.estimate.x) for r in rows]
         assert max(est.encode_sizes) == min(ebs, 22) and max(est.localize_sizes) == min(bs, 16)
         assert sum(est.encode_sizes) == 22  # every valid frame encoded exactly once (feature cache)
         assert sum(est.localize_sizes) == sum(r.ok for r in rows)
-    assert results[1] == results[3] == results[8] == results[64]
+    assert results[1] == results[3] == results[8] == results[64] == results[2]  # pipelined or not
     # encode_batch_size None: the estimator's hint (16 when it has none)
     est = ArithmeticEstimator()
     list(localize_frames(est, frames, BatchOptions(batch_size=8)))
@@ -640,3 +641,25 @@ def test_sample_bag_round_trip(tmp_path, sample_checkpoint, capsys):
         ref = est.localize(feats[list(r.tuple)], num_samples=8, steps=10, seed=3)
         assert (r.estimate.x, r.estimate.y, r.estimate.yaw) == pytest.approx((ref.x, ref.y, ref.yaw), 1e-4)
         np.testing.assert_allclose(r.estimate.samples, ref.samples, atol=1e-4)
+
+
+def test_pipelined_batches_run_in_a_second_thread_and_errors_reach_the_caller():
+    import threading
+
+    class Recording(ArithmeticEstimator):
+        def localize_batch(self, features, num_samples=8, steps=10, seed=None):
+            self.threads_seen.add(threading.current_thread().name.split("_")[0])
+            return super().localize_batch(features, num_samples, steps, seed)
+
+    for pipe, where in ((True, "denoiser"), (False, threading.current_thread().name.split("_")[0])):
+        est = Recording()
+        est.threads_seen = set()
+        rows = list(localize_frames(est, make_frames(20), BatchOptions(batch_size=4, pipelined=pipe)))
+        assert len(rows) == 20 and est.threads_seen == {where}
+
+    class Broken(ArithmeticEstimator):
+        def localize_batch(self, features, num_samples=8, steps=10, seed=None):
+            raise RuntimeError("device lost")
+
+    with pytest.raises(RuntimeError, match="device lost"):
+        list(localize_frames(Broken(), make_frames(20), BatchOptions(batch_size=4)))

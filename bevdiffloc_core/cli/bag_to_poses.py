@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
                    help="inference precision (default float32; bfloat16: faster on CPUs with AMX)")
+    p.add_argument("--no-pipeline", action="store_true",
+                   help="denoise in the reading thread (default: a second thread denoises meanwhile)")
     p.add_argument("--overwrite", action="store_true", help="replace outputs made with other settings")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -64,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         options = BatchOptions(
             spacing=args.spacing, num_samples=args.samples, steps=args.steps, batch_size=args.batch_size,
             encode_batch_size=args.encode_batch_size, seed=args.seed, min_points=args.min_points,
+            pipelined=not args.no_pipeline,
         )
         _check_bags(args.bags, output_name)
     except BatchError as exc:
