@@ -102,7 +102,7 @@ class TrainConfig:
     weights (same ModelConfig) instead of a random initialisation.
     cpu_bf16: bfloat16 autocast of the forward pass when training on the CPU (``amp`` is CUDA's fp16
     autocast and is ignored on the CPU). Off by default: faster on CPUs with AVX512-BF16/AMX (a
-    small-preset step with MFA N_R = 8: 0.7 s instead of 1.0 s, measured), but a run with it has not
+    small-preset step with MFA N_R = 8: 1.09 s instead of 1.48 s, measured), but a run with it has not
     been compared for accuracy with a float32 run.
     fault_sigkill_at_step: test hook, the process SIGKILLs itself before that global step.
     """
