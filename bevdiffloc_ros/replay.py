@@ -269,6 +269,15 @@ class BagPlayer:
                 progress(1)
         return dict(self.counts)
 
+    def flush(self, timeout_s: float = 2.0) -> bool:
+        """Wait until reliable subscribers acknowledged everything published (True), at most
+        ``timeout_s`` per publisher: a process that exits right after its last publish can otherwise
+        take the last messages with it. Best-effort publishers return at once."""
+        from rclpy.duration import Duration
+
+        pubs = [*self.publishers.values(), *([self.clock_pub] if self.clock_pub is not None else [])]
+        return all(pub.wait_for_all_acked(Duration(seconds=timeout_s)) for pub in pubs)
+
     def total(self) -> int:
         """Messages one pass publishes (from the start offset on)."""
         return sum(1 for _ in self._reader.messages(connections=self._connections, start=self.start_ns))
@@ -342,6 +351,8 @@ def main(argv: list[str] | None = None) -> int:
             started = time.monotonic()
             counts = player.play(progress=bar.update)
         elapsed = time.monotonic() - started
+        if not player.flush():
+            log.warning("some reliable subscribers did not acknowledge the last messages within 2 s")
         summary = ", ".join(f"{t}: {n}" for t, n in sorted(counts.items()))
         log.info(f"published {sum(counts.values())} messages in {elapsed:.1f} s ({summary})")
         return 0
