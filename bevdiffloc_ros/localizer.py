@@ -316,17 +316,16 @@ class LocalizerNode(Node):
         try:
             with self._lock:
                 processor = self.processor
-            try:
-                outcome = processor.finish(outcome)
-            except Exception as exc:  # noqa: BLE001 - a failing scan must not stop the node
-                self._count_reject("internal_error")
-                self._warn_once("internal_error", f"scan at {outcome.stamp_ns} ns failed: {exc!r}; skipped")
-                return
-            self.last_outcome = outcome
-            if outcome.kind == REJECTED:
-                self._reject(outcome)
-            elif outcome.kind == POSE:
-                self._publish(outcome, arrival, request)
+            result = processor.finish(outcome)
+        except Exception as exc:  # noqa: BLE001 - a failing scan must not stop the node
+            self._count_reject("internal_error")
+            self._warn_once("internal_error", f"scan at {outcome.stamp_ns} ns failed: {exc!r}; skipped")
+        else:
+            self.last_outcome = result
+            if result.kind == REJECTED:
+                self._reject(result)
+            elif result.kind == POSE:
+                self._publish(result, arrival, request)
         finally:
             with self._lock:
                 self.tuples_done += 1

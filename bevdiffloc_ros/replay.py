@@ -276,7 +276,8 @@ class BagPlayer:
         from rclpy.duration import Duration
 
         pubs = [*self.publishers.values(), *([self.clock_pub] if self.clock_pub is not None else [])]
-        return all(pub.wait_for_all_acked(Duration(seconds=timeout_s)) for pub in pubs)
+        acked = [pub.wait_for_all_acked(Duration(seconds=timeout_s)) for pub in pubs]  # wait for each
+        return all(acked)
 
     def total(self) -> int:
         """Messages one pass publishes (from the start offset on)."""

@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -186,9 +187,8 @@ def test_thread_policy_auto_picks_one_thread_for_light_stages_and_all_for_heavy_
 
     def policy(preset: str, threads: int = 2, policy: str = "auto") -> Estimator:
         e = Estimator.__new__(Estimator)  # stage_threads only needs the config, the policy and the device
-        e.model, e.threads, e.thread_policy, e.device = BEVDiffLoc.__new__(BEVDiffLoc), threads, policy, \
-            torch.device("cpu")
-        e.model.config = get_preset(preset)
+        e.model, e.threads, e.thread_policy = SimpleNamespace(config=get_preset(preset)), threads, policy
+        e.device = torch.device("cpu")
         return e
 
     small, paper = policy("small"), policy("paper")
