@@ -7,6 +7,7 @@ import os
 import numpy as np
 import pytest
 import torch
+from scenes import wall_scene
 
 from bevdiffloc_core.bags import BagError, BagWriter, Frame
 from bevdiffloc_core.bev import BEVConfig, voxel_centres
@@ -28,15 +29,7 @@ BEV = BEVConfig(half_size=20.0, resolution=0.8, leaf=0.8, saturation=5)
 
 
 def scene(seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    walls = []
-    for _ in range(30):
-        c = rng.uniform(-50, 50, 2)
-        d = rng.normal(size=2)
-        t = rng.uniform(-3, 3, 400)
-        z = rng.uniform(0, 5, 400)
-        walls.append(np.column_stack([c + np.outer(t, d / np.linalg.norm(d)), z]))
-    return np.concatenate(walls)
+    return wall_scene(seed, walls=30, extent=50, half_length=3, points=400, height=5)
 
 
 def scan(world: np.ndarray, T: np.ndarray) -> np.ndarray:

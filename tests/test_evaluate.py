@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from scenes import wall_scene
 
 from bevdiffloc_core import evaluate as ev
 from bevdiffloc_core.bev import BEVConfig
@@ -175,14 +176,7 @@ BEV = BEVConfig(half_size=25.6, resolution=0.8, leaf=0.8, saturation=5)
 
 
 def _world():
-    rng = np.random.default_rng(4)
-    walls = []
-    for _ in range(60):
-        c = rng.uniform(-80, 80, 2)
-        d = rng.normal(size=2)
-        s = rng.uniform(-4, 4, 400)
-        walls.append(np.column_stack([c + np.outer(s, d / np.linalg.norm(d)), rng.uniform(0, 6, 400)]))
-    return np.concatenate(walls)
+    return wall_scene(4, walls=60, extent=80, half_length=4, points=400, height=6)
 
 
 def _scan(world, T):

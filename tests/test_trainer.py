@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from scenes import wall_scene
 
 from bevdiffloc_core.bags import BagWriter, Frame
 from bevdiffloc_core.geometry import se3_from_pose2d
@@ -48,14 +49,7 @@ TINY_MODEL = {
 
 
 def _world(seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    walls = []
-    for _ in range(25):
-        c = rng.uniform(-30, 30, 2)
-        d = rng.normal(size=2)
-        t = rng.uniform(-3, 3, 300)
-        walls.append(np.column_stack([c + np.outer(t, d / np.linalg.norm(d)), rng.uniform(0, 5, 300)]))
-    return np.concatenate(walls)
+    return wall_scene(seed, walls=25, extent=30, half_length=3, points=300, height=5)
 
 
 @pytest.fixture(scope="module")
