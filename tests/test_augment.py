@@ -10,21 +10,31 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from bevdiffloc_core.bags import BagWriter, Frame
 from bevdiffloc_core.bev import BEVConfig
 from bevdiffloc_core.geometry import inv_se3, pose2d_of, se3_from_pose2d, wrap_angle
 from bevdiffloc_core.train.augment import (
     AugmentConfig,
+    clutter_keep_mask,
     rot_z,
     rotate_scan,
+    sample_clutter_boxes,
     sample_tuple_transform,
     stitch_map,
     stitched_tuple_poses,
     view_points,
     window_indices,
 )
-from bevdiffloc_core.train.dataset import KIND_REAL, KIND_ROTATED, KIND_STITCHED, SequenceCache, TupleDataset
+from bevdiffloc_core.train.dataset import (
+    KIND_REAL,
+    KIND_ROTATED,
+    KIND_STITCHED,
+    SequenceCache,
+    TupleDataset,
+    item_rng,
+)
 
 BEV = BEVConfig(half_size=20.0, resolution=0.8, leaf=0.8, saturation=5)
 
@@ -166,6 +176,41 @@ def test_augment_config_validation():
         AugmentConfig(center="middle")
     with pytest.raises(ValueError, match="unknown keys"):
         AugmentConfig.from_dict({"taus": 1.0})
+    with pytest.raises(ValueError, match="clutter_prob"):
+        AugmentConfig(clutter_prob=-0.1)
+    with pytest.raises(ValueError, match="clutter_radius"):
+        AugmentConfig(clutter_radius=0.0)
+
+
+def test_clutter_mask_drops_low_points_inside_boxes_in_either_frame():
+    # a 4 x 2 m box (halves 2 and 1) at (10, 5), turned 90 degrees: it spans x 9..11, y 3..7 in the map
+    boxes = np.array([[10.0, 5.0, 2.0, 1.0, math.pi / 2, 2.0]])
+    world = np.array(
+        [
+            [10.0, 5.0, 1.0],  # inside, low: dropped
+            [10.5, 6.5, 0.0],  # inside (the long side runs along map y after the turn), low: dropped
+            [11.5, 5.0, 1.0],  # beyond the short side
+            [10.0, 5.0, 2.5],  # inside the rectangle but above z_top: a wall or crown, kept
+            [30.0, 5.0, 1.0],  # far away
+        ]
+    )
+    keep = clutter_keep_mask(world, None, boxes)
+    assert keep.tolist() == [False, False, True, True, True]
+    T = se3_from_pose2d(4.0, -3.0, 0.7, 1.5)
+    sensor = (world - T[:3, 3]) @ T[:3, :3]
+    assert clutter_keep_mask(sensor, T, boxes).tolist() == keep.tolist()
+    assert clutter_keep_mask(world, None, boxes[:0]).all()
+
+
+def test_clutter_boxes_lie_around_the_anchor_below_its_sensor_height():
+    cfg = AugmentConfig(clutter_prob=1.0, clutter_boxes=5.0, clutter_radius=20.0, clutter_height=0.5)
+    T = se3_from_pose2d(100.0, -40.0, 0.3, 1.8)
+    rng = np.random.default_rng(3)
+    boxes = np.concatenate([sample_clutter_boxes(T, rng, cfg) for _ in range(200)])
+    assert 800 < len(boxes) < 1200  # Poisson(5) per draw
+    assert np.hypot(boxes[:, 0] - 100.0, boxes[:, 1] + 40.0).max() <= 20.0
+    np.testing.assert_allclose(boxes[:, 5], 2.3)
+    assert boxes[:, 2].min() >= 1.0 and boxes[:, 3].max() <= 5.0
 
 
 def test_dataset_items_match_scene_projected_from_their_labels(tmp_path, scene):
@@ -199,3 +244,37 @@ def test_dataset_items_match_scene_projected_from_their_labels(tmp_path, scene):
                     bad = BEV.image(scan_from(scene, se3_from_pose2d(x, y, yaw + 2 * psi, 1.5)))
                     assert overlap(img, bad) < score - 0.2
     assert seen == {KIND_REAL, KIND_ROTATED, KIND_STITCHED}
+
+
+def test_clutter_dropout_removes_the_same_map_points_from_every_view_and_keeps_labels(tmp_path, scene):
+    # walls here start at z = 0 and the sensor is at 1.5 m, so points below 2.0 m inside boxes go
+    poses = [se3_from_pose2d(1.0 * k - 10, 0.3 * k, 0.05 * k, 1.5) for k in range(12)]
+    bag = tmp_path / "seq"
+    with BagWriter(bag, map_info={"map_frame": "map", "sequence": "seq"}) as w:
+        for k, T in enumerate(poses):
+            w.write(Frame(stamp_ns=10**9 + k * 10**8, points=scan_from(scene, T), pose=T, frame_id="lidar"))
+    seq = SequenceCache.build(bag, BEV, tmp_path / "cache", progress=False)
+    plain = TupleDataset([seq], BEV, augment=AugmentConfig(stitch_prob=0.0, rotate_prob=0.0), seed=2)
+    aug = AugmentConfig(
+        stitch_prob=0.0, rotate_prob=0.0, clutter_prob=1.0, clutter_boxes=8.0, clutter_radius=15.0
+    )
+    ds = TupleDataset([seq], BEV, augment=aug, seed=2)
+    fewer = 0
+    for k in range(len(ds)):
+        a, b = ds[k], plain[k]
+        assert a["kind"] == b["kind"] == KIND_REAL
+        assert torch.equal(a["poses"], b["poses"])  # labels unchanged
+        # density only ever goes down (saturated pixels may stay at the cap)
+        assert (a["images"] <= b["images"] + 1e-6).all()
+        fewer += int((a["images"] < b["images"] - 1e-6).any())
+        # the views agree on what is gone: rebuild the boxes from the item's generator and check
+        # that each view equals its scan without exactly the points in them
+        rng = item_rng(2, 0, k)
+        rng.random(), rng.random(), rng.random()
+        frames = ds.frames_of(k)
+        boxes = sample_clutter_boxes(seq.poses[int(frames[-1])], rng, aug)
+        for j, f in enumerate(frames):
+            pts = seq.points(int(f))
+            kept = pts[clutter_keep_mask(pts, seq.poses[int(f)], boxes)]
+            np.testing.assert_array_equal(a["images"][j, 0].numpy(), BEV.image(kept))
+    assert fewer >= len(ds) // 2

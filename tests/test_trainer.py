@@ -186,6 +186,25 @@ def test_auxiliary_head_stays_out_of_the_checkpoint_and_init_checkpoint_loads_we
     }
     with pytest.raises(TrainError, match="another model config"):
         Trainer(TrainConfig.from_dict(other))
+    # a training state carries the auxiliary head as well: a fine-tune with another recipe starts
+    # from both, with a fresh optimiser and schedule
+    tuned = Trainer(
+        TrainConfig.from_dict(
+            {
+                **cfg,
+                "out_dir": str(tmp_path / "tuned"),
+                "init_checkpoint": str(tmp_path / "aux" / STATE_FILE),
+                "lr": 1e-4,
+            }
+        )
+    )
+    for k, v in tuned.model.state_dict().items():
+        assert torch.equal(v, state["model"][k]), k
+    for k, v in tuned.aux_head.state_dict().items():
+        assert torch.equal(v, state["aux_head"][k]), k
+    assert tuned.global_step == 0 and tuned.epoch == 0
+    with pytest.raises(TrainError, match="another model config"):
+        Trainer(TrainConfig.from_dict({**other, "init_checkpoint": str(tmp_path / "aux" / STATE_FILE)}))
 
 
 def _free_port() -> int:

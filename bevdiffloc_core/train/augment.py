@@ -14,6 +14,12 @@ Two kinds, both producing whole 3-frame tuples so the relative motion the denois
    p' = Rz(psi) p. The new sensor frame S' satisfies p_S' = Rz(psi) p_S, so
    T_map_S' = T_map_S Rz(-psi): **yaw' = yaw - psi** (the reference labels it yaw + psi: a bug).
    All frames of a tuple turn by the same psi (a sensor mounted psi further clockwise).
+3. **Clutter drop-out** (not in the paper; off by default). Parked cars, hedges and other low
+   objects change from one drive to the next, and a street driven once in training shows one
+   arrangement of them. A few car-sized boxes are drawn in the map frame around the tuple's newest
+   position and every point inside a box and below ``clutter_height`` above the newest sensor is
+   removed from all views of the tuple (the same boxes for the three frames, as a car that is gone is
+   gone in every view). The labels do not change.
 
 Poses are 4 x 4 T_map_sensor (float64); points (N, 3) float32 in the sensor frame, metres.
 """
@@ -37,6 +43,8 @@ __all__ = [
     "view_points",
     "sample_tuple_transform",
     "stitched_tuple_poses",
+    "sample_clutter_boxes",
+    "clutter_keep_mask",
 ]
 
 
@@ -54,6 +62,10 @@ class AugmentConfig:
     yaw_uniform: stitched views get yaw ~ U[0, 2 pi) (paper); False keeps the real tuple's heading.
     rotate_prob, rotate_max_deg: real tuples turned by psi ~ U(-max, max) with this probability
         (reference: p = 0.5, 45 deg; with MFA's exact 90-degree equivariance this covers all headings).
+    clutter_prob, clutter_boxes, clutter_radius, clutter_height: with probability clutter_prob a
+        tuple loses the low points (up to clutter_height m above its newest sensor position) inside
+        Poisson(clutter_boxes) boxes of 2-5 m x 4-10 m placed uniformly within clutter_radius m of its
+        newest position (applies to real, rotated and stitched tuples; 0 = off, the paper's recipe).
     """
 
     enabled: bool = True
@@ -66,9 +78,13 @@ class AugmentConfig:
     yaw_uniform: bool = True
     rotate_prob: float = 0.5
     rotate_max_deg: float = 45.0
+    clutter_prob: float = 0.0
+    clutter_boxes: float = 6.0
+    clutter_radius: float = 30.0
+    clutter_height: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ("stitch_prob", "rotate_prob"):
+        for name in ("stitch_prob", "rotate_prob", "clutter_prob"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"augment.{name} must be in [0, 1], got {v}")
@@ -84,6 +100,11 @@ class AugmentConfig:
             raise ValueError(f"augment.center must be 'window' or 'anchor', got {self.center!r}")
         if not 0.0 <= self.rotate_max_deg <= 180.0:
             raise ValueError(f"augment.rotate_max_deg must be in [0, 180], got {self.rotate_max_deg}")
+        if self.clutter_boxes < 0 or self.clutter_radius <= 0 or not math.isfinite(self.clutter_height):
+            raise ValueError(
+                f"augment: need clutter_boxes >= 0, clutter_radius > 0 and a finite clutter_height "
+                f"(got {self.clutter_boxes}, {self.clutter_radius}, {self.clutter_height})"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -214,3 +235,48 @@ def sample_tuple_transform(
 def stitched_tuple_poses(G: np.ndarray, tuple_poses: Sequence[np.ndarray]) -> np.ndarray:
     """New poses T'_j = G T_j (T, 4, 4) of a tuple under the rigid transform G (relative motion kept)."""
     return np.stack([np.asarray(G) @ np.asarray(T, dtype=np.float64) for T in tuple_poses])
+
+
+def sample_clutter_boxes(anchor_pose: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """Boxes (K, 6) = (cx, cy, half_x, half_y, yaw, z_top) in the map frame for clutter drop-out.
+
+    K ~ Poisson(cfg.clutter_boxes); centres uniform over the disc of radius cfg.clutter_radius around
+    the anchor's position; full sizes U(2, 5) x U(4, 10) m; yaw U[0, pi); z_top = the anchor's z +
+    cfg.clutter_height (points at or above it are kept: building walls and crowns stay).
+    """
+    T = np.asarray(anchor_pose, dtype=np.float64)
+    k = int(rng.poisson(cfg.clutter_boxes))
+    r = cfg.clutter_radius * np.sqrt(rng.random(k))
+    a = rng.uniform(0.0, 2.0 * math.pi, k)
+    boxes = np.empty((k, 6))
+    boxes[:, 0] = T[0, 3] + r * np.cos(a)
+    boxes[:, 1] = T[1, 3] + r * np.sin(a)
+    boxes[:, 2] = rng.uniform(1.0, 2.5, k)
+    boxes[:, 3] = rng.uniform(2.0, 5.0, k)
+    boxes[:, 4] = rng.uniform(0.0, math.pi, k)
+    boxes[:, 5] = T[2, 3] + cfg.clutter_height
+    return boxes
+
+
+def clutter_keep_mask(points: np.ndarray, pose: np.ndarray | None, boxes: np.ndarray) -> np.ndarray:
+    """Boolean (N,) mask of the points outside every clutter box (see :func:`sample_clutter_boxes`).
+
+    points (N, 3) in the sensor frame of `pose` (T_map_sensor), or already in the map frame when
+    `pose` is None. A point is dropped when it lies inside a box's rectangle and below its z_top.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    keep = np.ones(len(pts), dtype=bool)
+    if len(boxes) == 0 or len(pts) == 0:
+        return keep
+    if pose is not None:
+        T = np.asarray(pose, dtype=np.float64)
+        pts = pts @ T[:3, :3].T + T[:3, 3]
+    b = np.asarray(boxes, dtype=np.float64)
+    dx = pts[:, None, 0] - b[None, :, 0]
+    dy = pts[:, None, 1] - b[None, :, 1]
+    c, s = np.cos(b[:, 4]), np.sin(b[:, 4])
+    lx = c * dx + s * dy
+    ly = -s * dx + c * dy
+    inside = (np.abs(lx) < b[:, 2]) & (np.abs(ly) < b[:, 3]) & (pts[:, None, 2] < b[:, 5])
+    keep &= ~inside.any(axis=1)
+    return keep

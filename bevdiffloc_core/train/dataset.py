@@ -34,7 +34,9 @@ from ..geometry import pose2d_of
 from ..model.posecode import PoseCodec
 from .augment import (
     AugmentConfig,
+    clutter_keep_mask,
     rotate_scan,
+    sample_clutter_boxes,
     sample_tuple_transform,
     stitch_map,
     stitched_tuple_poses,
@@ -57,6 +59,11 @@ __all__ = [
 
 CACHE_VERSION = 1
 KIND_REAL, KIND_ROTATED, KIND_STITCHED = 0, 1, 2
+
+
+def _drop(points: np.ndarray, pose, boxes) -> np.ndarray:
+    """points without those in the clutter boxes (all of them when boxes is None)."""
+    return points if boxes is None else points[clutter_keep_mask(points, pose, boxes)]
 
 
 def _bag_identity(path: Path) -> list:
@@ -340,18 +347,24 @@ class TupleDataset(Dataset):
         rng = item_rng(self.seed, self.epoch, k)
         a = self.augment
         u_stitch, u_rot = rng.random(), rng.random()
+        boxes = None
+        if a.enabled and a.clutter_prob > 0 and rng.random() < a.clutter_prob:
+            boxes = sample_clutter_boxes(seq.poses[int(frames[-1])], rng, a)
         if a.enabled and u_stitch < a.stitch_prob:
-            images, poses = self._stitched(seq, frames, rng)
+            images, poses = self._stitched(seq, frames, rng, boxes)
             kind = KIND_STITCHED
         elif a.enabled and u_rot < a.rotate_prob and a.rotate_max_deg > 0:
             psi = math.radians(rng.uniform(-a.rotate_max_deg, a.rotate_max_deg))
             pairs = [rotate_scan(seq.points(j), seq.poses[j], psi) for j in frames]
-            images = [self.bev.image(p) for p, _ in pairs]
+            images = [self.bev.image(_drop(p, T, boxes)) for p, T in pairs]
             poses = [T for _, T in pairs]
             kind = KIND_ROTATED
         else:
             q = int(self.items[k, 0])
-            images = [self._real_image(q, int(j)) for j in frames]
+            if boxes is None:
+                images = [self._real_image(q, int(j)) for j in frames]
+            else:
+                images = [self.bev.image(_drop(seq.points(j), seq.poses[j], boxes)) for j in frames]
             poses = [seq.poses[j] for j in frames]
             kind = KIND_REAL
         return {
@@ -363,11 +376,12 @@ class TupleDataset(Dataset):
             "seed": int(rng.integers(0, 2**62)),
         }
 
-    def _stitched(self, seq: SequenceCache, frames: np.ndarray, rng: np.random.Generator):
+    def _stitched(self, seq: SequenceCache, frames: np.ndarray, rng: np.random.Generator, boxes=None):
         a = self.augment
         newest = int(frames[-1])
         win = _window_indices(newest, seq.valid, a.map_scans, a.map_stride)
         world = stitch_map([seq.points(j) for j in win], [seq.poses[j] for j in win], seq.leaf)
+        world = _drop(world, None, boxes)
         G = sample_tuple_transform(seq.poses[win], seq.poses[newest], rng, a)
         poses = stitched_tuple_poses(G, [seq.poses[j] for j in frames])
         images = [self.bev.image(view_points(world, T, self.bev.half_size, self.bev.z_limit)) for T in poses]

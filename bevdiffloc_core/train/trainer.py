@@ -452,10 +452,13 @@ class Trainer:
         self.val_dataset = self._make_val_dataset(bev, cache)
         torch.manual_seed(cfg.seed)
         self.model = BEVDiffLoc(self.model_config).to(self.device)
+        self._init_aux: dict | None = None
         if cfg.init_checkpoint:
             self._init_from(cfg.init_checkpoint)
         self.loss_module: nn.Module = _LossModule(self.model, cfg.aux_pose_weight).to(self.device)
         self.aux_head = self.loss_module.aux
+        if self.aux_head is not None and self._init_aux:
+            self.aux_head.load_state_dict(self._init_aux)
         if self.world > 1:
             self.loss_module = (
                 convert_sync_batchnorm(self.loss_module)
@@ -569,8 +572,24 @@ class Trainer:
         return info
 
     def _init_from(self, path) -> None:
+        """Start from a model checkpoint, or from a training state (``last_state.pt``: model and
+        auxiliary head, for fine-tuning with another recipe); the optimiser and schedule start afresh."""
         from ..checkpoint import load_checkpoint
 
+        try:
+            raw = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception:  # noqa: BLE001 - load_checkpoint below names what is wrong with the file
+            raw = None
+        if isinstance(raw, dict) and raw.get("format") == "bevdiffloc-train-state":
+            theirs = TrainConfig.from_dict(raw["config"]).model_config().to_dict()
+            if theirs != self.model_config.to_dict():
+                raise TrainError(
+                    f"init_checkpoint {path} has another model config than this run; "
+                    f"use a training state of the same preset and overrides"
+                )
+            self.model.load_state_dict(raw["model"])
+            self._init_aux = raw.get("aux_head") or None
+            return
         model, meta = load_checkpoint(path)
         if meta["config"] != self.model_config.to_dict():
             raise TrainError(
