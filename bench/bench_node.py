@@ -2,15 +2,19 @@
 
 For every (preset, precision) the node runs as a separate process (the colcon install's, else the
 venv's), with the shared-memory transport on an isolated domain, and this script feeds it clouds from
-``bags/sample_test`` (or synthetic 30k-point clouds) with 10 Hz stamps:
+``bags/sample_test`` (or synthetic 30k-point clouds), stamped at the rate they are sent (10 Hz stamps
+in the closed loop):
 
-* saturated (closed loop): the next scan is published as soon as the previous one's pose arrives, so
-  the node never idles and never skips: frames/s = the node's maximum sustained rate;
+* closed loop: the next scan is published as soon as the previous one's pose arrives, so the node
+  never idles and never skips, and never has a second scan to work on: frames/s = 1 / round trip
+  (``closed_loop_hz``), the rate of a node that cannot overlap scans;
+* saturated (open loop above capacity): scans arrive at ``--flood-rate`` Hz (default 50) for
+  ``--flood-seconds`` (default 8), faster than the node can localise them, so it always has work
+  and skips the rest; ``saturated_hz`` = poses published per second between the first and the last
+  pose. A pipelined node encodes one scan while it denoises the previous one, so this is its
+  maximum sustained rate;
 * open loop at the sensor rate (``--rate`` Hz, default 10 and 20): frames in/out, skips (scans
-  replaced before processing), superseded tuples (encoded, but replaced before the denoiser took
-  them; pipelined node) and the share of localisable scans that got a pose. The closed loop cannot
-  show what pipelining gains (there is never a second scan to encode while one is denoised); the
-  open loop at the sensor rate can.
+  dropped before processing) and the share of localisable scans that got a pose.
 
 Latency is the node's own arrival -> publish time (p50/p95 from /diagnostics) and, measured here,
 publish -> pose received. Results are printed as a table (nothing is asserted).
@@ -147,14 +151,33 @@ def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, arg
             elif not feeder.spin_until(lambda s=stamp: s in feeder.received, 60.0):
                 break
         done = [s for s, _ in msgs[5:] if s in feeder.received]
+
         elapsed = feeder.received[done[-1]] - start if done else float("nan")
-        result["saturated_hz"] = len(done) / elapsed if done else float("nan")
+        result["closed_loop_hz"] = len(done) / elapsed if done else float("nan")
         lat = [feeder.received[s] - sent[s] for s in done]
         result["e2e_p50_ms"] = 1e3 * float(np.percentile(lat, 50)) if lat else float("nan")
         feeder.spin_until(lambda: False, 1.0)
         result["node_p50_ms"] = float(feeder.diag.get("latency_p50_ms", "nan"))
         result["node_p95_ms"] = float(feeder.diag.get("latency_p95_ms", "nan"))
-        # --- open loop at sensor rates (a fresh stamp range: the node resets its tuple buffer)
+        # --- saturated: open loop above capacity (a fresh stamp range each: the node resets its buffer)
+        got_before = len(feeder.received)
+        base = t0 + 10**12 * 900
+        period = 1.0 / args.flood_rate
+        start = time.perf_counter()
+        flood = []
+        for k in range(max(1, round(args.flood_rate * args.flood_seconds))):
+            pts = clouds[k % len(clouds)]
+            stamp = base + round(k * NS / args.flood_rate)
+            flood.append(stamp)
+            feeder.pub.publish(pointcloud_to_cdr(make_pointcloud2(pts, stamp_ns=stamp)))
+            due = start + (k + 1) * period
+            feeder.spin_until(lambda due=due: time.perf_counter() >= due, 5.0)
+        feeder.spin_until(lambda: False, 2.0)
+        times = sorted(feeder.received[s] for s in flood if s in feeder.received)
+        result["saturated_hz"] = ((len(times) - 1) / (times[-1] - times[0]) if len(times) > 2
+                                  else float("nan"))
+        result["saturated_out"] = f"{len(feeder.received) - got_before}/{len(flood)}"
+        # --- open loop at sensor rates
         for rate in args.rate:
             before = dict(feeder.diag)
             base = t0 + 10**12 * (1 + int(rate))
@@ -170,10 +193,9 @@ def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, arg
             posable = len(clouds) - round(0.4 * rate)
             got = len(feeder.received) - got_before
             skipped = int(feeder.diag.get("skipped", 0)) - int(before.get("skipped", 0))
-            superseded = int(feeder.diag.get("superseded", 0)) - int(before.get("superseded", 0))
             frames_in = int(feeder.diag.get("frames_in", 0)) - int(before.get("frames_in", 0))
             result[f"open_{rate:g}hz"] = (f"in {frames_in}/{len(clouds)}, out {got}/{posable}, "
-                                          f"skipped {skipped}, superseded {superseded}")
+                                          f"skipped {skipped}")
     finally:
         stop_process(loc)
         feeder.close()
@@ -193,6 +215,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pipelined", nargs="+", default=["true", "false"], choices=["true", "false"],
                    help="the node's pipelined parameter (encode and denoise in two threads)")
     p.add_argument("--rate", type=float, nargs="*", default=[10.0, 20.0], help="open-loop input rates, Hz")
+    p.add_argument("--flood-rate", type=float, default=50.0,
+                   help="input rate of the saturated measurement, Hz (above what the node can take)")
+    p.add_argument("--flood-seconds", type=float, default=8.0, help="length of the saturated measurement, s")
     p.add_argument("--bag", default=str(REPO_ROOT / "bags" / "sample_test"))
     args = p.parse_args(argv)
     clouds = _clouds(Path(args.bag), args.frames)
@@ -219,8 +244,8 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"{preset}/{precision}/{threads}: {exc}", file=sys.stderr)
                         return 1
                     print(rows[-1], flush=True)
-    keys = ["preset", "precision", "threads", "pipelined", "saturated_hz", "node_p50_ms", "node_p95_ms",
-            "e2e_p50_ms"] + [
+    keys = ["preset", "precision", "threads", "pipelined", "saturated_hz", "saturated_out", "closed_loop_hz",
+            "node_p50_ms", "node_p95_ms", "e2e_p50_ms"] + [
         f"open_{r:g}hz" for r in args.rate]
     print("\n| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
     for r in rows:

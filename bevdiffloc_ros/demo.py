@@ -300,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"localizer: {run.localizer}")
     print(f"replayed {len(run.scans)} scans in {run.wall_s:.1f} s; node: frames in "
           f"{d.get('frames_in', '?')}, out {d.get('frames_out', '?')}, skipped {d.get('skipped', '?')}, "
-          f"superseded {d.get('superseded', '?')}, substituted {d.get('substituted', '?')}, "
+          f"substituted {d.get('substituted', '?')}, "
           f"latency p50 {d.get('latency_p50_ms', '?')} ms "
           f"p95 {d.get('latency_p95_ms', '?')} ms")
     header = (f"{'':8s} {'posed':>9s} {'SR %':>7s} {'e_t mean':>9s} {'e_t med':>9s} {'e_y mean':>9s} "

@@ -9,15 +9,25 @@ carries the scan's stamp), computed from the past-only tuple of scans at ``t, t 
 full, after a gap and when stamps jump back). Parameters: ``params.LocalizerParams`` (validated
 at start and for every ``ros2 param set``; read-only ones are fixed at start).
 
+Executor: :class:`LocalizerExecutor` runs the subscription, timers and parameter services in
+the spinning thread and only the ``relocalize`` service (which waits for the next scan) in a
+thread of its own. rclpy's MultiThreadedExecutor delayed the delivery of scans by up to 0.9 s
+while the model ran (measured with ``bench/bench_node.py``: p95 197 ms, 7 of 100 scans lost at
+20 Hz input); with the subscription in the spinning thread delivery takes about 1 ms.
+After the warm-up the start-up heap (torch, rclpy, the model: about 200,000 objects) is moved out of
+the garbage collector's reach (``gc.freeze``); a full collection over it took 94-195 ms, long
+enough to stall a scan.
+
 Threads: the subscription only stores the message (raw bytes, not even deserialised) in a queue
 of at most ``MAX_PENDING`` (2) scans and wakes a worker thread; the worker decodes, encodes and
 localises them in stamp order. Two slots absorb delivery jitter (two scans arriving within one
 inference time) without losing either; when inference is slower than the input for longer, the
 oldest unprocessed scan is dropped (``skipped``, never decoded or encoded): the queue never grows.
 With ``pipelined`` (default) the worker only decodes and encodes; a second worker denoises the
-newest ready tuple, so scan k + 1 is encoded while scan k is denoised (torch releases the GIL in
-both). A ready tuple replaced by a newer one before the denoiser took it is counted as
-``superseded`` (the scan was encoded and cached, so later tuples still use it; it got no pose).
+ready tuple, so scan k + 1 is encoded while scan k is denoised (torch releases the GIL in both).
+While a tuple still waits for the denoiser the encoder takes no new scan (back-pressure): scans
+wait in the queue and, past its two slots, are skipped before any work is spent on them, instead of
+being encoded into tuples that a newer one would replace before the denoiser got to them.
 A later tuple that wants a skipped scan uses its nearest neighbour
 within ``tuple_fallback_tolerance`` (``substituted``); every other pose comes from exactly the tuple
 the offline tools use. Bad input (an undecodable message, an empty, all-NaN or oversized
@@ -45,15 +55,22 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
 import collections
+import gc
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import (
+    ExternalShutdownException,
+    ShutdownException,
+    SingleThreadedExecutor,
+    TimeoutException,
+)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -117,6 +134,10 @@ class LocalizerNode(Node):
         if self.params.warmup:
             secs = self.processor.warmup()
             self.get_logger().info(f"model warmed up in {secs:.2f} s")
+        # objects alive now (modules, the model) live as long as the node: keep them out of the
+        # collector's full passes, which would otherwise stall a scan for 0.1-0.2 s every few seconds
+        gc.collect()
+        gc.freeze()
 
         # state shared by the subscription, the worker and the timers
         self._lock = threading.Lock()
@@ -125,6 +146,8 @@ class LocalizerNode(Node):
         self._pending: collections.deque[tuple[bytes, float]] = collections.deque()
         self._ready: tuple[Outcome, float, _Request | None] | None = None  # for the denoise worker
         self._ready_wake = threading.Event()
+        self._slot_free = threading.Event()  # no tuple is waiting for the denoiser
+        self._slot_free.set()
         self._request: _Request | None = None
         self.frames_in = 0
         self.frames_out = 0
@@ -134,9 +157,8 @@ class LocalizerNode(Node):
         self.rejected: dict[str, int] = {}
         self.flagged = 0
         self.substituted = 0
-        self.superseded = 0
         self.tuples_ready = 0  # tuples handed to the denoiser stage
-        self.tuples_done = 0  # of those: localised (published or rejected) or superseded
+        self.tuples_done = 0  # of those: localised (published or rejected)
         self.resets = 0
         self.latency = LatencyStats()
         self.last_confidence = float("nan")
@@ -236,6 +258,10 @@ class LocalizerNode(Node):
         while not self._stop.is_set():
             if not self._wake.wait(timeout=0.1):
                 continue
+            # back-pressure (pipelined): while a tuple still waits for the denoiser, encoding the next
+            # scan would only replace it; the scan stays queued (the newest two are kept) instead
+            if not self._slot_free.wait(timeout=0.1):
+                continue
             with self._lock:
                 item = self._pending.popleft() if self._pending else None
                 if not self._pending:
@@ -255,6 +281,7 @@ class LocalizerNode(Node):
             with self._lock:
                 item, self._ready = self._ready, None
                 self._ready_wake.clear()
+                self._slot_free.set()
             if item is not None:
                 self._finish(*item)
 
@@ -304,11 +331,9 @@ class LocalizerNode(Node):
         if self._denoiser is None:
             self._finish(outcome, arrival, request)
             return
-        with self._lock:
-            if self._ready is not None:  # the denoiser is still busy: the newer tuple replaces it
-                self.superseded += 1
-                self.tuples_done += 1
+        with self._lock:  # the slot is free (back-pressure in _work): hand the tuple over
             self._ready = (outcome, arrival, request)
+            self._slot_free.clear()
         self._ready_wake.set()
 
     def _finish(self, outcome: Outcome, arrival: float, request: _Request | None) -> None:
@@ -409,7 +434,7 @@ class LocalizerNode(Node):
                 "frames_in": self.frames_in, "frames_out": self.frames_out, "processed": self.processed,
                 "skipped": self.skipped,
                 "buffering": self.buffering, "rejected": dict(self.rejected), "flagged": self.flagged,
-                "resets": self.resets, "substituted": self.substituted, "superseded": self.superseded,
+                "resets": self.resets, "substituted": self.substituted,
                 "tuples_ready": self.tuples_ready, "tuples_done": self.tuples_done,
                 "latency_p50_ms": 1e3 * self.latency.percentile(50),
                 "latency_p95_ms": 1e3 * self.latency.percentile(95), "last_confidence": self.last_confidence,
@@ -421,7 +446,7 @@ class LocalizerNode(Node):
         detail = f" ({', '.join(f'{k} {v}' for k, v in sorted(s['rejected'].items()))})" if rej else ""
         return (f"frames in {s['frames_in']}, out {s['frames_out']}, skipped {s['skipped']}, "
                 f"buffering {s['buffering']}, rejected {rej}{detail}, flagged {s['flagged']}, "
-                f"substituted {s['substituted']}, superseded {s['superseded']}, "
+                f"substituted {s['substituted']}, "
                 f"latency p50 {s['latency_p50_ms']:.0f} ms p95 {s['latency_p95_ms']:.0f} ms, "
                 f"last confidence {s['last_confidence']:.2f}")
 
@@ -461,10 +486,59 @@ class LocalizerNode(Node):
         self._wake.set()
         if hasattr(self, "_ready_wake"):
             self._ready_wake.set()
+            self._slot_free.set()
         for worker in (getattr(self, "_worker", None), getattr(self, "_denoiser", None)):
             if worker is not None and worker.is_alive():
                 worker.join(timeout=10.0)
         super().destroy_node()
+
+
+class LocalizerExecutor(SingleThreadedExecutor):
+    """Single-threaded dispatch, except for the entities in ``offload``, which run in a thread pool.
+
+    The localizer's callbacks are short (the subscription only queues raw bytes; the model runs in the
+    node's own worker threads), so one spinning thread serves them with the least delay. A callback
+    that blocks, the ``relocalize`` service waiting for the next scan's pose, is handed to a pool
+    thread (``offload_threads``) so the scans it waits for keep arriving. Give offloaded entities a
+    ReentrantCallbackGroup. An exception raised by an offloaded callback is logged through
+    ``logger`` and does not stop the executor.
+    """
+
+    def __init__(self, offload=(), *, offload_threads: int = 1, logger=None, context=None) -> None:
+        super().__init__(context=context)
+        self._offload = list(offload)
+        self._pool = ThreadPoolExecutor(max_workers=offload_threads, thread_name_prefix="localizer-srv")
+        self._logger = logger
+
+    def spin_once(self, timeout_sec: float | None = None) -> None:
+        try:
+            handler, entity, _node = self.wait_for_ready_callbacks(timeout_sec)
+        except (ShutdownException, TimeoutException, ExternalShutdownException):
+            return
+        if any(entity is e for e in self._offload):
+            self._pool.submit(self._run_offloaded, handler)
+            return
+        handler()
+        if handler.exception() is not None:
+            raise handler.exception()
+
+    def _run_offloaded(self, handler) -> None:
+        handler()
+        exc = handler.exception()
+        if exc is not None and self._logger is not None:
+            self._logger.error(f"callback failed: {exc!r}")
+
+    def shutdown(self, timeout_sec: float | None = None) -> bool:
+        done = super().shutdown(timeout_sec)
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        return done
+
+
+def make_executor(node: LocalizerNode, context=None) -> LocalizerExecutor:
+    """The executor the ``localizer`` executable spins ``node`` with (see :class:`LocalizerExecutor`)."""
+    executor = LocalizerExecutor([node.service], logger=node.get_logger(), context=context)
+    executor.add_node(node)
+    return executor
 
 
 def _plain(value):
@@ -501,8 +575,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:  # CheckpointError and other clear load errors
             print(f"localizer: {exc}", file=sys.stderr)
             return 2
-        executor = MultiThreadedExecutor(num_threads=3)
-        executor.add_node(node)
+        executor = make_executor(node)
         try:
             executor.spin()
         except (KeyboardInterrupt, ExternalShutdownException):

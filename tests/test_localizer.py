@@ -297,11 +297,10 @@ def checkpoint(tmp_path_factory):
 @pytest.fixture(scope="module")
 def running(checkpoint):
     """(graph, node, estimator): a LocalizerNode on its own executor thread, reliable input QoS."""
-    from rclpy.executors import MultiThreadedExecutor
     from rclpy.parameter import Parameter
 
     from bevdiffloc_core.estimator import Estimator
-    from bevdiffloc_ros.localizer import LocalizerNode
+    from bevdiffloc_ros.localizer import LocalizerNode, make_executor
 
     torch.set_num_threads(1)
     graph = RosGraph(module_domain_id(__name__), "localizer_test_helper")
@@ -310,8 +309,7 @@ def running(checkpoint):
         Parameter("checkpoint", value=str(checkpoint)), Parameter("qos", value="reliable"),
         Parameter("warn_period", value=0.01), Parameter("diagnostics_period", value=0.2),
         Parameter("relocalize_samples", value=16)])
-    executor = MultiThreadedExecutor(num_threads=3, context=graph.context)
-    executor.add_node(node)
+    executor = make_executor(node, context=graph.context)
     thread = threading.Thread(target=executor.spin, daemon=True)
     thread.start()
     yield graph, node, est
@@ -456,7 +454,7 @@ def test_skip_to_newest_never_queues_and_never_encodes_skipped_scans(running, cl
     assert len(calls) == processed  # each processed scan encoded once, skipped ones never
 
 
-def test_pipelined_denoiser_takes_the_newest_tuple_and_counts_superseded_ones(running, poses):
+def test_pipelined_encoder_waits_for_a_slow_denoiser_and_skips_input_instead(running, poses):
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
 
@@ -481,23 +479,30 @@ def test_pipelined_denoiser_takes_the_newest_tuple_and_counts_superseded_ones(ru
         before = node.stats()
         start = len(poses)
         base = T0 + 300 * 10**9
-        stamps = [base + i * DT for i in range(16)]
-        for i, stamp in enumerate(stamps):  # 50 Hz input (stamps 0.1 s apart, like a 10 Hz bag at 5x)
+        n = 40
+        stamps = [base + i * DT // 5 for i in range(n)]  # a 50 Hz sensor: 0.8 s of scans
+        for i, stamp in enumerate(stamps):
             burst.publish(pointcloud_to_cdr(_cloud(600 + i, stamp)))
             graph.spin_for(0.02)
-        graph.spin_until(lambda: node.stats()["processed"] >= before["processed"] + 16, 20.0)
-        graph.spin_until(lambda: len(poses) > start and _stamp(poses.messages[-1]) == stamps[-1], 20.0)
+        graph.spin_until(lambda: (lambda s: s["processed"] + s["skipped"])(node.stats())
+                         >= before["processed"] + before["skipped"] + n, 20.0)
+        graph.spin_until(lambda: len(poses) > start and _stamp(poses.messages[-1]) == stamps[-1]
+                         and (lambda s: s["tuples_done"] == s["tuples_ready"])(node.stats()), 20.0)
         after = node.stats()
     finally:
         est.localize = original
         graph.node.destroy_publisher(burst)
     got = [_stamp(m) for m in poses.messages[start:]]
-    assert after["processed"] - before["processed"] == 16  # encoding kept up: no input skips
-    superseded = after["superseded"] - before["superseded"]
-    assert superseded >= 1  # the slow denoiser dropped older ready tuples instead of queueing them
-    assert got[-1] == stamps[-1]  # and always went on with the newest
-    assert got == sorted(got) and set(got) <= set(stamps[4:])
-    assert len(got) + superseded == 12  # each of the 12 ready tuples: one pose, or superseded
+    processed = after["processed"] - before["processed"]
+    skipped = after["skipped"] - before["skipped"]
+    assert processed + skipped == n  # every scan was taken or skipped, none is left queued
+    # back-pressure: while a tuple waited for the 80 ms denoiser the encoder took no new scan, so the
+    # input skipped scans instead of encoding tuples that would only have been replaced
+    assert skipped >= 4
+    ready = after["tuples_ready"] - before["tuples_ready"]
+    assert after["tuples_done"] == after["tuples_ready"] and len(got) == ready  # each one posed
+    assert got[-1] == stamps[-1]  # the newest scan is never the one dropped
+    assert got == sorted(got) and set(got) <= set(stamps[18:]) and len(got) >= 3
 
 
 def test_runtime_parameter_updates_are_validated(running):
