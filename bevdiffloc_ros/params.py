@@ -55,7 +55,8 @@ class LocalizerParams:
     relocalize_timeout: how long the service waits for the next localised scan, s.
     warmup: run the model once at start so the first scan is not slow.
     pipelined: encode a scan in one thread while the previous scan's tuple is denoised in another
-    (1.3-1.4x the throughput on 2 cores, measured; the latency of a scan stays encode + denoise).
+    (paper preset on 2 cores: 1.3-1.7x the saturated rate, measured; the latency of a scan stays
+    encode + denoise).
     diagnostics_period / log_period: seconds between /diagnostics messages / status log lines.
     warn_period: a repeated warning of one kind is printed at most once per warn_period seconds.
     """
