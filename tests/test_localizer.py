@@ -582,6 +582,56 @@ def test_diagnostics_report_counters(running):
     graph.node.destroy_subscription(diag.sub)
 
 
+def test_executor_offloads_only_the_blocking_service_and_the_heap_is_frozen(running):
+    import gc
+
+    from rclpy.callback_groups import ReentrantCallbackGroup
+    from rclpy.context import Context
+    from std_srvs.srv import Trigger
+
+    from bevdiffloc_ros.localizer import LocalizerExecutor
+
+    assert gc.get_freeze_count() > 0  # the running node froze its start-up heap
+    graph = running[0]
+    ctx = Context()
+    import rclpy
+
+    rclpy.init(context=ctx, domain_id=graph.domain_id)
+    node = rclpy.create_node("executor_probe", context=ctx)
+    ticks, threads, released = [], {}, threading.Event()
+
+    def on_timer():  # must keep running while the service callback blocks
+        threads["timer"] = threading.get_ident()
+        ticks.append(time.monotonic())
+        if len(ticks) >= 5:
+            released.set()
+
+    def on_trigger(request, response):  # blocks until the timer has ticked 5 more times
+        threads["service"] = threading.get_ident()
+        response.success = released.wait(5.0)
+        return response
+
+    node.create_timer(0.02, on_timer)
+    srv = node.create_service(Trigger, "probe_trigger", on_trigger, callback_group=ReentrantCallbackGroup())
+    executor = LocalizerExecutor([srv], logger=node.get_logger(), context=ctx)
+    executor.add_node(node)
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    spin.start()
+    try:
+        client = graph.node.create_client(Trigger, "probe_trigger")
+        assert graph.spin_until(client.service_is_ready, 10.0)
+        ticks.clear()
+        future = client.call_async(Trigger.Request())
+        assert graph.spin_until(future.done, 10.0)
+        assert future.result().success  # the timer ran on while the service waited
+        assert threads["timer"] == spin.ident and threads["service"] != spin.ident
+        graph.node.destroy_client(client)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
 # --------------------------------------------------------------------------- --params-file (subprocess)
 
 
