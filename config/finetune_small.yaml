@@ -2,7 +2,8 @@
 # head; optimiser and schedule start afresh): a second warm-up + cosine at a lower peak learning rate,
 # with clutter drop-out on. Same data and model as config/train_small.yaml, whose keys it repeats.
 # The shipped model came from three runs, each resumable (run the same command again after a stop):
-#   train --config config/train_small.yaml --set epochs=115                       # runs/small
+#   train --config config/train_small.yaml                # runs/small: 50 epochs, then resumed with
+#                                                         # --set epochs=75, 130, 150, 115 (report, run 3)
 #   train --config config/train_small.yaml --set out_dir=runs/ft_clutter \
 #         --set init_checkpoint=runs/small/last_state.pt --set lr=2.0e-4 --set warmup_epochs=0.5 \
 #         --set epochs=20 --set val_every=10 --set augment.clutter_prob=0.5      # stage 1
