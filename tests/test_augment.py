@@ -71,6 +71,16 @@ def overlap(a: np.ndarray, b: np.ndarray) -> float:
     return float((ma & mb).sum() / max((ma | mb).sum(), 1))
 
 
+def scene_sequence(tmp_path, scene, frames: int):
+    """(poses, SequenceCache) of a bag of `frames` scans of `scene` along a gentle curve at 1.5 m."""
+    poses = [se3_from_pose2d(1.0 * k - 10, 0.3 * k, 0.05 * k, 1.5) for k in range(frames)]
+    bag = tmp_path / "seq"
+    with BagWriter(bag, map_info={"map_frame": "map", "sequence": "seq"}) as w:
+        for k, T in enumerate(poses):
+            w.write(Frame(stamp_ns=10**9 + k * 10**8, points=scan_from(scene, T), pose=T, frame_id="lidar"))
+    return poses, SequenceCache.build(bag, BEV, tmp_path / "cache", progress=False)
+
+
 @pytest.fixture(scope="module")
 def scene():
     return make_scene()
@@ -214,12 +224,7 @@ def test_clutter_boxes_lie_around_the_anchor_below_its_sensor_height():
 
 
 def test_dataset_items_match_scene_projected_from_their_labels(tmp_path, scene):
-    poses = [se3_from_pose2d(1.0 * k - 10, 0.3 * k, 0.05 * k, 1.5) for k in range(22)]
-    bag = tmp_path / "seq"
-    with BagWriter(bag, map_info={"map_frame": "map", "sequence": "seq"}) as w:
-        for k, T in enumerate(poses):
-            w.write(Frame(stamp_ns=10**9 + k * 10**8, points=scan_from(scene, T), pose=T, frame_id="lidar"))
-    seq = SequenceCache.build(bag, BEV, tmp_path / "cache", progress=False)
+    poses, seq = scene_sequence(tmp_path, scene, 22)
     aug = AugmentConfig(
         stitch_prob=0.4, rotate_prob=0.6, rotate_max_deg=60.0, map_stride=5, tau=1.5, center="anchor"
     )
@@ -248,12 +253,7 @@ def test_dataset_items_match_scene_projected_from_their_labels(tmp_path, scene):
 
 def test_clutter_dropout_removes_the_same_map_points_from_every_view_and_keeps_labels(tmp_path, scene):
     # walls here start at z = 0 and the sensor is at 1.5 m, so points below 2.0 m inside boxes go
-    poses = [se3_from_pose2d(1.0 * k - 10, 0.3 * k, 0.05 * k, 1.5) for k in range(12)]
-    bag = tmp_path / "seq"
-    with BagWriter(bag, map_info={"map_frame": "map", "sequence": "seq"}) as w:
-        for k, T in enumerate(poses):
-            w.write(Frame(stamp_ns=10**9 + k * 10**8, points=scan_from(scene, T), pose=T, frame_id="lidar"))
-    seq = SequenceCache.build(bag, BEV, tmp_path / "cache", progress=False)
+    _, seq = scene_sequence(tmp_path, scene, 12)
     plain = TupleDataset([seq], BEV, augment=AugmentConfig(stitch_prob=0.0, rotate_prob=0.0), seed=2)
     aug = AugmentConfig(
         stitch_prob=0.0, rotate_prob=0.0, clutter_prob=1.0, clutter_boxes=8.0, clutter_radius=15.0

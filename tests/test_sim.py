@@ -244,6 +244,10 @@ def test_make_benchmark_tiny_writes_readable_bags_and_resumes(tmp_path, capsys):
     manifest = json.loads((out / "benchmark.json").read_text())
     assert [s["name"] for s in manifest["sequences"]] == ["train_00", "test_00"]
     args = make_benchmark.build_parser().parse_args(["--out", "x"] + TINY)
+    # the manifest's config rebuilds the protocol exactly (nested configs, JSON lists -> tuples)
+    assert BenchmarkConfig.from_dict(manifest["config"]) == make_benchmark._config(args)
+    with pytest.raises(ValueError, match="unknown keys.*'seeds'"):
+        BenchmarkConfig.from_dict({**manifest["config"], "seeds": 1})
     _, seqs = make_protocol(make_benchmark._config(args))
     for seq in seqs:
         with BagReader(out / seq.name) as r:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -75,6 +75,30 @@ class BenchmarkConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> BenchmarkConfig:
+        """Inverse of :meth:`to_dict` (e.g. the ``config`` of a ``benchmark.json``): nested configs
+        rebuilt, lists back to tuples. Unknown keys raise ValueError naming them."""
+        return _dataclass_from_dict(cls, d)
+
+
+def _dataclass_from_dict(cls, d: dict):
+    """cls(**d) with nested config dataclasses (fields with a dataclass default_factory) rebuilt
+    from their dicts and lists turned back into tuples (JSON has no tuples)."""
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(d) - set(known))
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown keys {unknown}; known: {sorted(known)}")
+    kwargs = {}
+    for name, value in d.items():
+        factory = known[name].default_factory
+        if isinstance(value, dict) and factory is not MISSING and is_dataclass(factory):
+            value = _dataclass_from_dict(factory, value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[name] = value
+    return cls(**kwargs)
 
 
 @dataclass

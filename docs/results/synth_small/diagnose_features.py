@@ -30,6 +30,18 @@ from bevdiffloc_core.evaluate import pose_errors
 from bevdiffloc_core.train.dataset import load_sequences, tuple_indices
 
 
+def load_with_aux_head(checkpoint: str, state_path: str):
+    """(model, meta, aux head, state): the checkpoint's model with the training state's weights,
+    and the state's auxiliary pose head (2-layer MLP, F_P -> pose code)."""
+    model, meta = load_checkpoint(checkpoint)
+    state = torch.load(state_path, weights_only=True, map_location="cpu")
+    model.load_state_dict(state["model"])
+    d, p = model.config.feature_dim, model.config.pose_dim
+    aux = torch.nn.Sequential(torch.nn.Linear(d, 256), torch.nn.ReLU(), torch.nn.Linear(256, p))
+    aux.load_state_dict(state["aux_head"])
+    return model, meta, aux, state
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--state", default="runs/small/last_state.pt")
@@ -39,13 +51,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    model, meta = load_checkpoint(args.checkpoint)
-    state = torch.load(args.state, weights_only=True, map_location="cpu")
-    model.load_state_dict(state["model"])
+    model, meta, aux, state = load_with_aux_head(args.checkpoint, args.state)
     d = model.config.feature_dim
-    p = model.config.pose_dim
-    aux = torch.nn.Sequential(torch.nn.Linear(d, 256), torch.nn.ReLU(), torch.nn.Linear(256, p))
-    aux.load_state_dict(state["aux_head"])
     print(f"state after epoch {state['epoch']}")
     est = Estimator(model, meta, threads=1)
     codec, bev = est.codec, model.config.bev

@@ -16,21 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from bevdiffloc_core.sim.benchmark import BenchmarkConfig, make_protocol
-from bevdiffloc_core.sim.drive import DriveConfig
-from bevdiffloc_core.sim.lidar import LidarConfig
-from bevdiffloc_core.sim.town import TownConfig
 
 HERE = Path(__file__).resolve().parent
 
 
 def protocol_flags(path: str = "data/synth/benchmark.json") -> dict[str, np.ndarray]:
-    c = dict(json.load(open(path))["config"])
-    c["town"] = TownConfig(**c["town"])
-    c["drive"] = DriveConfig(**c["drive"])
-    c["lidar"] = LidarConfig(**c["lidar"])
-    for k in ("train_offsets", "test_offsets"):
-        c[k] = tuple(c[k])
-    _, seqs = make_protocol(BenchmarkConfig(**c))
+    _, seqs = make_protocol(BenchmarkConfig.from_dict(json.load(open(path))["config"]))
     return {s.name: np.asarray(s.opposite, dtype=bool) for s in seqs if s.split == "test"}
 
 

@@ -13,7 +13,8 @@ scans again (same ray casting, same voxel storage as the benchmark bags) under o
 
 Each condition is scored with the auxiliary head (pose from one frame's feature; median e_t of the
 newest frame) and the diffusion model (8 samples, 10 steps, seed 0; median e_t / e_y, SR), with
-ground truth = the condition's own poses. Run from the repository root (a few minutes on one core):
+ground truth = the condition's own poses. Uses ``diagnose_features.load_with_aux_head`` (same
+folder). Run from the repository root (a few minutes on one core):
     python docs/results/synth_small/nuisance_probe.py --state runs/ft2/last_state.pt \
         --checkpoint runs/ft2/model.pt
 """
@@ -27,26 +28,15 @@ from dataclasses import replace
 
 import numpy as np
 import torch
+from diagnose_features import load_with_aux_head
 
 from bevdiffloc_core.bev import voxel_centres
-from bevdiffloc_core.checkpoint import load_checkpoint
 from bevdiffloc_core.estimator import Estimator
 from bevdiffloc_core.evaluate import pose_errors
 from bevdiffloc_core.geometry import pose2d_of
 from bevdiffloc_core.sim.benchmark import BenchmarkConfig, SequenceSimulator, make_protocol
-from bevdiffloc_core.sim.drive import DriveConfig
-from bevdiffloc_core.sim.lidar import LidarConfig, Obstacles
-from bevdiffloc_core.sim.town import TownConfig, build_town
-
-
-def benchmark_config(path: str) -> BenchmarkConfig:
-    c = dict(json.load(open(path))["config"])
-    c["town"] = TownConfig(**c["town"])
-    c["drive"] = DriveConfig(**c["drive"])
-    c["lidar"] = LidarConfig(**c["lidar"])
-    for k in ("train_offsets", "test_offsets"):
-        c[k] = tuple(c[k])
-    return BenchmarkConfig(**c)
+from bevdiffloc_core.sim.lidar import Obstacles
+from bevdiffloc_core.sim.town import build_town
 
 
 def shifted(T: np.ndarray, dy: float = 0.0, turn: bool = False) -> np.ndarray:
@@ -66,15 +56,10 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=8)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    model, meta = load_checkpoint(args.checkpoint)
-    state = torch.load(args.state, weights_only=True, map_location="cpu")
-    model.load_state_dict(state["model"])
-    d, p = model.config.feature_dim, model.config.pose_dim
-    aux = torch.nn.Sequential(torch.nn.Linear(d, 256), torch.nn.ReLU(), torch.nn.Linear(256, p))
-    aux.load_state_dict(state["aux_head"])
+    model, meta, aux, state = load_with_aux_head(args.checkpoint, args.state)
     est = Estimator(model, meta, threads=1)
 
-    cfg = benchmark_config(args.benchmark)
+    cfg = BenchmarkConfig.from_dict(json.load(open(args.benchmark))["config"])
     town = build_town(replace(cfg.town, seed=cfg.seed))
     _, seqs = make_protocol(cfg)
     seq = next(s for s in seqs if s.name == args.sequence)
