@@ -145,6 +145,7 @@ class Estimator:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.net = self.model.inference_copy(precision, denoiser_precision)
+        self._unit_macs = self.stage_unit_macs(self.model.config)  # per call: one multiply each
         self.meta = meta
         self.codec: PoseCodec = meta["codec"] if "codec" in meta else PoseCodec.from_dict(meta["pose_stats"])
         self.precision = precision
@@ -208,22 +209,27 @@ class Estimator:
         per_scan = c.num_rotations * c.cnn_stem * (c.bev.size / 2.0) ** 2 * 4
         return int(max(1, min(max_batch, self.ENCODE_BATCH_BYTES // per_scan)))
 
+    @staticmethod
+    def stage_unit_macs(config) -> dict[str, float]:
+        """Multiply-accumulates of each stage's typical operation per frame (CNN, ViT) or per tuple
+        sample (denoiser) of a model config: what :meth:`stage_threads` compares with HEAVY_OP_MACS."""
+        c = config
+        side = c.bev.size / 4.0  # the first residual layer's resolution (stem conv /2, max-pool /2)
+        return {
+            "cnn": c.num_rotations * side * side * c.cnn_widths[0] ** 2 * 9,
+            "vit": c.vit_grid ** 2 * c.vit_dim * 3 * c.vit_dim,
+            "denoiser": c.tuple_size * c.den_dim * 3 * c.den_dim,
+        }
+
     def stage_threads(self, stage: str, batch: int, num_samples: int = 1) -> int | None:
         """Threads for one network stage ("cnn", "vit", "denoiser") of a call on ``batch`` frames or
         tuples (x ``num_samples`` for the denoiser) under the thread policy; None = leave as is
         ("fixed" policy, or not on the CPU)."""
+        if stage not in self._unit_macs:
+            raise ValueError(f"unknown stage {stage!r}; one of cnn, vit, denoiser")
         if self.thread_policy == "fixed" or self.device.type != "cpu":
             return None
-        c = self.config
-        if stage == "cnn":
-            side = c.bev.size / 4.0  # the first residual layer's resolution (stem conv /2, max-pool /2)
-            macs = batch * c.num_rotations * side * side * c.cnn_widths[0] ** 2 * 9
-        elif stage == "vit":
-            macs = batch * c.vit_grid ** 2 * c.vit_dim * 3 * c.vit_dim
-        elif stage == "denoiser":
-            macs = batch * num_samples * c.tuple_size * c.den_dim * 3 * c.den_dim
-        else:
-            raise ValueError(f"unknown stage {stage!r}; one of cnn, vit, denoiser")
+        macs = self._unit_macs[stage] * batch * (num_samples if stage == "denoiser" else 1)
         return self.threads if macs >= HEAVY_OP_MACS else 1
 
     def encode(self, points: np.ndarray) -> torch.Tensor:

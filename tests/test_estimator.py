@@ -186,9 +186,10 @@ def test_thread_policy_auto_picks_one_thread_for_light_stages_and_all_for_heavy_
     from bevdiffloc_core.model import get_preset
 
     def policy(preset: str, threads: int = 2, policy: str = "auto") -> Estimator:
-        e = Estimator.__new__(Estimator)  # stage_threads only needs the config, the policy and the device
+        e = Estimator.__new__(Estimator)  # stage_threads only needs the stage MACs, the policy and the device
         e.model, e.threads, e.thread_policy = SimpleNamespace(config=get_preset(preset)), threads, policy
         e.device = torch.device("cpu")
+        e._unit_macs = Estimator.stage_unit_macs(get_preset(preset))
         return e
 
     small, paper = policy("small"), policy("paper")
