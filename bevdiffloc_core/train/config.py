@@ -1,0 +1,184 @@
+"""Training configuration: the typed :class:`TrainConfig`, its YAML loader and the step schedule.
+
+``load_config(yaml, ["key=value", ...])`` reads a YAML mapping whose keys are the field names of
+:class:`TrainConfig` (``augment:`` and ``model:`` nested), applies dotted overrides and validates;
+every problem raises :class:`TrainError` naming the key or the file. ``lr_factor`` is the
+learning-rate multiplier per optimiser step (warm-up, then cosine), ``epoch_order`` the seeded data
+order of one epoch (a function of (seed, epoch) only, so a resumed or split run draws the same).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..model.presets import ModelConfig, get_preset
+from .augment import AugmentConfig
+
+__all__ = ["TrainConfig", "TrainError", "load_config", "lr_factor", "epoch_order"]
+
+
+class TrainError(ValueError):
+    """A training configuration or state that cannot be used; the message names the field or file."""
+
+
+@dataclass
+class TrainConfig:
+    """Training run settings (YAML keys of the same names; `augment` and `model` are nested mappings).
+
+    train_bags / val_bags: bag paths (project layout). val_bags empty: validation on a fixed subset
+    of the training tuples without augmentation (a fit check, not a held-out score).
+    preset + model: ModelConfig preset and field overrides; mfa False = plain CNN (num_rotations 1).
+    tuples_per_epoch: draw this many tuples per epoch (all when None); epochs, batch_size, lr,
+    weight_decay, warmup_epochs, min_lr, grad_clip: the optimisation recipe.
+    checkpoint_every (epochs) / checkpoint_every_steps (0 = off): resumable state in out_dir.
+    val_every (epochs, 0 = off), val_tuples, val_samples, val_steps: validation size and sampler.
+    aux_pose_weight: weight of an auxiliary L1 regression of each frame's pose code from F_P (a head
+    outside the model; 0 = the paper's Eq. 7 loss alone). init_checkpoint: start from these model
+    weights (same ModelConfig) instead of a random initialisation.
+    cpu_bf16: bfloat16 autocast of the forward pass when training on the CPU (``amp`` is CUDA's fp16
+    autocast and is ignored on the CPU). Off by default: faster on CPUs with AVX512-BF16/AMX (a
+    small-preset step with MFA N_R = 8: 1.09 s instead of 1.48 s, measured), but a run with it has not
+    been compared for accuracy with a float32 run.
+    fault_sigkill_at_step: test hook, the process SIGKILLs itself before that global step.
+    """
+
+    train_bags: list[str] = field(default_factory=list)
+    val_bags: list[str] = field(default_factory=list)
+    out_dir: str = "runs/train"
+    cache_dir: str | None = None
+    preset: str = "small"
+    model: dict = field(default_factory=dict)
+    mfa: bool = True
+    spacing: int = 2
+    epochs: int = 150
+    batch_size: int = 16
+    tuples_per_epoch: int | None = None
+    lr: float = 5e-4
+    weight_decay: float = 0.01
+    warmup_epochs: float = 5.0
+    min_lr: float = 0.0
+    grad_clip: float = 1.0
+    amp: bool = True
+    seed: int = 0
+    device: str = "auto"
+    threads: int | None = None
+    num_workers: int = 0
+    checkpoint_every: int = 1
+    checkpoint_every_steps: int = 0
+    val_every: int = 5
+    val_tuples: int = 256
+    val_samples: int = 8
+    val_steps: int = 10
+    resume: bool = True
+    cache_images: bool = True
+    progress: bool = True
+    tensorboard: bool = True
+    aux_pose_weight: float = 0.0
+    init_checkpoint: str | None = None
+    cpu_bf16: bool = False
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    fault_sigkill_at_step: int | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.augment, dict):
+            self.augment = AugmentConfig.from_dict(self.augment)
+        self.train_bags = [str(b) for b in self.train_bags]
+        self.val_bags = [str(b) for b in self.val_bags]
+        for name in ("epochs", "batch_size", "spacing"):
+            if int(getattr(self, name)) < 1:
+                raise TrainError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0 or self.weight_decay < 0 or self.warmup_epochs < 0 or self.min_lr < 0:
+            raise TrainError(
+                f"train: need lr > 0, weight_decay >= 0, warmup_epochs >= 0, min_lr >= 0 "
+                f"(got {self.lr}, {self.weight_decay}, {self.warmup_epochs}, {self.min_lr})"
+            )
+        if self.tuples_per_epoch is not None and self.tuples_per_epoch < self.batch_size:
+            raise TrainError(
+                f"train.tuples_per_epoch ({self.tuples_per_epoch}) must be >= batch_size ({self.batch_size})"
+            )
+
+    def model_config(self) -> ModelConfig:
+        """The ModelConfig of this run (preset + overrides + the MFA ablation switch)."""
+        over = dict(self.model)
+        if "bev" in over and isinstance(over["bev"], dict):
+            from ..bev import BEVConfig
+
+            over["bev"] = BEVConfig(**{**dataclasses.asdict(get_preset(self.preset).bev), **over["bev"]})
+        cfg = get_preset(self.preset, **over)
+        return cfg.replace(num_rotations=1) if not self.mfa else cfg
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["augment"] = self.augment.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise TrainError(
+                f"train config: unknown keys {sorted(unknown)}; known: "
+                f"{sorted(f.name for f in dataclasses.fields(cls))}"
+            )
+        try:
+            return cls(**d)
+        except (TypeError, ValueError) as exc:
+            raise TrainError(f"train config: {exc}") from exc
+
+
+def _set_dotted(d: dict, key: str, value) -> None:
+    parts = key.split(".")
+    cur = d
+    for p in parts[:-1]:
+        cur = cur.setdefault(p, {})
+        if not isinstance(cur, dict):
+            raise TrainError(f"override {key}: {p} is not a mapping")
+    cur[parts[-1]] = value
+
+
+def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> TrainConfig:
+    """TrainConfig from a YAML file plus `key=value` overrides (dotted keys, YAML values: augment.tau=3)."""
+    import yaml
+
+    d: dict = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise TrainError(f"config file {p} not found")
+        try:
+            d = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise TrainError(f"config file {p} is not valid YAML: {exc}") from exc
+        if not isinstance(d, dict):
+            raise TrainError(f"config file {p} must hold a mapping of train settings")
+    for item in overrides or []:
+        if "=" not in item:
+            raise TrainError(
+                f"override {item!r} must look like key=value (e.g. epochs=10, augment.enabled=false)"
+            )
+        k, v = item.split("=", 1)
+        _set_dotted(d, k.strip(), yaml.safe_load(v))
+    return TrainConfig.from_dict(d)
+
+
+def lr_factor(step: int, warmup_steps: int, total_steps: int, min_ratio: float = 0.0) -> float:
+    """Learning-rate multiplier: linear warm-up (step+1)/warmup, then cosine from 1 to min_ratio."""
+    if warmup_steps > 0 and step < warmup_steps:
+        return (step + 1) / warmup_steps
+    span = max(total_steps - warmup_steps, 1)
+    t = min(max(step - warmup_steps, 0) / span, 1.0)
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+def epoch_order(n_items: int, epoch: int, seed: int, take: int | None, batch_size: int) -> np.ndarray:
+    """Item order of one epoch: a permutation from (seed, epoch), cut to whole batches (`take` items max)."""
+    perm = np.random.default_rng(np.random.SeedSequence([int(seed), int(epoch), 7919])).permutation(n_items)
+    if take is not None:
+        perm = perm[: min(int(take), n_items)]
+    return perm[: (len(perm) // batch_size) * batch_size]
