@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import euler_to_matrix, se3
-from .town import StreetGraph
+from .streets import StreetGraph
 
 __all__ = ["Route", "Drive", "DriveConfig", "random_route", "drive_route", "vehicle_tracks"]
 
