@@ -170,6 +170,61 @@ def test_figures_are_png_files(tmp_path):
         ev.plot_learning_curve(tmp_path / "none.csv", tmp_path / "lc2.png")
 
 
+def _overlaps(a, b) -> bool:
+    return a.x0 < b.x1 and b.x0 < a.x1 and a.y0 < b.y1 and b.y0 < a.y1
+
+
+def test_map_axes_frames_a_straight_utm_drive_in_a_square_with_readable_ticks():
+    from matplotlib import pyplot as plt
+
+    x = np.linspace(620_000.0, 620_300.0, 300)  # 300 m due east at UTM eastings, y constant
+    xy = np.column_stack([x, np.full_like(x, 5_735_000.0)])
+    fig, ax = plt.subplots(figsize=(6.4, 6.0))
+    ax.plot(xy[:, 0], xy[:, 1])
+    ev.map_axes(ax, xy, np.zeros((0, 3)))
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    assert x1 - x0 == pytest.approx(y1 - y0) and x1 - x0 > 300.0  # square, not a sliver
+    assert x0 < x.min() and x.max() < x1 and y0 < 5_735_000.0 < y1
+    assert ax.get_aspect() == 1.0
+    fig.canvas.draw()
+    labels = [t for t in ax.get_xticklabels() if t.get_text() and x0 <= t.get_position()[0] <= x1]
+    assert 3 <= len(labels) <= 7
+    assert all("e" not in t.get_text() for t in labels)  # plain eastings, no offset notation
+    boxes = [t.get_window_extent() for t in labels]
+    assert not any(_overlaps(a, b) for a, b in zip(boxes[:-1], boxes[1:], strict=True))
+    # a single point still gets a real extent (the minimum span)
+    ax2 = fig.add_subplot(2, 2, 4)
+    ev.map_axes(ax2, np.array([[3.0, 4.0]]), min_span_m=20.0)
+    assert ax2.get_xlim()[1] - ax2.get_xlim()[0] >= 20.0
+    plt.close(fig)
+
+
+def test_trajectory_legend_sits_off_the_data_with_a_small_start_star(tmp_path, monkeypatch):
+    from bevdiffloc_core.evaluate import plots
+
+    figures = []
+
+    def keep(fig, path):
+        figures.append(fig)
+        return path
+
+    monkeypatch.setattr(plots, "_save", keep)
+    t = np.linspace(0, 1, 80)
+    gt = np.column_stack([200 * t, np.zeros_like(t), np.zeros_like(t)])
+    pred = gt + np.random.default_rng(2).normal(scale=[3.0, 3.0, 0.05], size=gt.shape)
+    e_t, e_y = ev.pose_errors(pred, gt)
+    ev.plot_trajectory(tmp_path / "s.png", gt, pred, e_t, e_y, mode="success", title="live")
+    fig = figures[0]
+    ax = fig.axes[0]
+    fig.canvas.draw()
+    legend = ax.get_legend()
+    assert not _overlaps(legend.get_window_extent(), ax.get_window_extent())  # outside the axes
+    sizes = [float(h.get_sizes()[0]) for h in legend.legend_handles if hasattr(h, "get_sizes")]
+    assert len(sizes) == 3 and len(set(sizes)) == 1  # failed, success and start drawn alike
+    star = ax.collections[-1]
+    assert star.get_label() == "start" and float(star.get_sizes()[0]) <= 100.0
+
+
 # ------------------------------------------------------------------------------------ retrieval
 
 BEV = BEVConfig(half_size=25.6, resolution=0.8, leaf=0.8, saturation=5)

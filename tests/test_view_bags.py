@@ -55,6 +55,35 @@ def test_view_bags_draws_every_bag_and_bev_images(tmp_path, capsys):
     assert np.mean(bev[..., :3] < 0.3) > 0.001  # the wall is drawn dark on white
 
 
+def _longest_runs(png) -> tuple[float, float]:
+    """Longest vertical and horizontal runs of dark pixels (the axes spines), as shares of the
+    image height and width."""
+    dark = np.all(plt.imread(png)[..., :3] < 0.4, axis=-1)
+
+    def longest(rows):
+        best = 0
+        for row in rows:
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], row.astype(np.int8), [0]])))
+            if len(edges):
+                best = max(best, int(np.max(edges[1::2] - edges[::2])))
+        return best
+
+    return longest(dark.T) / dark.shape[0], longest(dark) / dark.shape[1]
+
+
+def test_view_bags_draws_a_single_straight_bag_in_a_square_plot(tmp_path):
+    rng = np.random.default_rng(3)
+    with BagWriter(tmp_path / "straight", map_info={"dataset": "t"}) as w:
+        for k in range(60):  # 300 m due east at UTM-sized coordinates, drifting 3 cm north
+            pose = se3_from_pose2d(620_000.0 + 5.0 * k, 5_735_000.0 + 0.0005 * k, 0.0, 1.8)
+            w.write(Frame(stamp_ns=1_000_000_000 + k * 100_000_000, points=_cloud(rng)[:300], pose=pose,
+                          frame_id="velodyne"))
+    out = tmp_path / "view"
+    assert view_bags.main([str(tmp_path / "straight"), "--out", str(out), "--bev-count", "0"]) == 0
+    tall, wide = _longest_runs(out / "trajectories.png")
+    assert tall > 0.6 and wide > 0.6  # the axes box is a square, not a sliver
+
+
 def test_bag_split_from_metadata_or_name():
     assert view_bags.bag_split("x", {"split": "test"}) == "test"
     assert view_bags.bag_split("train_03", {}) == "train"

@@ -83,13 +83,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from bevdiffloc_core.bags import BagError, BagReader
     from bevdiffloc_core.bev import bev_image
+    from bevdiffloc_core.evaluate import map_axes
     from bevdiffloc_core.geometry import yaw_of
 
     try:
         args.out.mkdir(parents=True, exist_ok=True)
         cmap = plt.get_cmap("tab10" if len(args.bags) <= 10 else "tab20")
         fig, ax = plt.subplots(figsize=(9, 9))
-        drawn = 0
+        drawn = []
         written = []
         for i, path in enumerate(args.bags):
             name = _bag_name(path)
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
                     ax.plot(pos[:, 0], pos[:, 1], _STYLE[split], color=colour, lw=1.4,
                             label=f"{name} ({split}, {len(reader)} scans)")
                     ax.plot(pos[0, 0], pos[0, 1], "o", color=colour, ms=5)
-                    drawn += 1
+                    drawn.append(pos)
                 frames = _bev_frames(reader, args.bev_count)
             if frames:
                 fig_b, axs = plt.subplots(1, len(frames), figsize=(3.6 * len(frames), 3.9), squeeze=False)
@@ -123,10 +124,10 @@ def main(argv: list[str] | None = None) -> int:
                 fig_b.savefig(out_b, dpi=args.dpi)
                 plt.close(fig_b)
                 written.append(out_b)
-        if drawn == 0:
+        if not drawn:
             raise BagError("no bag has ground-truth poses to draw; "
                            "pass --pose-topic if the topic has another name")
-        ax.set_aspect("equal")
+        map_axes(ax, *drawn)
         ax.set_xlabel("x (m, map)")
         ax.set_ylabel("y (m, map)")
         ax.grid(alpha=0.3)

@@ -25,7 +25,7 @@ from .metrics import (
     success_mask,
     summarise,
 )
-from .plots import plot_calibration, plot_cdf, plot_learning_curve, plot_trajectory
+from .plots import map_axes, plot_calibration, plot_cdf, plot_learning_curve, plot_trajectory
 from .tables import FRAME_CSV_FIELDS, detail_table, markdown_table, read_frame_csv, write_frame_csv
 
 __all__ = [
@@ -42,6 +42,7 @@ __all__ = [
     "FRAME_CSV_FIELDS",
     "write_frame_csv",
     "read_frame_csv",
+    "map_axes",
     "plot_trajectory",
     "plot_cdf",
     "plot_calibration",

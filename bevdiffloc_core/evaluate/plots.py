@@ -11,7 +11,9 @@ import numpy as np
 
 from .metrics import SR_POSITION_M, SR_YAW_DEG, _as_poses, success_mask
 
-__all__ = ["plot_trajectory", "plot_cdf", "plot_calibration", "plot_learning_curve"]
+LEGEND_MARKER_SIZE = 30.0  # points^2 of every scatter marker in a trajectory legend
+
+__all__ = ["map_axes", "plot_trajectory", "plot_cdf", "plot_calibration", "plot_learning_curve"]
 
 
 def _pyplot():
@@ -23,6 +25,36 @@ def _pyplot():
     return plt
 
 
+def map_axes(ax, *positions, pad: float = 0.05, min_span_m: float = 20.0, nbins: int = 5) -> None:
+    """Frame top-down map axes around ``positions``: square limits, equal aspect, readable ticks.
+
+    positions: arrays (N, >=2) of map-frame (x, y, ...) in metres (empty ones and non-finite rows
+    ignored). The limits are a square centred on the positions' bounding box, its side the longer
+    extent (at least ``min_span_m``) plus ``pad`` of it on each side, so a straight drive is drawn
+    as a line across a square plot rather than a sliver. Ticks: at most ``nbins`` + 1 per axis,
+    plain numbers without an offset (UTM eastings stay readable), x labels turned 30 degrees when
+    they are longer than 5 characters so they cannot overlap.
+    """
+    from matplotlib.ticker import MaxNLocator
+
+    rows = [np.asarray(p, dtype=np.float64).reshape(len(p), -1)[:, :2] for p in positions if len(p)]
+    xy = np.concatenate(rows) if rows else np.zeros((0, 2))
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    if len(xy) == 0:
+        return
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    centre = (lo + hi) / 2
+    half = max(float((hi - lo).max()), float(min_span_m)) * (0.5 + pad)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_aspect("equal", adjustable="box")
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=nbins))
+    ax.yaxis.set_major_locator(MaxNLocator(nbins=nbins))
+    ax.ticklabel_format(axis="both", style="plain", useOffset=False)
+    if max(len(f"{abs(v):.0f}") for v in (*ax.get_xlim(), *ax.get_ylim())) > 5:
+        ax.tick_params(axis="x", labelrotation=30)
+
+
 def plot_trajectory(
     path, gt, pred, e_t, e_y_deg, *, mode: str = "success", title: str = "", yaw_range_deg: float = 5.0
 ) -> Path:
@@ -31,6 +63,8 @@ def plot_trajectory(
     mode="success" (paper Fig. 3): predicted positions of successful frames red, failed ones black,
     ground truth as a grey line. mode="yaw" (Fig. 4): predicted positions coloured by e_y on a heat map
     clipped to [0, yaw_range_deg]. The star marks the first frame. gt, pred: (N, 3) map-frame poses.
+    Axes framed by :func:`map_axes` around both; the legend sits below the axes, off the data, with
+    every marker drawn at one size.
     """
     if mode not in ("success", "yaw"):
         raise ValueError(f"plot_trajectory: mode must be 'success' or 'yaw', got {mode!r}")
@@ -59,12 +93,16 @@ def plot_trajectory(
         )
         fig.colorbar(sc, ax=ax, label="yaw error (°)", shrink=0.8)
         caption = f"e_t {e_t.mean():.2f} m / e_y {e_y.mean():.2f}°"
-    ax.scatter(gt[:1, 0], gt[:1, 1], marker="*", s=220, c="gold", edgecolors="k", zorder=4, label="start")
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.scatter(gt[:1, 0], gt[:1, 1], marker="*", s=90, c="gold", edgecolors="k", linewidths=0.6, zorder=4,
+               label="start")
+    map_axes(ax, gt, pred)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(f"{title}  {caption}".strip())
-    ax.legend(loc="best", fontsize=8, markerscale=2)
+    legend = ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=4, fontsize=8, frameon=False)
+    for handle in legend.legend_handles:
+        if hasattr(handle, "set_sizes"):  # scatter handles: one readable size, the star included
+            handle.set_sizes([LEGEND_MARKER_SIZE])
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
