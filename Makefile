@@ -38,7 +38,7 @@ bench: setup
 	for b in bench/bench_*.py; do $(PY) $$b; done
 
 lint: setup
-	$(VENV)/bin/ruff check bevdiffloc_core bevdiffloc_ros tests bench
+	$(VENV)/bin/ruff check bevdiffloc_core bevdiffloc_ros tests bench tools
 
 clean:
 	rm -rf build install log

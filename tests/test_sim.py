@@ -22,7 +22,7 @@ from bevdiffloc_core.sim import (
     build_town,
     make_protocol,
 )
-from bevdiffloc_core.sim.benchmark import opposite_mask
+from bevdiffloc_core.sim.benchmark import opposite_mask, read_manifest, write_manifest
 from bevdiffloc_core.sim.lidar import HDL32E_ELEVATIONS_DEG
 from bevdiffloc_core.sim.primitives import (
     make_boxes,
@@ -236,6 +236,21 @@ def test_protocol_and_scans_are_deterministic():
 # ---------------------------------------------------------------- make_benchmark
 TINY = ["--town-size", "200", "--length", "150", "--max-frames", "4", "--n-train", "1", "--n-test", "1",
         "--vehicles", "1", "--min-opposite", "0", "--no-progress"]
+
+
+def test_read_manifest_round_trips_and_names_a_bad_file(tmp_path):
+    cfg = BenchmarkConfig(seed=3, town=TownConfig(size=200.0), length_m=150.0, max_frames=4)
+    write_manifest(tmp_path / "benchmark.json", cfg, [{"name": "train_00", "frames": 4}])
+    back, seqs = read_manifest(tmp_path / "benchmark.json")
+    assert back == cfg and seqs == [{"name": "train_00", "frames": 4}]
+    with pytest.raises(ValueError, match="not found"):
+        read_manifest(tmp_path / "none.json")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        read_manifest(tmp_path / "bad.json")
+    (tmp_path / "other.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="not a benchmark manifest"):
+        read_manifest(tmp_path / "other.json")
 
 
 def test_make_benchmark_tiny_writes_readable_bags_and_resumes(tmp_path, capsys):

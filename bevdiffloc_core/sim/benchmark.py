@@ -38,6 +38,8 @@ __all__ = [
     "opposite_mask",
     "SequenceSimulator",
     "write_sequence",
+    "write_manifest",
+    "read_manifest",
     "bev_occupancy",
     "DATASET_NAME",
 ]
@@ -320,3 +322,22 @@ def write_manifest(path: str | os.PathLike, config: BenchmarkConfig, sequences: 
     tmp.write_text(json.dumps({"dataset": DATASET_NAME, "config": config.to_dict(), "sequences": sequences},
                               indent=1, default=float))
     os.replace(tmp, path)
+
+
+def read_manifest(path: str | os.PathLike) -> tuple[BenchmarkConfig, list[dict]]:
+    """(config, per-sequence statistics) of a ``benchmark.json`` written by :func:`write_manifest`.
+
+    ValueError names the file and the fix when it is missing, not JSON, or not a manifest.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"benchmark manifest {path} not found; give the benchmark.json that "
+                         f"make_benchmark wrote next to the bags")
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"benchmark manifest {path} is not valid JSON ({exc}); "
+                         f"rerun make_benchmark") from exc
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("config"), dict):
+        raise ValueError(f"{path} is not a benchmark manifest (no 'config' mapping); rerun make_benchmark")
+    return BenchmarkConfig.from_dict(manifest["config"]), list(manifest.get("sequences", []))
