@@ -6,7 +6,8 @@ For each preset (random-init weights saved as a real checkpoint and loaded throu
 * **node-like**: what the live node does per scan at saturation: ``encode`` the new scan (its
   feature is cached) and ``localize`` the tuple of cached features ``(i-4, i-2, i)``, batch 1;
 * **batch B** (and **batch B pipe**: with the denoiser in a second thread, the default of
-  ``bag_to_poses``): ``localize_frames`` with ``batch_size=B`` (``localize_batch`` of B tuples) and
+  ``bag_to_poses``): ``localize_frames`` around the node's ``Localizer`` (default parameters but
+  ``--samples`` / ``--steps``) with ``batch_size=B`` (``localize_batch`` of B tuples) and
   ``encode_batch_size=min(B, hint)`` (``encode_batch`` of that many scans; hint =
   ``Estimator.encode_batch_hint()``, 16 for the small preset, 1 for paper, or ``--encode-max``): the
   same tuples, the same feature cache. Both use the Estimator's default per-stage thread policy.
@@ -39,12 +40,16 @@ import numpy as np
 import torch
 
 from bevdiffloc_core.bags import Frame
-from bevdiffloc_core.batch import BatchOptions, localize_frames, tuple_indices
+from bevdiffloc_core.batch import BatchOptions, localize_frames
 from bevdiffloc_core.checkpoint import save_checkpoint
 from bevdiffloc_core.estimator import Estimator
+from bevdiffloc_core.localizer import Localizer
 from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.posecode import PoseCodec
 from bevdiffloc_core.model.presets import get_preset
+from bevdiffloc_core.params import LocalizerParams
+
+SPACING = 2  # frames: the scans are 0.1 s apart, the tuple spacing is the node's 0.2 s
 
 
 def synthetic_frames(n: int, points: int, seed: int = 0) -> list[Frame]:
@@ -76,39 +81,41 @@ def make_estimator(preset: str, tmp: Path, threads: int, precision: str = "float
     return Estimator.from_checkpoint(path, threads=threads, precision=precision)
 
 
-def node_like(est: Estimator, frames: list[Frame], opt: BatchOptions) -> float:
+def node_like(est: Estimator, frames: list[Frame], params: LocalizerParams) -> float:
     """Seconds for the node's per-scan work on every frame: encode one, localize one tuple (batch 1)."""
     cache: dict[int, torch.Tensor] = {}
     t0 = time.perf_counter()
     for i, f in enumerate(frames):
         cache[i] = est.encode(f.points)
-        members = tuple_indices(i, opt.spacing)
-        if members is not None:
-            est.localize(torch.stack([cache[j] for j in members]), opt.num_samples, opt.steps, seed=opt.seed)
+        if i >= 2 * SPACING:
+            members = (i - 2 * SPACING, i - SPACING, i)
+            est.localize(torch.stack([cache[j] for j in members]), params.num_samples, params.steps,
+                         seed=params.seed)
             cache.pop(members[0])
     return time.perf_counter() - t0
 
 
-def batched(est: Estimator, frames: list[Frame], opt: BatchOptions) -> float:
+def batched(est: Estimator, frames: list[Frame], params: LocalizerParams, opt: BatchOptions) -> float:
     """Seconds for ``localize_frames`` over every frame (asserts one result per frame)."""
     t0 = time.perf_counter()
-    rows = list(localize_frames(est, frames, opt))
+    rows = list(localize_frames(Localizer(est, params), frames, opt))
     dt = time.perf_counter() - t0
-    if len(rows) != len(frames) or sum(r.ok for r in rows) != len(frames) - 2 * opt.spacing:
+    if len(rows) != len(frames) or sum(r.ok for r in rows) != len(frames) - 2 * SPACING:
         raise RuntimeError("localize_frames lost or failed scans in the benchmark")
     return dt
 
 
-def parts(est: Estimator, frames: list[Frame], opt: BatchOptions) -> tuple[float, float]:
-    """(encoder, denoiser) s/frame: one encode_batch of ``opt.encode_batch_size`` scans, one
-    localize_batch of ``opt.batch_size`` tuples."""
-    eb, b = opt.encode_batch_size, opt.batch_size
+def parts(est: Estimator, frames: list[Frame], params: LocalizerParams, opt: BatchOptions,
+          eb: int) -> tuple[float, float]:
+    """(encoder, denoiser) s/frame: one encode_batch of ``eb`` scans, one localize_batch of
+    ``opt.batch_size`` tuples."""
+    b = opt.batch_size
     t0 = time.perf_counter()
     feats = est.encode_batch([frames[k % len(frames)].points for k in range(eb)])
     t_enc = (time.perf_counter() - t0) / eb
     tuples = torch.stack([feats[[k % eb] * 3] for k in range(b)])
     t0 = time.perf_counter()
-    est.localize_batch(tuples, opt.num_samples, opt.steps, seed=opt.seed)
+    est.localize_batch(tuples, params.num_samples, params.steps, seed=params.seed)
     return t_enc, (time.perf_counter() - t0) / b
 
 
@@ -137,22 +144,22 @@ def main(argv: list[str] | None = None) -> int:
             est = make_estimator(preset, Path(tmp), args.threads, precision)
             n = args.frames if preset == "small" else args.frames_paper
             frames = synthetic_frames(n, args.points)
-            opt = BatchOptions(num_samples=args.samples, steps=args.steps, batch_size=1, encode_batch_size=1)
+            params = LocalizerParams(num_samples=args.samples, steps=args.steps)
+            opt = BatchOptions(batch_size=1, encode_batch_size=1)
             params = sum(q.numel() for q in est.model.parameters()) / 1e6
             size = est.config.bev.size
             print(f"\n== preset {preset} {precision} ({params:.1f} M parameters, BEV {size} px), "
                   f"{n} scans ==")
-            batched(est, frames[:6], opt)  # warm-up (allocator, kernels)
-            base = min(node_like(est, frames, opt) for _ in range(args.repeats))
+            batched(est, frames[:6], params, opt)  # warm-up (allocator, kernels)
+            base = min(node_like(est, frames, params) for _ in range(args.repeats))
             print(f"{'mode':<14}{'frames/s':>10}{'x node':>8}{'enc ms/f':>10}{'den ms/f':>10}")
-            enc1, den1 = np.min([parts(est, frames, opt) for _ in range(args.repeats)], axis=0)
+            enc1, den1 = np.min([parts(est, frames, params, opt, 1) for _ in range(args.repeats)], axis=0)
             print(f"{'node-like':<14}{n / base:>10.2f}{1.0:>8.2f}{1e3 * enc1:>10.1f}{1e3 * den1:>10.1f}")
             for b, pipe in [(b, p) for b in args.batch_sizes for p in (False, True)]:
                 eb = min(b, args.encode_max or est.encode_batch_hint())
-                ob = BatchOptions(num_samples=args.samples, steps=args.steps, batch_size=b,
-                                  encode_batch_size=eb, pipelined=pipe)
-                dt = min(batched(est, frames, ob) for _ in range(args.repeats))
-                enc, den = np.min([parts(est, frames, ob) for _ in range(args.repeats)], axis=0)
+                ob = BatchOptions(batch_size=b, encode_batch_size=eb, pipelined=pipe)
+                dt = min(batched(est, frames, params, ob) for _ in range(args.repeats))
+                enc, den = np.min([parts(est, frames, params, ob, eb) for _ in range(args.repeats)], axis=0)
                 row = f"{n / dt:>10.2f}{base / dt:>8.2f}{1e3 * enc:>10.1f}{1e3 * den:>10.1f}"
                 print(f"{f'batch {b}' + (' pipe' if pipe else ''):<14}{row}")
     return 0

@@ -110,6 +110,16 @@ class TupleBuffer:
         return len(self._entries)
 
     @property
+    def span_ns(self) -> int:
+        """How far back (ns) from the newest scan a tuple can reach: the cached window."""
+        return self._span_ns
+
+    @property
+    def tolerance_ns(self) -> int:
+        """``tolerance_s`` in integer nanoseconds."""
+        return self._tol_ns
+
+    @property
     def newest_stamp_ns(self) -> int | None:
         """Stamp of the newest cached scan, or None when empty."""
         return self._entries[-1].stamp_ns if self._entries else None

@@ -10,9 +10,9 @@ What it does (it sets nothing up itself: ``make demo`` builds the venv and the c
 4. prints SR (e_t < 2 m and e_y < 5 deg), mean/median e_t and e_y of the live poses against the bag's
    ground truth (``bevdiffloc_core.evaluate``), writes ``trajectory.png``, ``poses.csv`` and
    ``summary.json`` to ``--out`` (default ``out/demo/``);
-5. runs the offline evaluation of the same bag (``bevdiffloc_core.batch.localize_frames``: the same
-   Estimator, checkpoint, seed and past-only tuples, one scan at a time) and prints its figures beside
-   the live ones, with the largest pose difference between the two on the scans both localised.
+5. runs the offline tool's path on the same bag (``bevdiffloc_core.batch.localize_frames`` around the
+   node's own ``Localizer``: the same checkpoint, parameters, seed and tuples) and prints its figures
+   beside the live ones, with the largest pose difference between the two on the scans both localised.
 
 All processes share an isolated ROS domain (``--domain-id``), discovery limited to this machine and
 the Fast DDS shared-memory profile ``config/fastdds_shm.xml`` (large clouds in one piece).
@@ -189,30 +189,29 @@ def _ros_value(v) -> str:
     return str(v)
 
 
-def offline_poses(bag: str | Path, checkpoint: str | Path | None, *, threads: int = 0, seed: int = 0,
-                  num_samples: int = 8, steps: int = 10, min_points: int = 100, spacing_frames: int = 2,
-                  progress: bool = True) -> dict[int, tuple[float, float, float, np.ndarray]]:
-    """The offline evaluation's poses for ``bag``: stamp_ns -> (x, y, yaw, covariance (3, 3)) of the sensor.
-
-    ``batch.localize_frames`` with batch size 1 and the node's seed: the same Estimator call per scan
-    as the node makes, on the same past-only tuples (frames i-2s, i-s, i).
+def offline_poses(bag: str | Path, checkpoint: str | Path | None, *, threads: int = 0,
+                  extra_params: dict | None = None, progress: bool = True,
+                  ) -> dict[int, tuple[float, float, float, np.ndarray]]:
+    """What ``bag_to_poses`` gives for ``bag``: stamp_ns -> (x, y, yaw, covariance (6, 6)) as the node
+    publishes them (base frame in the map frame), with the node's parameters (``extra_params`` as
+    given to :func:`record_live`). The same ``Localizer`` as the node, batch size 1.
     """
     from tqdm import tqdm
 
     from bevdiffloc_core.bags import BagReader
     from bevdiffloc_core.batch import BatchOptions, localize_frames
-    from bevdiffloc_core.estimator import Estimator
+    from bevdiffloc_core.localizer import Localizer, load_estimator
+    from bevdiffloc_core.params import OFFLINE_PARAMS, LocalizerParams
 
-    est = Estimator.from_checkpoint(checkpoint or None, threads=threads or None)
-    opt = BatchOptions(spacing=spacing_frames, num_samples=num_samples, steps=steps, batch_size=1, seed=seed,
-                       min_points=min_points)
+    given = {k: v for k, v in (extra_params or {}).items() if k in OFFLINE_PARAMS}
+    params = LocalizerParams(**{**given, "checkpoint": str(checkpoint or ""), "threads": int(threads)})
+    localizer = Localizer(load_estimator(params), params)
     out = {}
     with BagReader(bag) as reader:
         frames = tqdm(reader, total=len(reader), desc="offline", unit="scan", disable=not progress)
-        for r in localize_frames(est, frames, opt):
+        for r in localize_frames(localizer, frames, BatchOptions(batch_size=1)):
             if r.ok:
-                e = r.estimate
-                out[r.stamp_ns] = (e.x, e.y, e.yaw, np.asarray(e.covariance, dtype=np.float64))
+                out[r.stamp_ns] = (float(r.pose[0]), float(r.pose[1]), float(r.pose[2]), r.covariance)
     return out
 
 
@@ -272,10 +271,10 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``live_demo``: 0 on success, 2 for a missing bag/checkpoint or a failed process."""
     args = build_parser().parse_args(argv)
     from bevdiffloc_core import evaluate
-    from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
+    from bevdiffloc_core.params import checkpoint_path
 
     bag = Path(args.bag)
-    ckpt = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
+    ckpt = checkpoint_path(args.checkpoint)
     if not bag.exists():
         print(f"live_demo: bag {bag} does not exist (the sample is bags/sample_test; "
               "regenerate it with `make_benchmark --sample-only --out bags/`)", file=sys.stderr)

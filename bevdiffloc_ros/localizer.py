@@ -5,18 +5,17 @@
 
 Every scan's pose is the pose of ``base_frame`` in ``map_frame`` at the scan's stamp (the header
 carries the scan's stamp), computed from the past-only tuple of scans at ``t, t - s, t - 2s``
-(``tuple_spacing`` s, chosen by stamp; see ``pipeline`` for what happens before the tuple is
-full, after a gap and when stamps jump back). Parameters: ``params.LocalizerParams`` (validated
-at start and for every ``ros2 param set``; read-only ones are fixed at start).
+(``tuple_spacing`` s, chosen by stamp). What a scan becomes is decided by the core's
+``bevdiffloc_core.localizer.Localizer``, the same object ``bag_to_poses`` and ``evaluate`` loop
+over (checks, tuple buffer, rejection reasons, ``base_to_sensor``, flags, covariance): this node
+only deserialises, feeds and publishes. Parameters: ``bevdiffloc_core.params.LocalizerParams``
+(validated at start and for every ``ros2 param set``; read-only ones are fixed at start).
 
-Executor: :class:`LocalizerExecutor` runs the subscription, timers and parameter services in
+Executor: ``executor.LocalizerExecutor`` runs the subscription, timers and parameter services in
 the spinning thread and only the ``relocalize`` service (which waits for the next scan) in a
-thread of its own. rclpy's MultiThreadedExecutor delayed the delivery of scans by up to 0.9 s
-while the model ran (measured with ``bench/bench_node.py``: p95 197 ms, 7 of 100 scans lost at
-20 Hz input); with the subscription in the spinning thread delivery takes about 1 ms.
-After the warm-up the start-up heap (torch, rclpy, the model: about 200,000 objects) is moved out of
-the garbage collector's reach (``gc.freeze``); a full collection over it took 94-195 ms, long
-enough to stall a scan.
+thread of its own. Counters and ``/diagnostics``: ``diagnostics``. After the warm-up the start-up
+heap (torch, rclpy, the model: about 200,000 objects) is moved out of the garbage collector's
+reach (``gc.freeze``); a full collection over it took 94-195 ms, long enough to stall a scan.
 
 Threads: the subscription only stores the message (raw bytes, not even deserialised) in a queue
 of at most ``MAX_PENDING`` (2) scans and wakes a worker thread; the worker decodes, encodes and
@@ -59,34 +58,32 @@ import gc
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import (
-    ExternalShutdownException,
-    ShutdownException,
-    SingleThreadedExecutor,
-    TimeoutException,
-)
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
-from bevdiffloc_ros.params import DESCRIPTIONS, READ_ONLY, LocalizerParams, ParamError
-from bevdiffloc_ros.pipeline import (
+from bevdiffloc_core.localizer import (
+    BAD_CLOUD,
     BUFFERING,
+    INTERNAL_ERROR,
     POSE,
     REJECTED,
-    LatencyStats,
-    Outcome,
-    RateLimiter,
-    ScanProcessor,
+    Localizer,
+    Result,
+    load_estimator,
     stamp_ns_of,
     yaw_quaternion,
 )
+from bevdiffloc_core.params import LocalizerParams, ParamError, checkpoint_path
+from bevdiffloc_ros.diagnostics import Counters, RateLimiter, buffer_warning, diagnostic_status, flag_warning
+from bevdiffloc_ros.executor import make_executor
+from bevdiffloc_ros.parameters import changes_of, declare_parameters
 
 __all__ = ["LocalizerNode", "main"]
 
@@ -99,7 +96,7 @@ class _Request:
     """A pending relocalisation request; the worker fills ``outcome`` and sets ``done``."""
 
     done: threading.Event
-    outcome: Outcome | None = None
+    outcome: Result | None = None
 
 
 class LocalizerNode(Node):
@@ -116,23 +113,17 @@ class LocalizerNode(Node):
 
     def __init__(self, estimator=None, node_name: str = NODE_NAME, **node_kwargs) -> None:
         super().__init__(node_name, **node_kwargs)
-        self.params = self._declare_parameters()
+        self.params = declare_parameters(self)
         if estimator is None:
-            from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
-            from bevdiffloc_core.estimator import Estimator
-
-            path = self.params.checkpoint or str(DEFAULT_CHECKPOINT)
-            estimator = Estimator.from_checkpoint(path, device=self.params.device,
-                                                  threads=self.params.threads or None,
-                                                  precision=self.params.precision)
-            self.checkpoint_path = path
+            self.checkpoint_path = str(checkpoint_path(self.params.checkpoint))
+            estimator = load_estimator(self.params)
         else:
             self.checkpoint_path = self.params.checkpoint or "(estimator given in-process)"
         self.estimator = estimator
-        self.processor = ScanProcessor(estimator, self.params)
+        self.localizer = Localizer(estimator, self.params)
         self._log_parameters()
         if self.params.warmup:
-            secs = self.processor.warmup()
+            secs = self.localizer.warmup()
             self.get_logger().info(f"model warmed up in {secs:.2f} s")
         # objects alive now (modules, the model) live as long as the node: keep them out of the
         # collector's full passes, which would otherwise stall a scan for 0.1-0.2 s every few seconds
@@ -140,30 +131,17 @@ class LocalizerNode(Node):
         gc.freeze()
 
         # state shared by the subscription, the worker and the timers
-        self._lock = threading.Lock()
+        self.counters = Counters()
+        self._lock = self.counters.lock
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._pending: collections.deque[tuple[bytes, float]] = collections.deque()
-        self._ready: tuple[Outcome, float, _Request | None] | None = None  # for the denoise worker
+        self._pending: collections.deque[tuple[bytes, float, int]] = collections.deque()
+        self._ready: tuple[Result, float, _Request | None] | None = None  # for the denoise worker
         self._ready_wake = threading.Event()
         self._slot_free = threading.Event()  # no tuple is waiting for the denoiser
         self._slot_free.set()
         self._request: _Request | None = None
-        self.frames_in = 0
-        self.frames_out = 0
-        self.processed = 0
-        self.skipped = 0
-        self.buffering = 0
-        self.rejected: dict[str, int] = {}
-        self.flagged = 0
-        self.substituted = 0
-        self.tuples_ready = 0  # tuples handed to the denoiser stage
-        self.tuples_done = 0  # of those: localised (published or rejected)
-        self.resets = 0
-        self.latency = LatencyStats()
-        self.last_confidence = float("nan")
-        self.last_outcome: Outcome | None = None
-        self._last_input = None
+        self.last_outcome: Result | None = None
         self._warn = RateLimiter(self.params.warn_period)
 
         from diagnostic_msgs.msg import DiagnosticArray
@@ -205,23 +183,10 @@ class LocalizerNode(Node):
             f"{self.pose_pub.topic_name} in frame {self.params.map_frame!r}")
 
     # ------------------------------------------------------------------ parameters
-    def _declare_parameters(self) -> LocalizerParams:
-        from rcl_interfaces.msg import ParameterDescriptor
-
-        defaults = LocalizerParams()
-        values = {}
-        for name in LocalizerParams.names():
-            default = getattr(defaults, name)
-            desc = ParameterDescriptor(description=DESCRIPTIONS.get(name, ""), read_only=name in READ_ONLY)
-            values[name] = _plain(self.declare_parameter(name, default, desc).value)
-        params = LocalizerParams(**values)
-        params.validate()
-        return params
-
     def _on_set_parameters(self, parameters: list[Parameter]):
         from rcl_interfaces.msg import SetParametersResult
 
-        changes = {p.name: _plain(p.value) for p in parameters if p.name in LocalizerParams.names()}
+        changes = changes_of(parameters)
         if not changes:
             return SetParametersResult(successful=True)
         try:
@@ -231,7 +196,7 @@ class LocalizerNode(Node):
             return SetParametersResult(successful=False, reason=str(exc))
         with self._lock:
             self.params = new
-            self.processor.set_params(new)
+            self.localizer.set_params(new)
             self._warn.period_s = new.warn_period
         self.get_logger().info("parameters updated: " + ", ".join(f"{k}={v!r}" for k, v in changes.items()))
         return SetParametersResult(successful=True)
@@ -245,13 +210,15 @@ class LocalizerNode(Node):
     # ------------------------------------------------------------------ input and worker
     def _on_cloud(self, raw: bytes) -> None:
         now = time.monotonic()
+        c = self.counters
         with self._lock:
-            self.frames_in += 1
-            self._last_input = now
+            index = c.frames_in  # the scan's position in the stream (tuple_spacing_frames)
+            c.frames_in += 1
+            c.last_input = now
             if len(self._pending) >= MAX_PENDING:
                 self._pending.popleft()
-                self.skipped += 1
-            self._pending.append((raw, now))
+                c.skipped += 1
+            self._pending.append((raw, now, index))
         self._wake.set()
 
     def _work(self) -> None:
@@ -270,8 +237,7 @@ class LocalizerNode(Node):
                 try:
                     self._handle(*item)
                 finally:
-                    with self._lock:
-                        self.processed += 1
+                    self.counters.add("processed")
 
     def _denoise_work(self) -> None:
         """Second stage of the pipelined node: localise the newest READY tuple, then publish."""
@@ -291,43 +257,36 @@ class LocalizerNode(Node):
             more = f" ({held} more like this since the last warning)" if held else ""
             self.get_logger().warning(f"{text}{more}")
 
-    def _handle(self, raw: bytes, arrival: float) -> None:
+    def _handle(self, raw: bytes, arrival: float, index: int) -> None:
+        """Deserialise and feed one scan (first stage): counted, warned or handed to the denoiser."""
         from rclpy.serialization import deserialize_message
 
         try:
             msg = deserialize_message(raw, self._cloud_type)
         except Exception as exc:  # noqa: BLE001 - any undecodable message is skipped, never fatal
-            self._count_reject("undecodable_message")
-            self._warn_once("undecodable_message", f"skipped a message on {self.subscription.topic_name} "
-                            f"that is not a valid PointCloud2 ({len(raw)} bytes): {exc}")
+            self.counters.reject(BAD_CLOUD)
+            self._warn_once(BAD_CLOUD, f"skipped a message on {self.subscription.topic_name} that is not a "
+                            f"valid PointCloud2 ({len(raw)} bytes): {exc}")
             return
         request = self._request
         samples = self.params.relocalize_samples if request is not None else None
         try:
             with self._lock:
-                processor = self.processor
-            outcome = processor.prepare(msg, num_samples=samples)
+                localizer = self.localizer
+            outcome = localizer.prepare_cloud(msg, index, num_samples=samples)
         except Exception as exc:  # noqa: BLE001 - a failing scan must not stop the node
-            self._count_reject("internal_error")
-            self._warn_once("internal_error", f"scan at {stamp_ns_of(msg)} ns failed: {exc!r}; skipped")
+            self.counters.reject(INTERNAL_ERROR)
+            self._warn_once(INTERNAL_ERROR, f"scan at {stamp_ns_of(msg)} ns failed: {exc!r}; skipped")
             return
         self.last_outcome = outcome
-        if outcome.buffer_event != "added":
-            self.resets += 1
-            if outcome.buffer_event == "reset_backwards":
-                self._warn_once("stamp_backwards", f"scan stamp {outcome.stamp_ns} ns is not after the "
-                                "previous scan's (bag loop or clock jump): tuple buffer reset")
-            else:
-                self._warn_once("stamp_gap", f"gap before scan {outcome.stamp_ns} ns is longer than the "
-                                "tuple span: tuple buffer reset")
+        self._buffer_event(outcome)
         if outcome.kind == REJECTED:
             self._reject(outcome)
             return
         if outcome.kind == BUFFERING:
-            self.buffering += 1
+            self.counters.add("buffering")
             return
-        with self._lock:
-            self.tuples_ready += 1
+        self.counters.add("tuples_ready")
         if self._denoiser is None:
             self._finish(outcome, arrival, request)
             return
@@ -336,15 +295,21 @@ class LocalizerNode(Node):
             self._slot_free.clear()
         self._ready_wake.set()
 
-    def _finish(self, outcome: Outcome, arrival: float, request: _Request | None) -> None:
-        """Localise a READY outcome and publish it (or count why not)."""
+    def _buffer_event(self, outcome: Result) -> None:
+        warning = buffer_warning(outcome)
+        if warning is not None:
+            self.counters.add("resets")
+            self._warn_once(*warning)
+
+    def _finish(self, outcome: Result, arrival: float, request: _Request | None) -> None:
+        """Localise a READY result and publish it (or count why not)."""
         try:
             with self._lock:
-                processor = self.processor
-            result = processor.finish(outcome)
+                localizer = self.localizer
+            result = localizer.finish(outcome)
         except Exception as exc:  # noqa: BLE001 - a failing scan must not stop the node
-            self._count_reject("internal_error")
-            self._warn_once("internal_error", f"scan at {outcome.stamp_ns} ns failed: {exc!r}; skipped")
+            self.counters.reject(INTERNAL_ERROR)
+            self._warn_once(INTERNAL_ERROR, f"scan at {outcome.stamp_ns} ns failed: {exc!r}; skipped")
         else:
             self.last_outcome = result
             if result.kind == REJECTED:
@@ -352,58 +317,38 @@ class LocalizerNode(Node):
             elif result.kind == POSE:
                 self._publish(result, arrival, request)
         finally:
-            with self._lock:
-                self.tuples_done += 1
+            self.counters.add("tuples_done")
 
-    def _reject(self, outcome: Outcome) -> None:
-        self._count_reject(outcome.problem)
-        self._warn_once(outcome.problem, f"skipped scan at {outcome.stamp_ns} ns on "
-                        f"{self.subscription.topic_name}: {outcome.problem}: {outcome.detail}")
+    def _reject(self, outcome: Result) -> None:
+        self.counters.reject(outcome.reason)
+        self._warn_once(outcome.reason, f"skipped scan at {outcome.stamp_ns} ns on "
+                        f"{self.subscription.topic_name}: {outcome.reason}: {outcome.detail}")
 
-    def _count_reject(self, problem: str) -> None:
-        with self._lock:
-            self.rejected[problem] = self.rejected.get(problem, 0) + 1
-
-    def _pose_message(self, outcome: Outcome):
+    def _pose_message(self, outcome: Result):
         msg = self._pose_type()
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(outcome.stamp_ns, 1_000_000_000)
         msg.header.frame_id = self.params.map_frame
         x, y, yaw = (float(v) for v in outcome.pose)
         msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z = x, y, 0.0
-        q = yaw_quaternion(yaw)
         o = msg.pose.pose.orientation
-        o.x, o.y, o.z, o.w = q
+        o.x, o.y, o.z, o.w = yaw_quaternion(yaw)
         msg.pose.covariance = [float(v) for v in outcome.covariance.reshape(-1)]
         return msg
 
-    def _publish(self, outcome: Outcome, arrival: float, request: _Request | None) -> None:
+    def _publish(self, outcome: Result, arrival: float, request: _Request | None) -> None:
         msg = self._pose_message(outcome)
         self.pose_pub.publish(msg)
         if self.params.publish_initialpose or request is not None:
             self.initialpose_pub.publish(msg)
-        done = time.monotonic()
-        with self._lock:
-            self.frames_out += 1
-            self.latency.add(done - arrival)
-            self.last_confidence = float(outcome.estimate.confidence)
-            if outcome.flags:
-                self.flagged += 1
-            if not outcome.exact_tuple:
-                self.substituted += 1
+        self.counters.published(time.monotonic() - arrival, outcome.estimate.confidence, bool(outcome.flags),
+                                not outcome.exact_tuple)
         if request is not None:
             request.outcome = outcome
             self._request = None
             request.done.set()
         if outcome.flags:
-            est = outcome.estimate
-            why = []
-            if "out_of_bounds" in outcome.flags:
-                why.append(f"pose ({est.x:.1f}, {est.y:.1f}) is outside the trained area "
-                           f"{self.estimator.map_info.get('bounds')}")
-            if "low_confidence" in outcome.flags:
-                why.append(f"confidence {est.confidence:.2f} < {self.params.confidence_threshold}")
-            self._warn_once("flagged", f"scan at {outcome.stamp_ns} ns: {'; '.join(why)}; covariance "
-                            f"inflated x{self.params.flag_covariance_scale:g}")
+            bounds = self.estimator.map_info.get("bounds")
+            self._warn_once("flagged", flag_warning(outcome, bounds, self.params))
 
     # ------------------------------------------------------------------ relocalisation
     def _on_relocalize(self, request, response):
@@ -428,27 +373,11 @@ class LocalizerNode(Node):
 
     # ------------------------------------------------------------------ status
     def stats(self) -> dict:
-        """Counters and latency percentiles (ms) as a dict."""
-        with self._lock:
-            return {
-                "frames_in": self.frames_in, "frames_out": self.frames_out, "processed": self.processed,
-                "skipped": self.skipped,
-                "buffering": self.buffering, "rejected": dict(self.rejected), "flagged": self.flagged,
-                "resets": self.resets, "substituted": self.substituted,
-                "tuples_ready": self.tuples_ready, "tuples_done": self.tuples_done,
-                "latency_p50_ms": 1e3 * self.latency.percentile(50),
-                "latency_p95_ms": 1e3 * self.latency.percentile(95), "last_confidence": self.last_confidence,
-            }
+        """Counters and latency percentiles (ms) as a dict (``diagnostics.Counters.stats``)."""
+        return self.counters.stats()
 
     def status_line(self) -> str:
-        s = self.stats()
-        rej = sum(s["rejected"].values())
-        detail = f" ({', '.join(f'{k} {v}' for k, v in sorted(s['rejected'].items()))})" if rej else ""
-        return (f"frames in {s['frames_in']}, out {s['frames_out']}, skipped {s['skipped']}, "
-                f"buffering {s['buffering']}, rejected {rej}{detail}, flagged {s['flagged']}, "
-                f"substituted {s['substituted']}, "
-                f"latency p50 {s['latency_p50_ms']:.0f} ms p95 {s['latency_p95_ms']:.0f} ms, "
-                f"last confidence {s['last_confidence']:.2f}")
+        return self.counters.status_line()
 
     def _log_status(self) -> None:
         self.get_logger().info(self.status_line())
@@ -456,26 +385,12 @@ class LocalizerNode(Node):
     def _publish_diagnostics(self) -> None:
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
-        s = self.stats()
+        topic = self.subscription.topic_name
+        level, message, values = diagnostic_status(self.counters, self.last_outcome, topic)
         status = DiagnosticStatus(name=f"{self.get_name()}: BEVDiffLoc localizer",
-                                  hardware_id=self.params.device)
-        last = self.last_outcome
-        idle = self._last_input is None or time.monotonic() - self._last_input > 5.0
-        ok, warn = DiagnosticStatus.OK, DiagnosticStatus.WARN
-        if idle:
-            status.level, status.message = warn, f"no scans on {self.subscription.topic_name}"
-        elif last is not None and last.kind == REJECTED:
-            status.level, status.message = warn, f"last scan skipped: {last.problem}"
-        elif last is not None and last.kind == POSE and last.flags:
-            status.level, status.message = warn, f"last pose flagged: {', '.join(last.flags)}"
-        elif last is not None and last.kind == BUFFERING:
-            status.level, status.message = ok, "filling the tuple buffer"
-        else:
-            status.level, status.message = ok, "localising"
-        values = {k: v for k, v in s.items() if k != "rejected"}
-        values.update({f"rejected_{k}": v for k, v in s["rejected"].items()})
-        status.values = [KeyValue(key=k, value=f"{v:.3f}" if isinstance(v, float) else str(v))
-                         for k, v in values.items()]
+                                  hardware_id=self.params.device, message=message)
+        status.level = DiagnosticStatus.OK if level == "ok" else DiagnosticStatus.WARN
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.diag_pub.publish(msg)
@@ -491,61 +406,6 @@ class LocalizerNode(Node):
             if worker is not None and worker.is_alive():
                 worker.join(timeout=10.0)
         super().destroy_node()
-
-
-class LocalizerExecutor(SingleThreadedExecutor):
-    """Single-threaded dispatch, except for the entities in ``offload``, which run in a thread pool.
-
-    The localizer's callbacks are short (the subscription only queues raw bytes; the model runs in the
-    node's own worker threads), so one spinning thread serves them with the least delay. A callback
-    that blocks, the ``relocalize`` service waiting for the next scan's pose, is handed to a pool
-    thread (``offload_threads``) so the scans it waits for keep arriving. Give offloaded entities a
-    ReentrantCallbackGroup. An exception raised by an offloaded callback is logged through
-    ``logger`` and does not stop the executor.
-    """
-
-    def __init__(self, offload=(), *, offload_threads: int = 1, logger=None, context=None) -> None:
-        super().__init__(context=context)
-        self._offload = list(offload)
-        self._pool = ThreadPoolExecutor(max_workers=offload_threads, thread_name_prefix="localizer-srv")
-        self._logger = logger
-
-    def spin_once(self, timeout_sec: float | None = None) -> None:
-        try:
-            handler, entity, _node = self.wait_for_ready_callbacks(timeout_sec)
-        except (ShutdownException, TimeoutException, ExternalShutdownException):
-            return
-        if any(entity is e for e in self._offload):
-            self._pool.submit(self._run_offloaded, handler)
-            return
-        handler()
-        if handler.exception() is not None:
-            raise handler.exception()
-
-    def _run_offloaded(self, handler) -> None:
-        handler()
-        exc = handler.exception()
-        if exc is not None and self._logger is not None:
-            self._logger.error(f"callback failed: {exc!r}")
-
-    def shutdown(self, timeout_sec: float | None = None) -> bool:
-        done = super().shutdown(timeout_sec)
-        self._pool.shutdown(wait=False, cancel_futures=True)
-        return done
-
-
-def make_executor(node: LocalizerNode, context=None) -> LocalizerExecutor:
-    """The executor the ``localizer`` executable spins ``node`` with (see :class:`LocalizerExecutor`)."""
-    executor = LocalizerExecutor([node.service], logger=node.get_logger(), context=context)
-    executor.add_node(node)
-    return executor
-
-
-def _plain(value):
-    """rclpy parameter values -> plain Python (arrays become lists of float)."""
-    if isinstance(value, (list, tuple)) or type(value).__name__ == "array":
-        return [float(v) for v in value]
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,5 +1,7 @@
-# Default parameters of the bevdiffloc localizer node (bevdiffloc_ros/params.py is the source of truth).
+# Default parameters of the bevdiffloc localizer node (bevdiffloc_core/params.py is the source of truth).
 # Use:  ros2 run bevdiffloc_ros localizer --ros-args --params-file config/localizer.yaml
+#       ros2 launch bevdiffloc_ros localizer.launch.py   (this file, installed)
+#       bag_to_poses BAG --out DIR --params-file config/localizer.yaml   (the same poses offline)
 # "/**" applies to the node whatever its name or namespace. Floats must be written with a decimal point
 # (ROS parameters are typed: `tuple_spacing: 1` would be an integer and is refused).
 /**:
@@ -12,6 +14,7 @@
     steps: 10                       # DDIM steps per sample
     num_samples: 8                  # pose samples per scan (pose = densest cluster; covariance from it)
     tuple_spacing: 0.2              # s between the tuple's 3 frames (past only: t-0.4, t-0.2, t)
+    tuple_spacing_frames: 0         # 0 = tuples by stamp; N = by frame index i-2N, i-N, i instead
     tuple_tolerance: 0.05           # s a cached scan may be off a wanted stamp
     tuple_fallback_tolerance: 0.1   # s a stand-in may be off when the wanted scan was skipped; 0 = off
     device: cpu                     # cpu, cuda, cuda:0

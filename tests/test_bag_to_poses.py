@@ -1,9 +1,10 @@
-"""bag_to_poses and bevdiffloc_core.batch: one row per scan, batching, writers, atomic outputs, bad input.
+"""bag_to_poses and its modules: ``batch`` (the scheduler), ``writers``, ``outputs`` (resumable folder).
 
 Two kinds of estimator: a deterministic arithmetic stand-in (``ArithmeticEstimator``) to check the
-batching logic exactly (which frames make each tuple, that batch size changes nothing, that every
-scan gets one row), and the real Estimator from a random-init tiny checkpoint (or the shipped model
-on the sample bag) for the round trip and the checkpoint errors.
+scheduling exactly (which frames make each tuple, that batch size changes nothing, that the batched
+results are ``Localizer.feed``'s, that every scan gets one row), and the real Estimator from a
+random-init tiny checkpoint (or the shipped model on the sample bag) for the round trip and the
+checkpoint errors.
 """
 
 from __future__ import annotations
@@ -18,11 +19,13 @@ import pytest
 import torch
 import yaml
 
-from bevdiffloc_core import batch
+from bevdiffloc_core import batch, outputs, writers
 from bevdiffloc_core.bags import BagReader, BagWriter, Frame
 from bevdiffloc_core.batch import BatchOptions, localize_frames
 from bevdiffloc_core.estimator import PoseEstimate
 from bevdiffloc_core.geometry import se3_from_pose2d
+from bevdiffloc_core.localizer import Localizer, Result
+from bevdiffloc_core.params import LocalizerParams
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,6 +66,18 @@ class ArithmeticEstimator:
             out.append(PoseEstimate(x, y, yaw, cov, 0.75, np.zeros((num_samples, 3)), True))
         return out
 
+    def encode(self, points):  # the node's one-scan calls, for Localizer.feed
+        return self.encode_batch([points])[0]
+
+    def localize(self, features, num_samples=8, steps=10, seed=None):
+        return self.localize_batch(features[None], num_samples, steps, seed)[0]
+
+
+def run(est, frames, options: BatchOptions | None = None, **params) -> list[Result]:
+    """``localize_frames`` with a Localizer of ``params`` (exact tuples unless a fallback is asked for)."""
+    params.setdefault("tuple_fallback_tolerance", 0.0)
+    return list(localize_frames(Localizer(est, LocalizerParams(**params)), frames, options))
+
 
 def cloud(n: int, centre: float, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
@@ -99,35 +114,50 @@ def write_bag(path: Path, frames: list[Frame], map_info: dict | None = None, sto
 # --------------------------------------------------------------------------- localize_frames
 
 
-def test_tuple_indices_are_past_only():
-    assert batch.tuple_indices(3, 2) is None
-    assert batch.tuple_indices(4, 2) == (0, 2, 4)
-    assert batch.tuple_indices(9, 3) == (3, 6, 9)
-    assert batch.tuple_indices(1, 1, size=2) == (0, 1)
-
-
 def test_one_row_per_scan_with_explicit_failures():
     frames = make_frames(14, broken={5: "decode", 7: "empty", 10: "few"})
     est = ArithmeticEstimator()
-    rows = list(localize_frames(est, frames, BatchOptions(spacing=2, batch_size=4, min_points=50)))
+    rows = run(est, frames, BatchOptions(batch_size=4), min_points=50)
     assert [r.index for r in rows] == list(range(14))
     assert [r.stamp_ns for r in rows] == [f.stamp_ns for f in frames]
     reasons = {r.index: r.reason for r in rows if not r.ok}
     assert reasons == {
         0: "no_tuple_yet", 1: "no_tuple_yet", 2: "no_tuple_yet", 3: "no_tuple_yet",
-        5: "decode_error", 7: "empty_cloud", 10: "too_few_points",
+        5: "bad_cloud", 7: "empty_cloud", 10: "too_few_points",
         # tuples that need a failed past scan: 9 = (5, 7, 9), 11 = (7, 9, 11), 12 = (8, 10, 12)
         9: "tuple_frame_invalid", 11: "tuple_frame_invalid", 12: "tuple_frame_invalid",
     }
-    assert "bad field" in rows[5].detail and rows[10].detail.startswith("10 points")
-    assert rows[9].detail == "scan 5: decode_error; scan 7: empty_cloud"
+    assert "bad field" in rows[5].detail and rows[10].detail.startswith("10 finite points")
+    assert rows[9].detail == "scan 5: bad_cloud; scan 7: empty_cloud"
     # posed scans: the pose of exactly the tuple (i-4, i-2, i)
     for i in (4, 6, 8, 13):
         r = rows[i]
         assert r.ok and r.tuple == (i - 4, i - 2, i)
         feats = est.encode_batch([np.asarray(frames[j].points) for j in r.tuple])
         assert (r.estimate.x, r.estimate.y, r.estimate.yaw) == pytest.approx(est.pose_of(feats))
+        assert tuple(r.pose) == pytest.approx(est.pose_of(feats))  # no mounting: base = sensor
         np.testing.assert_allclose(r.gt, [2.0 * i, 1.0, 0.1 * i], atol=1e-12)
+
+
+@pytest.mark.parametrize("params", [{}, {"tuple_fallback_tolerance": 0.1}, {"tuple_spacing_frames": 3},
+                                    {"base_to_sensor": [0.7, -0.2, 1.6, 0.0, 0.05, 0.4], "min_points": 50}])
+def test_batched_results_are_the_localizers_feed_results(params):
+    """The scheduler changes when the networks run, never what a scan becomes (node = offline)."""
+    frames = make_frames(19, broken={5: "decode", 9: "few", 10: "empty"})
+    for bs, ebs, pipe in ((1, 1, False), (4, 3, True), (32, 16, True)):
+        est = ArithmeticEstimator()
+        opt = BatchOptions(batch_size=bs, encode_batch_size=ebs, pipelined=pipe)
+        batched = run(est, frames, opt, **params)
+        loc = Localizer(ArithmeticEstimator(), LocalizerParams(**{"tuple_fallback_tolerance": 0.0, **params}))
+        one_by_one = [loc.feed(f) for f in frames]
+        for a, b in zip(batched, one_by_one, strict=True):
+            assert (a.index, a.kind, a.reason, a.detail, a.tuple, a.exact_tuple, a.flags) == (
+                b.index, b.kind, b.reason, b.detail, b.tuple, b.exact_tuple, b.flags)
+            if a.ok:
+                np.testing.assert_allclose(a.pose, b.pose, atol=1e-12)
+                np.testing.assert_allclose(a.covariance, b.covariance, atol=1e-12)
+                np.testing.assert_allclose(a.gt, b.gt, atol=1e-12)
+        assert sum(r.ok for r in batched) >= 5  # the comparison covers poses, not only failures
 
 
 def test_batch_size_changes_nothing_and_batches_are_used():
@@ -136,7 +166,7 @@ def test_batch_size_changes_nothing_and_batches_are_used():
     for bs, ebs, pipe in ((1, 1, True), (3, 5, False), (8, 2, True), (64, 64, False), (2, 3, True)):
         est = ArithmeticEstimator()
         opt = BatchOptions(batch_size=bs, encode_batch_size=ebs, pipelined=pipe)
-        rows = list(localize_frames(est, frames, opt))
+        rows = run(est, frames, opt)
         results[bs] = [(r.index, r.reason, None if r.estimate is None else r.estimate.x) for r in rows]
         assert max(est.encode_sizes) == min(ebs, 22) and max(est.localize_sizes) == min(bs, 16)
         assert sum(est.encode_sizes) == 22  # every valid frame encoded exactly once (feature cache)
@@ -144,11 +174,11 @@ def test_batch_size_changes_nothing_and_batches_are_used():
     assert results[1] == results[3] == results[8] == results[64] == results[2]  # pipelined or not
     # encode_batch_size None: the estimator's hint (16 when it has none)
     est = ArithmeticEstimator()
-    list(localize_frames(est, frames, BatchOptions(batch_size=8)))
+    run(est, frames, BatchOptions(batch_size=8))
     assert max(est.encode_sizes) == 16
     est = ArithmeticEstimator()
     est.encode_batch_hint = lambda: 4
-    rows = list(localize_frames(est, frames, BatchOptions(batch_size=8)))
+    rows = run(est, frames, BatchOptions(batch_size=8))
     assert max(est.encode_sizes) == 4
     assert [(r.index, r.reason, None if r.estimate is None else r.estimate.x) for r in rows] == results[1]
 
@@ -163,7 +193,8 @@ def test_stream_order_and_bounded_memory():
             seen.append(f.index)
             yield f
 
-    gen = localize_frames(ArithmeticEstimator(), reading(), BatchOptions(batch_size=4, encode_batch_size=4))
+    opt = BatchOptions(batch_size=4, encode_batch_size=4)
+    gen = localize_frames(Localizer(ArithmeticEstimator()), reading(), opt)
     first = next(gen)
     assert first.index == 0 and len(seen) <= 4
     rest = list(gen)
@@ -185,7 +216,7 @@ class FlakyEstimator(ArithmeticEstimator):
 
 
 def test_estimator_failures_become_rows_and_spare_the_batch():
-    rows = list(localize_frames(FlakyEstimator(), make_frames(12), BatchOptions(batch_size=4)))
+    rows = run(FlakyEstimator(), make_frames(12), BatchOptions(batch_size=4))
     assert len(rows) == 12
     assert rows[6].reason == "estimator_error" and rows[6].detail.startswith("all pose samples")
     assert rows[9].reason == "non_finite_pose" and rows[9].estimate is None
@@ -193,8 +224,8 @@ def test_estimator_failures_become_rows_and_spare_the_batch():
 
 
 def test_options_are_validated():
-    with pytest.raises(batch.BatchError, match="spacing"):
-        BatchOptions(spacing=0)
+    with pytest.raises(batch.BatchError, match="encode_batch_size"):
+        BatchOptions(encode_batch_size=0)
     with pytest.raises(batch.BatchError, match="batch_size"):
         BatchOptions(batch_size=2.5)
 
@@ -204,7 +235,7 @@ def test_options_are_validated():
 
 def _posed_rows(n: int = 9):
     frames = make_frames(n)
-    return list(localize_frames(ArithmeticEstimator(), frames, BatchOptions(batch_size=4)))
+    return run(ArithmeticEstimator(), frames, BatchOptions(batch_size=4))
 
 
 def read_tum_like_evo(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -218,35 +249,36 @@ def read_tum_like_evo(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def test_tum_file(tmp_path):
     rows = _posed_rows()
-    with batch.TumWriter(tmp_path / "p.tum") as w:
+    with writers.TumWriter(tmp_path / "p.tum") as w:
         for r in rows:
             w.write(r)
     stamps, xyz, wxyz = read_tum_like_evo(tmp_path / "p.tum")
     posed = [r for r in rows if r.ok]
     assert w.count == len(posed) == 5
     text = (tmp_path / "p.tum").read_text().splitlines()[1].split()[0]
-    assert text == batch.tum_stamp(posed[0].stamp_ns) == "1.400000007"  # exact ns, not float-rounded
+    assert text == writers.tum_stamp(posed[0].stamp_ns) == "1.400000007"  # exact ns, not float-rounded
     np.testing.assert_allclose(stamps, [r.stamp_ns * 1e-9 for r in posed])
-    np.testing.assert_allclose(xyz[:, :2], [[r.estimate.x, r.estimate.y] for r in posed], rtol=0, atol=5e-7)
+    np.testing.assert_allclose(xyz[:, :2], [r.pose[:2] for r in posed], rtol=0, atol=5e-7)
     yaw = 2 * np.arctan2(wxyz[:, 3], wxyz[:, 0])
-    np.testing.assert_allclose(yaw, [r.estimate.yaw for r in posed], atol=1e-8)
+    np.testing.assert_allclose(yaw, [r.pose[2] for r in posed], atol=1e-8)
     np.testing.assert_allclose(np.linalg.norm(wxyz, axis=1), 1.0)
 
 
 def test_csv_has_one_row_per_scan_with_gt_errors(tmp_path):
     rows = _posed_rows()
-    with batch.CsvWriter(tmp_path / "p.csv", with_gt=True) as w:
+    with writers.CsvWriter(tmp_path / "p.csv", with_gt=True) as w:
         for r in rows:
             w.write(r)
     with open(tmp_path / "p.csv", newline="") as fh:
         table = list(csv.DictReader(fh))
     assert len(table) == len(rows) == 9
-    assert list(table[0]) == batch.CSV_COLUMNS + batch.GT_COLUMNS
-    assert [t["status"] for t in table] == ["failed"] * 4 + ["ok"] * 5
+    assert list(table[0]) == writers.CSV_COLUMNS + writers.GT_COLUMNS
+    assert [t["status"] for t in table] == ["buffering"] * 4 + ["pose"] * 5
     assert table[0]["reason"] == "no_tuple_yet" and table[0]["x"] == "" and table[0]["gt_x"] == "0.0"
     r, t = rows[6], table[6]
     assert float(t["x"]) == r.estimate.x and float(t["cov_x_yaw"]) == pytest.approx(0.01)
     assert float(t["cov_yaw_yaw"]) == pytest.approx(0.02) and t["tuple"] == "2;4;6" and t["in_bounds"] == "1"
+    assert t["flags"] == ""  # confidence 0.75 >= the default threshold 0.5
     e_t = math.hypot(r.estimate.x - r.gt[0], r.estimate.y - r.gt[1])
     assert float(t["e_t_m"]) == pytest.approx(e_t)
     dyaw = math.degrees(abs((r.estimate.yaw - r.gt[2] + math.pi) % (2 * math.pi) - math.pi))
@@ -257,7 +289,7 @@ def test_pose_bag_readable_by_rosbags_and_mcap(tmp_path):
     rows = _posed_rows()
     posed = [r for r in rows if r.ok]
     info = {"dataset": "synth", "o": [1, 2]}
-    with batch.PoseBagWriter(tmp_path / "poses", frame_id="map", map_info=info) as w:
+    with writers.PoseBagWriter(tmp_path / "poses", frame_id="map", map_info=info) as w:
         for r in rows:
             w.write(r)
     assert w.count == len(posed)
@@ -285,12 +317,12 @@ def check_pose_bag(path: Path, posed, map_info: dict | None = None) -> None:
     for (t, m), r in zip(msgs, posed, strict=True):
         assert t == r.stamp_ns == m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
         assert m.header.frame_id == "map"
-        assert (m.pose.pose.position.x, m.pose.pose.position.y) == pytest.approx((r.estimate.x, r.estimate.y))
+        assert (m.pose.pose.position.x, m.pose.pose.position.y) == pytest.approx(tuple(r.pose[:2]))
         q = m.pose.pose.orientation
-        assert 2 * math.atan2(q.z, q.w) == pytest.approx(r.estimate.yaw, abs=1e-9)
+        assert 2 * math.atan2(q.z, q.w) == pytest.approx(r.pose[2], abs=1e-9)
         cov = np.asarray(m.pose.covariance).reshape(6, 6)
-        np.testing.assert_allclose(cov[np.ix_([0, 1, 5], [0, 1, 5])], r.estimate.covariance, rtol=1e-12)
-        np.testing.assert_array_equal(cov[2:5], np.eye(6)[2:5] * batch.UNKNOWN_VARIANCE)
+        np.testing.assert_allclose(cov, r.covariance, rtol=1e-12)
+        np.testing.assert_array_equal(cov[2:5], np.eye(6)[2:5] * LocalizerParams().unknown_variance)
         np.testing.assert_array_equal(cov, cov.T)
     mcaps = sorted(path.glob("*.mcap"))
     assert len(mcaps) == 1
@@ -298,9 +330,9 @@ def check_pose_bag(path: Path, posed, map_info: dict | None = None) -> None:
         seen = [(ch.topic, sc.name, sc.encoding, ch.message_encoding, msg.log_time, msg.data)
                 for sc, ch, msg in make_reader(fh).iter_messages()]
     assert [s[4] for s in seen] == [r.stamp_ns for r in posed]
-    assert {s[:4] for s in seen} == {("/pose", batch.PoseBagWriter.MSGTYPE, "ros2msg", "cdr")}
+    assert {s[:4] for s in seen} == {("/pose", writers.POSE_COV_STAMPED, "ros2msg", "cdr")}
     m = ts.deserialize_cdr(seen[-1][5], "geometry_msgs/msg/PoseWithCovarianceStamped")
-    assert m.pose.pose.position.x == pytest.approx(posed[-1].estimate.x)
+    assert m.pose.pose.position.x == pytest.approx(posed[-1].pose[0])
 
 
 # --------------------------------------------------------------------------- process_bag: atomic outputs
@@ -320,15 +352,17 @@ def test_process_bag_outputs_and_interrupted_rerun(tmp_path, monkeypatch):
         return real(*a, **k)
 
     monkeypatch.setattr(est, "localize_batch", failing)
-    opts = BatchOptions(batch_size=3, min_points=50)
+    opts = BatchOptions(batch_size=3)
+    loc = Localizer(est, LocalizerParams(min_points=50, tuple_fallback_tolerance=0.0))
     with pytest.raises(KeyboardInterrupt):
-        batch.process_bag(est, bag, out, opts, checkpoint="ckpt", progress=False)
+        outputs.process_bag(loc, bag, out, opts, checkpoint="ckpt", progress=False)
     assert list(out.iterdir()) == []  # nothing that looks complete, nothing left half-written
 
     (out / ".seq.partial").mkdir()  # and a stale partial from a killed run is cleaned up
     (out / ".seq.partial" / "poses.csv").write_text("junk")
     monkeypatch.setattr(est, "localize_batch", real)
-    s = batch.process_bag(est, bag, out, opts, checkpoint="ckpt", progress=False)
+    loc.reset()
+    s = outputs.process_bag(loc, bag, out, opts, checkpoint="ckpt", progress=False)
     assert sorted(p.name for p in out.iterdir()) == ["seq"]
     names = sorted(p.name for p in (out / "seq").iterdir())
     assert names == ["error_cdf.png", "evaluation.md", "poses", "poses.csv", "poses.tum", "summary.json",
@@ -341,18 +375,18 @@ def test_process_bag_outputs_and_interrupted_rerun(tmp_path, monkeypatch):
     with open(out / "seq" / "poses.csv", newline="") as fh:
         assert len(list(csv.DictReader(fh))) == 12
 
-    again = batch.process_bag(est, bag, out, opts, checkpoint="ckpt", progress=False)
-    assert again.skipped and again.scans == 12
+    again = outputs.process_bag(loc, bag, out, BatchOptions(batch_size=7), checkpoint="ckpt", progress=False)
+    assert again.skipped and again.scans == 12  # the batch size is not a setting: the same poses
+    reseeded = Localizer(est, loc.params.replace(seed=5))
     with pytest.raises(batch.BatchError, match="--overwrite"):
-        batch.process_bag(est, bag, out, BatchOptions(batch_size=3, seed=5), checkpoint="ckpt",
-                          progress=False)
-    redo = batch.process_bag(est, bag, out, opts, checkpoint="other", overwrite=True, progress=False)
+        outputs.process_bag(reseeded, bag, out, opts, checkpoint="ckpt", progress=False)
+    redo = outputs.process_bag(loc, bag, out, opts, checkpoint="other", overwrite=True, progress=False)
     assert not redo.skipped and sorted(p.name for p in out.iterdir()) == ["seq"]
 
 
 def test_bag_without_ground_truth_has_no_evaluation(tmp_path):
     bag = write_bag(tmp_path / "nogt", make_frames(7, with_gt=False))
-    s = batch.process_bag(ArithmeticEstimator(), bag, tmp_path / "out", progress=False)
+    s = outputs.process_bag(Localizer(ArithmeticEstimator()), bag, tmp_path / "out", progress=False)
     assert (s.scans, s.posed, s.with_gt, s.metrics) == (7, 3, False, None)
     names = sorted(p.name for p in (tmp_path / "out" / "nogt").iterdir())
     assert names == ["poses", "poses.csv", "poses.tum", "summary.json"]
@@ -365,11 +399,11 @@ def test_map_mismatch_is_refused(tmp_path):
     est = ArithmeticEstimator()
     est.map_info = {"dataset": "oxford", "map_origin": [600.0, 0.0, 0.0]}
     with pytest.raises(batch.BatchError, match=r"map origin.*--checkpoint"):
-        batch.process_bag(est, bag, tmp_path / "out", checkpoint="m.pt", progress=False)
+        outputs.process_bag(Localizer(est), bag, tmp_path / "out", checkpoint="m.pt", progress=False)
     assert not (tmp_path / "out" / "b").exists()
     est.map_info = {"dataset": "synth"}
     with pytest.raises(batch.BatchError, match="dataset 'synth'"):
-        batch.process_bag(est, bag, tmp_path / "out", checkpoint="m.pt", progress=False)
+        outputs.process_bag(Localizer(est), bag, tmp_path / "out", checkpoint="m.pt", progress=False)
 
 
 # --------------------------------------------------------------------------- the CLI with the real Estimator
@@ -426,33 +460,37 @@ def test_cli_two_bags_real_estimator(tmp_path, tiny_checkpoint, capsys):
             "--seed", 4, "--no-progress"]
     rc, text, _ = run_cli(argv, capsys)
     assert rc == 0
-    assert "a: 11 scans, 5 poses, 6 failed [empty_cloud 1, no_tuple_yet 4, tuple_frame_invalid 1]" in text
-    assert "b: 6 scans, 2 poses, 4 failed [no_tuple_yet 4]" in text
-    assert "total: 2 bags, 17 scans, 7 poses, 10 failed" in text
-    assert "SR " in text and "over 5 scans" in text  # the metrics of bag a
+    # the node's defaults: scan 7 is empty, so tuples that want it take a neighbour (fallback 0.1 s)
+    assert "a: 11 scans, 6 poses, 5 without [empty_cloud 1, no_tuple_yet 4]" in text
+    assert "b: 6 scans, 2 poses, 4 without [no_tuple_yet 4]" in text
+    assert "total: 2 bags, 17 scans, 8 poses, 9 without a pose" in text
+    assert "SR " in text and "over 6 scans" in text  # the metrics of bag a
     rows = read_csv(out / "a" / "poses.csv")
     assert [int(r["index"]) for r in rows] == list(range(11))
-    # batched, every pose is Estimator.localize on the tuple (i-4, i-2, i) with the seed
+    # batched, every pose is Estimator.localize on its tuple (i-4, i-2, i, or a stand-in) with the seed
     est = Estimator.from_checkpoint(tiny_checkpoint)
     frames = make_frames(11)
     feats = est.encode_batch([f.points for f in frames])
+    assert [r["tuple"] for r in rows if r["index"] in ("8", "9")] == ["4;6;8", "5;6;9"]
     for r in rows:
-        if r["status"] == "ok":
+        if r["status"] == "pose":
             i = int(r["index"])
-            ref = est.localize(feats[[i - 4, i - 2, i]], num_samples=8, steps=10, seed=4)
+            members = [int(j) for j in r["tuple"].split(";")]
+            ref = est.localize(feats[members], num_samples=8, steps=10, seed=4)
             assert (float(r["x"]), float(r["y"]), float(r["yaw"])) == pytest.approx((ref.x, ref.y, ref.yaw),
                                                                                        abs=1e-5)
             assert float(r["confidence"]) == ref.confidence
             assert float(r["gt_x"]) == pytest.approx(2.0 * i)
-    names = [c for c in batch.CSV_COLUMNS if c.startswith("cov_")]
+    names = [c for c in writers.CSV_COLUMNS if c.startswith("cov_")]
 
-    def result(r: dict) -> batch.ScanResult:
-        cov = np.array([float(r[n]) for n in names]).reshape(3, 3)
-        est = PoseEstimate(float(r["x"]), float(r["y"]), float(r["yaw"]), cov, float(r["confidence"]),
-                       np.zeros((8, 3)), r["in_bounds"] == "1")
-        return batch.ScanResult(int(r["index"]), int(r["stamp_ns"]), "ok", estimate=est)
+    def result(r: dict) -> Result:
+        from bevdiffloc_core.localizer import POSE, covariance6
 
-    posed = [result(r) for r in rows if r["status"] == "ok"]
+        cov = covariance6(np.array([float(r[n]) for n in names]).reshape(3, 3))
+        pose = np.array([float(r["x"]), float(r["y"]), float(r["yaw"])])
+        return Result(int(r["index"]), int(r["stamp_ns"]), POSE, pose=pose, covariance=cov)
+
+    posed = [result(r) for r in rows if r["status"] == "pose"]
     check_pose_bag(out / "a" / "poses", posed)
     stamps, _, _ = read_tum_like_evo(out / "a" / "poses.tum")
     np.testing.assert_allclose(stamps, [p.stamp_ns * 1e-9 for p in posed])
@@ -481,14 +519,14 @@ def test_cli_batched_run_matches_row_count_and_rerun_skips(tmp_path, tiny_checkp
     ckpt = tmp_path / "model.pt"
     ckpt.write_bytes(tiny_checkpoint.read_bytes())
     argv = [bag, "--out", tmp_path / "out", "--checkpoint", ckpt, "--batch-size", 8,
-            "--threads", 1, "--no-progress", "--min-points", 50]
+            "--threads", 1, "--no-progress", "--min-points", 50, "--tuple-fallback-tolerance", 0.0]
     rc, text, _ = run_cli(argv, capsys)
-    assert rc == 0 and "seq: 20 scans, 11 poses, 9 failed" in text
+    assert rc == 0 and "seq: 20 scans, 11 poses, 9 without" in text
     rows = read_csv(tmp_path / "out" / "seq" / "poses.csv")
-    assert len(rows) == 20 and {r["reason"] for r in rows if r["status"] == "failed"} == {
-        "no_tuple_yet", "decode_error", "too_few_points", "tuple_frame_invalid"}
-    assert all(np.isfinite(float(r["x"])) for r in rows if r["status"] == "ok")
-    assert rows[3]["reason"] == "decode_error" and "PointCloud2" in rows[3]["detail"]
+    assert len(rows) == 20 and {r["reason"] for r in rows if r["status"] != "pose"} == {
+        "no_tuple_yet", "bad_cloud", "too_few_points", "tuple_frame_invalid"}
+    assert all(np.isfinite(float(r["x"])) for r in rows if r["status"] == "pose")
+    assert rows[3]["reason"] == "bad_cloud" and "PointCloud2" in rows[3]["detail"]
     rc, text, _ = run_cli(argv, capsys)
     assert rc == 0 and "already complete, skipped" in text
     payload = torch.load(ckpt, weights_only=True)  # retrained model at the same path: not skipped
@@ -543,7 +581,7 @@ def test_cli_bad_bags_exit_2(tmp_path, tiny_checkpoint, capsys):
     rc, _, err = run_cli([two, *ck], capsys)
     assert rc == 2 and "several" in err and "/lidar_a, /lidar_b" in err and "--points-topic" in err
     rc, text, _ = run_cli([two, *ck, "--points-topic", "/lidar_b"], capsys)
-    assert rc == 0 and "two: 1 scans, 0 poses, 1 failed [no_tuple_yet 1]" in text
+    assert rc == 0 and "two: 1 scans, 0 poses, 1 without [no_tuple_yet 1]" in text
     assert not any(p.name.startswith(".") for p in (tmp_path / "out").iterdir())  # no partial left behind
 
 
@@ -565,8 +603,8 @@ def test_cli_bad_checkpoints_exit_2(tmp_path, tiny_checkpoint, capsys):
     rc, _, err = run_cli([*common, "--checkpoint", tmp_path / "mismatch.pt"], capsys)
     assert rc == 2 and "mismatch.pt" in err and "do not match" in err
 
-    rc, _, err = run_cli([*common, "--checkpoint", tiny_checkpoint, "--threads", 0], capsys)
-    assert rc == 2 and "tiny.pt" in err and "--threads" in err
+    rc, _, err = run_cli([*common, "--checkpoint", tiny_checkpoint, "--threads", -1], capsys)
+    assert rc == 2 and "parameter threads" in err
 
     est = Estimator.from_checkpoint(tiny_checkpoint)
     other = save_checkpoint(tmp_path / "othermap.pt", est.model, pose_stats=est.codec,
@@ -602,12 +640,12 @@ def test_sample_bag_round_trip(tmp_path, sample_checkpoint, capsys):
         frames = list(reader)
         map_info = reader.map_info
     n = len(frames)
-    assert f"sample_test: {n} scans, {n - 4} poses, 4 failed [no_tuple_yet 4]" in text
+    assert f"sample_test: {n} scans, {n - 4} poses, 4 without [no_tuple_yet 4]" in text
     rows = read_csv(out / "sample_test" / "poses.csv")
     assert len(rows) == n and [int(r["stamp_ns"]) for r in rows] == [f.stamp_ns for f in frames]
     gt = np.array([[float(r[c]) for c in ("gt_x", "gt_y", "gt_yaw")] for r in rows])
     np.testing.assert_allclose(gt, pose2d_of(np.stack([f.pose for f in frames])), atol=1e-9)
-    posed = [r for r in rows if r["status"] == "ok"]
+    posed = [r for r in rows if r["status"] == "pose"]
     assert [int(r["index"]) for r in posed] == list(range(4, n))
     assert all(r["tuple"] == f"{int(r['index']) - 4};{int(r['index']) - 2};{r['index']}" for r in posed)
 
@@ -627,7 +665,7 @@ def test_sample_bag_round_trip(tmp_path, sample_checkpoint, capsys):
     meta = yaml.safe_load((out / "sample_test" / "poses" / "metadata.yaml").read_text())
     assert meta["rosbag2_bagfile_information"]["custom_data"]["bevdiffloc.sequence"] == map_info["sequence"]
     stamps, _, _ = read_tum_like_evo(out / "sample_test" / "poses.tum")
-    assert [batch.tum_stamp(int(p["stamp_ns"])) for p in posed] == [
+    assert [writers.tum_stamp(int(p["stamp_ns"])) for p in posed] == [
         line.split()[0] for line in (out / "sample_test" / "poses.tum").read_text().splitlines()[1:]]
     summary = json.loads((out / "sample_test" / "summary.json").read_text())
     assert summary["metrics"]["frames"] == n - 4
@@ -635,7 +673,8 @@ def test_sample_bag_round_trip(tmp_path, sample_checkpoint, capsys):
 
     # poses equal the Estimator's on the same tuples with the same seed, batched (first 14 scans)
     est = Estimator.from_checkpoint(sample_checkpoint)
-    some = list(localize_frames(est, frames[:14], BatchOptions(batch_size=4, seed=3)))
+    loc = Localizer(est, LocalizerParams(seed=3))
+    some = list(localize_frames(loc, frames[:14], BatchOptions(batch_size=4)))
     feats = est.encode_batch([f.points for f in frames[:14]])
     for r in some[4:]:
         ref = est.localize(feats[list(r.tuple)], num_samples=8, steps=10, seed=3)
@@ -654,7 +693,7 @@ def test_pipelined_batches_run_in_a_second_thread_and_errors_reach_the_caller():
     for pipe, where in ((True, "denoiser"), (False, threading.current_thread().name.split("_")[0])):
         est = Recording()
         est.threads_seen = set()
-        rows = list(localize_frames(est, make_frames(20), BatchOptions(batch_size=4, pipelined=pipe)))
+        rows = run(est, make_frames(20), BatchOptions(batch_size=4, pipelined=pipe))
         assert len(rows) == 20 and est.threads_seen == {where}
 
     class Broken(ArithmeticEstimator):
@@ -662,4 +701,4 @@ def test_pipelined_batches_run_in_a_second_thread_and_errors_reach_the_caller():
             raise RuntimeError("device lost")
 
     with pytest.raises(RuntimeError, match="device lost"):
-        list(localize_frames(Broken(), make_frames(20), BatchOptions(batch_size=4)))
+        run(Broken(), make_frames(20), BatchOptions(batch_size=4))

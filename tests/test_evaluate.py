@@ -335,7 +335,7 @@ def test_evaluate_cli(tmp_path):
             str(out),
             "--cache-dir",
             str(tmp_path / "cache"),
-            "--samples",
+            "--num-samples",
             "2",
             "--steps",
             "2",
@@ -365,13 +365,17 @@ def test_evaluate_cli(tmp_path):
         "calibration.png",
     ):
         assert (out / name).read_bytes()[:8] == PNG
-    assert json.loads((out / "summary.json").read_text())["precision"] == "float32"
+    used = json.loads((out / "summary.json").read_text())["params"]
+    assert (used["precision"], used["num_samples"], used["tuple_spacing"]) == ("float32", 2, 0.2)
     out16 = tmp_path / "eval_bf16"
-    args16 = ["--checkpoint", str(ckpt), "--bags", bags[1], "--out", str(out16), "--samples", "2",
-              "--steps", "2", "--no-progress", "--threads", "1", "--precision", "bfloat16"]
+    params = tmp_path / "params.yaml"  # the node's parameter file; the flag overrides its precision
+    params.write_text("/**:\n  ros__parameters:\n    num_samples: 2\n    steps: 2\n    precision: float32\n")
+    args16 = ["--checkpoint", str(ckpt), "--bags", bags[1], "--out", str(out16), "--params-file", str(params),
+              "--no-progress", "--threads", "1", "--precision", "bfloat16"]
     assert cli.main(args16) == 0
     rows16 = ev.read_frame_csv(out16 / "frames.csv")
     assert [r["index"] for r in rows16] == [r["index"] for r in rows]
-    assert json.loads((out16 / "summary.json").read_text())["precision"] == "bfloat16"
+    used = json.loads((out16 / "summary.json").read_text())["params"]
+    assert (used["precision"], used["num_samples"], used["steps"]) == ("bfloat16", 2, 2)
     assert "bfloat16" in (out16 / "evaluation.md").read_text()
     assert cli.main(["--checkpoint", str(tmp_path / "missing.pt"), "--bags", bags[1], "--out", str(out)]) == 2

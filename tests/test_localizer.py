@@ -1,4 +1,5 @@
-"""The localizer: parameters, the per-scan pipeline (fake model, fast) and the running node (random model).
+"""The localizer node: diagnostics helpers and the running node (random model). The per-scan logic
+is ``bevdiffloc_core.localizer``'s (test_core_localizer.py), the parameters ``bevdiffloc_core.params``'s.
 
 The node runs in this process on an isolated domain (one node for the whole module); messages are
 published as CDR bytes from a helper node, poses and diagnostics are collected there.
@@ -11,150 +12,17 @@ import subprocess
 import sys
 import threading
 import time
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
+from clouds import DT, PROBLEM, T0, bad_clouds, cloud
 from ros_helpers import Collector, RosGraph, module_domain_id, start_process, stop_process
 
-from bevdiffloc_core.estimator import PoseEstimate
-from bevdiffloc_core.pointcloud import TYPESTORE, make_pointcloud2, pointcloud_to_cdr
-from bevdiffloc_core.tuples import RESET_BACKWARDS
-from bevdiffloc_ros.params import LocalizerParams, ParamError
-from bevdiffloc_ros.pipeline import (
-    BUFFERING,
-    POSE,
-    REJECTED,
-    LatencyStats,
-    RateLimiter,
-    ScanProcessor,
-    covariance6,
-    sensor_to_base,
-)
+from bevdiffloc_core.pointcloud import pointcloud_to_cdr
+from bevdiffloc_ros.diagnostics import LatencyStats, RateLimiter
 
-T0 = 1_700_000_000 * 10**9
-DT = 100_000_000  # 10 Hz
-
-
-# --------------------------------------------------------------------------- clouds
-
-
-def _cloud(seed: int, stamp_ns: int, n: int = 4000):
-    rng = np.random.default_rng(seed)
-    ang = rng.uniform(-np.pi, np.pi, n)
-    rad = rng.uniform(2.0, 45.0, n)
-    pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-1.0, 3.0, n)], 1).astype(np.float32)
-    return make_pointcloud2(pts, stamp_ns=stamp_ns)
-
-
-def _custom_cloud(stamp_ns: int, fields: list[tuple[str, int]], point_step: int, n: int, data: bytes):
-    t = TYPESTORE.types
-    PF = t["sensor_msgs/msg/PointField"]
-    header = t["std_msgs/msg/Header"](
-        stamp=t["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9),
-        frame_id="velodyne")
-    pfields = [PF(name=k, offset=o, datatype=7, count=1) for k, o in fields]
-    return t["sensor_msgs/msg/PointCloud2"](
-        header=header, height=1, width=n, fields=pfields,
-        is_bigendian=False, point_step=point_step, row_step=point_step * n,
-        data=np.frombuffer(data, np.uint8).copy(), is_dense=False)
-
-
-def _bad_clouds(stamp_ns: int) -> dict[str, object]:
-    """One bad message per problem the node must survive: name -> (rosbags message or raw bytes)."""
-    rng = np.random.default_rng(7)
-    xyz_only = [("x", 0), ("y", 4), ("z", 8)]
-    return {
-        "empty_cloud": make_pointcloud2(np.zeros((0, 3), np.float32), stamp_ns=stamp_ns),
-        "all_non_finite": make_pointcloud2(np.full((500, 3), np.nan, np.float32), stamp_ns=stamp_ns),
-        "missing_xyz": _custom_cloud(stamp_ns, [("x", 0), ("y", 4), ("intensity", 8)], 12, 500,
-                                     rng.normal(size=1500).astype(np.float32).tobytes()),
-        "wrong_point_step": _custom_cloud(stamp_ns, [*xyz_only, ("intensity", 12)], 12, 500,
-                                          rng.normal(size=1500).astype(np.float32).tobytes()),
-        "truncated_data": _custom_cloud(stamp_ns, xyz_only, 12, 5000, rng.bytes(12 * 100)),
-        "too_many_points": make_pointcloud2(rng.normal(size=(2_000_000, 3)).astype(np.float32),
-                                            stamp_ns=stamp_ns),
-        "random_bytes": rng.bytes(5000),
-    }
-
-
-PROBLEM = {"empty_cloud": "empty_cloud", "all_non_finite": "all_non_finite", "missing_xyz": "bad_cloud",
-           "wrong_point_step": "bad_cloud", "truncated_data": "bad_cloud",
-           "too_many_points": "too_many_points", "random_bytes": "undecodable_message"}
-
-
-# --------------------------------------------------------------------------- parameters (no ROS)
-
-
-def test_default_parameters_are_valid_and_documented():
-    p = LocalizerParams()
-    p.validate()
-    got = (p.input_topic, p.output_topic, p.map_frame, p.steps, p.num_samples, p.tuple_spacing, p.device)
-    assert got == ("points", "pose", "map", 10, 8, 0.2, "cpu")
-    assert p.qos == "sensor_data" and p.base_to_sensor == [0.0] * 6
-    import yaml
-
-    from bevdiffloc_ros.procs import REPO_ROOT
-
-    shipped = yaml.safe_load((REPO_ROOT / "config" / "localizer.yaml").read_text())["/**"]["ros__parameters"]
-    assert shipped == p.to_dict()  # the YAML example lists every parameter with its default
-
-
-@pytest.mark.parametrize(
-    "change, name",
-    [({"steps": 0}, "steps"), ({"num_samples": -1}, "num_samples"), ({"tuple_spacing": 0.0}, "tuple_spacing"),
-     ({"tuple_tolerance": 0.3}, "tuple_tolerance"), ({"qos": "fast"}, "qos"), ({"device": "tpu"}, "device"),
-     ({"base_to_sensor": [0.0] * 5}, "base_to_sensor"),
-     ({"base_to_sensor": [math.nan] * 6}, "base_to_sensor"),
-     ({"confidence_threshold": 1.5}, "confidence_threshold"), ({"max_points": 10}, "max_points"),
-     ({"input_topic": ""}, "input_topic"), ({"flag_covariance_scale": 0.5}, "flag_covariance_scale"),
-     ({"precision": "int8"}, "precision"), ({"seed": -2}, "seed"), ({"steps": True}, "steps")],
-)
-def test_invalid_parameters_are_rejected_naming_the_parameter(change, name):
-    with pytest.raises(ParamError, match=f"parameter {name} "):
-        LocalizerParams().replace(**change)
-
-
-def test_unknown_parameter_is_rejected():
-    with pytest.raises(ParamError, match="unknown parameter"):
-        LocalizerParams().replace(stepz=3)
-
-
-# --------------------------------------------------------------------------- pipeline pieces (no ROS)
-
-
-def test_covariance6_layout_and_positive_definite():
-    c3 = np.array([[0.5, 0.1, 0.02], [0.1, 0.4, -0.01], [0.02, -0.01, 0.03]])
-    c6 = covariance6(c3, unknown_variance=1e6)
-    idx = [0, 1, 5]
-    np.testing.assert_allclose(c6[np.ix_(idx, idx)], c3)
-    assert c6[2, 2] == c6[3, 3] == c6[4, 4] == 1e6
-    assert c6[0, 2] == c6[2, 5] == 0.0
-    assert np.all(np.linalg.eigvalsh(c6) > 0)
-
-
-def test_sensor_to_base_pose_and_first_order_covariance():
-    from bevdiffloc_core.geometry import euler_to_matrix, inv_se3, se3
-
-    T_base_sensor = se3(euler_to_matrix(0.0, 0.0, 0.5), [1.2, -0.3, 1.8])
-    T_sensor_base = inv_se3(T_base_sensor)
-    x, y, yaw = 10.0, -4.0, 2.0
-    cov = np.diag([0.2, 0.1, 0.01])
-    pose, cov_b = sensor_to_base(x, y, yaw, cov, T_sensor_base)
-    # Sensor pose = base pose composed with the mounting: going back reproduces (x, y, yaw).
-    from bevdiffloc_core.geometry import pose2d_of, se3_from_pose2d
-
-    back = pose2d_of(se3_from_pose2d(*pose) @ T_base_sensor)
-    np.testing.assert_allclose(back, [x, y, yaw], atol=1e-9)
-    # Covariance: compare with a numerical Jacobian.
-    eps = 1e-6
-    J = np.zeros((3, 3))
-    for k in range(3):
-        d = np.zeros(3)
-        d[k] = eps
-        J[:, k] = (sensor_to_base(*(np.array([x, y, yaw]) + d), cov, T_sensor_base)[0] - pose) / eps
-    np.testing.assert_allclose(cov_b, J @ cov @ J.T, atol=1e-6)
+# --------------------------------------------------------------------------- diagnostics (no ROS)
 
 
 def test_rate_limiter_and_latency_stats():
@@ -171,110 +39,6 @@ def test_rate_limiter_and_latency_stats():
         lat.add(v)
     assert len(lat) == 3 and lat.percentile(50) == pytest.approx(0.03)
 
-
-class FakeEstimator:
-    """Encodes a scan to its mean point; 'localises' to the newest feature's mean (x, y), yaw 0.1."""
-
-    config = SimpleNamespace(tuple_size=3)
-
-    def __init__(self, confidence=1.0, bounds=(-100.0, -100.0, 100.0, 100.0), nan=False):
-        self.encoded = 0
-        self.calls = []
-        self.confidence, self.nan = confidence, nan
-        self.map_info = {"bounds": list(bounds)}
-
-    def encode(self, pts):
-        self.encoded += 1
-        return torch.as_tensor(pts.mean(0), dtype=torch.float32)
-
-    def localize(self, features, num_samples=8, steps=10, seed=None):
-        self.calls.append((tuple(features.shape), num_samples, steps, seed))
-        x, y = (float(v) for v in features[-1, :2])
-        if self.nan:
-            x = math.nan
-        b = self.map_info["bounds"]
-        return PoseEstimate(x=x, y=y, yaw=0.1, covariance=np.diag([0.04, 0.09, 0.01]),
-                            confidence=self.confidence, samples=np.zeros((num_samples, 3)),
-                            in_bounds=bool(b[0] <= x <= b[2] and b[1] <= y <= b[3]))
-
-
-def test_processor_buffers_until_tuple_then_poses_each_scan_encoded_once():
-    fake = FakeEstimator()
-    proc = ScanProcessor(fake, LocalizerParams(seed=3))
-    kinds = [proc.process(_cloud(i, T0 + i * DT)).kind for i in range(8)]
-    assert kinds == [BUFFERING] * 4 + [POSE] * 4
-    assert fake.encoded == 8  # once per scan, never again for later tuples
-    assert fake.calls[0] == ((3, 3), 8, 10, 3)
-    out = proc.process(_cloud(8, T0 + 8 * DT))
-    assert out.stamp_ns == T0 + 8 * DT and out.flags == ()
-    assert out.pose[2] == pytest.approx(0.1)
-    assert out.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(out.covariance) > 0)
-
-
-def test_processor_rejects_each_bad_cloud_without_touching_the_buffer():
-    fake = FakeEstimator()
-    proc = ScanProcessor(fake, LocalizerParams())
-    for i in range(3):
-        proc.process(_cloud(i, T0 + i * DT))
-    for name, msg in _bad_clouds(T0 + 3 * DT).items():
-        if isinstance(msg, bytes):
-            continue  # raw bytes are the node's business (deserialisation)
-        out = proc.process(msg)
-        assert out.kind == REJECTED and out.problem == PROBLEM[name], (name, out)
-        assert out.detail
-    few = make_pointcloud2(np.ones((10, 3), np.float32), stamp_ns=T0 + 3 * DT)
-    assert proc.process(few).problem == "too_few_points"
-    assert fake.encoded == 3 and len(proc.buffer) == 3
-    assert proc.process(_cloud(3, T0 + 3 * DT)).kind == BUFFERING
-    assert proc.process(_cloud(4, T0 + 4 * DT)).kind == POSE
-
-
-def test_processor_resets_on_stamps_going_back_and_on_gaps():
-    proc = ScanProcessor(FakeEstimator(), LocalizerParams())
-    for i in range(6):
-        proc.process(_cloud(i, T0 + i * DT))
-    back = proc.process(_cloud(9, T0 + 2 * DT))
-    assert back.kind == BUFFERING and back.buffer_event == RESET_BACKWARDS
-    kinds = [proc.process(_cloud(i, T0 + i * DT)).kind for i in range(3, 7)]
-    assert kinds == [BUFFERING, BUFFERING, BUFFERING, POSE]
-    gap = proc.process(_cloud(1, T0 + 20 * DT))
-    assert gap.buffer_event == "reset_gap" and gap.kind == BUFFERING
-
-
-def test_processor_substitutes_a_skipped_scan_only_with_fallback():
-    stamps = [0, 1, 2, 3, 4, 5, 7, 8]  # scan 6 skipped by the node
-    with_fb = ScanProcessor(FakeEstimator(), LocalizerParams())
-    exact = ScanProcessor(FakeEstimator(), LocalizerParams(tuple_fallback_tolerance=0.0))
-    outs = {name: [p.process(_cloud(i, T0 + i * DT)) for i in stamps] for name, p in
-            (("fb", with_fb), ("exact", exact))}
-    assert [o.kind for o in outs["exact"]] == [BUFFERING] * 4 + [POSE, POSE, POSE, BUFFERING]
-    assert [o.kind for o in outs["fb"]] == [BUFFERING] * 4 + [POSE] * 4
-    assert [o.exact_tuple for o in outs["fb"][4:]] == [True, True, True, False]
-
-
-def test_processor_flags_low_confidence_and_out_of_bounds_and_never_returns_nan():
-    low = ScanProcessor(FakeEstimator(confidence=0.25), LocalizerParams(flag_covariance_scale=50.0))
-    far = ScanProcessor(FakeEstimator(bounds=(100.0, 100.0, 200.0, 200.0)), LocalizerParams())
-    nan = ScanProcessor(FakeEstimator(nan=True), LocalizerParams())
-    outs = {}
-    for name, proc in (("low", low), ("far", far), ("nan", nan)):
-        for i in range(5):
-            outs[name] = proc.process(_cloud(i, T0 + i * DT))
-    assert outs["low"].flags == ("low_confidence",)
-    assert outs["low"].covariance[0, 0] == pytest.approx(0.04 * 50.0)
-    assert outs["far"].flags == ("out_of_bounds",)
-    assert outs["nan"].kind == REJECTED and outs["nan"].problem == "non_finite_estimate"
-
-
-def test_processor_publishes_base_link_pose_through_the_extrinsic():
-    params = LocalizerParams(base_to_sensor=[1.0, 0.0, 1.5, 0.0, 0.0, 0.0])
-    proc = ScanProcessor(FakeEstimator(), params)
-    for i in range(5):
-        out = proc.process(_cloud(i, T0 + i * DT))
-    est = out.estimate
-    # The sensor sits 1 m ahead of base_link: base_link is 1 m behind the sensor along its yaw.
-    assert out.pose[0] == pytest.approx(est.x - math.cos(0.1))
-    assert out.pose[1] == pytest.approx(est.y - math.sin(0.1))
 
 
 # --------------------------------------------------------------------------- the running node
@@ -300,7 +64,8 @@ def running(checkpoint):
     from rclpy.parameter import Parameter
 
     from bevdiffloc_core.estimator import Estimator
-    from bevdiffloc_ros.localizer import LocalizerNode, make_executor
+    from bevdiffloc_ros.executor import make_executor
+    from bevdiffloc_ros.localizer import LocalizerNode
 
     torch.set_num_threads(1)
     graph = RosGraph(module_domain_id(__name__), "localizer_test_helper")
@@ -369,7 +134,7 @@ def test_node_poses_match_the_estimator_on_the_same_tuples(running, cloud_pub, p
     graph, node, est = running
     feed = Feeder(graph, node, cloud_pub)
     base = T0
-    clouds = [_cloud(100 + i, base + i * DT) for i in range(7)]
+    clouds = [cloud(100 + i, base + i * DT) for i in range(7)]
     start = len(poses)
     for c in clouds:
         feed.send(c)
@@ -395,9 +160,9 @@ def test_node_survives_every_bad_input_then_localises_good_scans(running, cloud_
     feed = Feeder(graph, node, cloud_pub)
     base = T0 + 100 * 10**9
     for i in range(3):
-        feed.send(_cloud(200 + i, base + i * DT))
+        feed.send(cloud(200 + i, base + i * DT))
     rejected_before = dict(node.stats()["rejected"])
-    for k, (name, msg) in enumerate(_bad_clouds(base + 3 * DT).items()):
+    for k, (name, msg) in enumerate(bad_clouds(base + 3 * DT).items()):
         feed.send(msg)
         problem = PROBLEM[name]
         assert node.stats()["rejected"].get(problem, 0) > rejected_before.get(problem, 0), name
@@ -405,12 +170,12 @@ def test_node_survives_every_bad_input_then_localises_good_scans(running, cloud_
         assert k >= 0
     # Stamps going backwards: reset (warned), then the buffer fills again from there.
     resets = node.stats()["resets"]
-    feed.send(_cloud(300, base - 50 * DT))
+    feed.send(cloud(300, base - 50 * DT))
     assert node.stats()["resets"] == resets + 1
     start = len(poses)
     good = [base + 10 * DT + i * DT for i in range(6)]
     for i, s in enumerate(good):
-        feed.send(_cloud(400 + i, s))
+        feed.send(cloud(400 + i, s))
     graph.spin_until(lambda: len(poses) >= start + 2, 10.0)
     assert [_stamp(m) for m in poses.messages[start:]] == good[4:]
 
@@ -436,7 +201,7 @@ def test_skip_to_newest_never_queues_and_never_encodes_skipped_scans(running, cl
         before = node.stats()
         base = T0 + 200 * 10**9
         for i in range(15):  # 100 Hz: far faster than the model
-            burst.publish(pointcloud_to_cdr(_cloud(500 + i, base + i * DT)))
+            burst.publish(pointcloud_to_cdr(cloud(500 + i, base + i * DT)))
             graph.spin_for(0.01)
         graph.spin_until(lambda: node.stats()["frames_in"] >= before["frames_in"] + 15, 10.0)
         graph.spin_until(lambda: node.stats()["processed"] + node.stats()["skipped"]
@@ -482,7 +247,7 @@ def test_pipelined_encoder_waits_for_a_slow_denoiser_and_skips_input_instead(run
         n = 40
         stamps = [base + i * DT // 5 for i in range(n)]  # a 50 Hz sensor: 0.8 s of scans
         for i, stamp in enumerate(stamps):
-            burst.publish(pointcloud_to_cdr(_cloud(600 + i, stamp)))
+            burst.publish(pointcloud_to_cdr(cloud(600 + i, stamp)))
             graph.spin_for(0.02)
         graph.spin_until(lambda: (lambda s: s["processed"] + s["skipped"])(node.stats())
                          >= before["processed"] + before["skipped"] + n, 20.0)
@@ -519,7 +284,7 @@ def test_runtime_parameter_updates_are_validated(running):
     assert not read_only.successful
     assert node.params.steps == 10 and node.params.device == "cpu"
     ok = node.set_parameters([Parameter("steps", value=5)])[0]
-    assert ok.successful and node.params.steps == 5 and node.processor.params.steps == 5
+    assert ok.successful and node.params.steps == 5 and node.localizer.params.steps == 5
     assert node.set_parameters([Parameter("steps", value=10)])[0].successful
 
 
@@ -534,10 +299,10 @@ def test_relocalize_service_publishes_on_initialpose_with_more_samples(running, 
     base = T0 + 300 * 10**9
     feed = Feeder(graph, node, cloud_pub)
     for i in range(5):
-        feed.send(_cloud(600 + i, base + i * DT))
+        feed.send(cloud(600 + i, base + i * DT))
     future = client.call_async(Trigger.Request())
     graph.spin_for(0.2)
-    feed.send(_cloud(605, base + 5 * DT))
+    feed.send(cloud(605, base + 5 * DT))
     assert graph.spin_until(future.done, 15.0)
     res = future.result()
     assert res.success, res.message
@@ -559,7 +324,7 @@ def test_publish_initialpose_mirrors_every_pose_when_enabled(running, cloud_pub,
         base = T0 + 400 * 10**9
         start = len(poses)
         for i in range(6):
-            feed.send(_cloud(700 + i, base + i * DT))
+            feed.send(cloud(700 + i, base + i * DT))
         graph.spin_until(lambda: len(initial) >= 2 and len(poses) >= start + 2, 5.0)
         assert [_stamp(m) for m in initial.messages] == [_stamp(m) for m in poses.messages[start:]]
         assert [_stamp(m) for m in initial.messages] == [base + 4 * DT, base + 5 * DT]
@@ -589,7 +354,7 @@ def test_executor_offloads_only_the_blocking_service_and_the_heap_is_frozen(runn
     from rclpy.context import Context
     from std_srvs.srv import Trigger
 
-    from bevdiffloc_ros.localizer import LocalizerExecutor
+    from bevdiffloc_ros.executor import LocalizerExecutor
 
     assert gc.get_freeze_count() > 0  # the running node froze its start-up heap
     graph = running[0]

@@ -41,14 +41,15 @@ def test_shipped_checkpoint_localises_the_sample_bag():
     from bevdiffloc_core.batch import BatchOptions, localize_frames
     from bevdiffloc_core.estimator import Estimator
     from bevdiffloc_core.evaluate import pose_errors, summarise
+    from bevdiffloc_core.localizer import Localizer
 
     torch.manual_seed(0)
     est = Estimator.from_checkpoint(None, threads=2)
     assert est.map_info.get("dataset") == "bevdiffloc-synth"
     with BagReader(SAMPLE) as reader:
-        rows = [r for r in localize_frames(est, reader, BatchOptions(batch_size=50, seed=0)) if r.ok]
+        rows = [r for r in localize_frames(Localizer(est), reader, BatchOptions(batch_size=50)) if r.ok]
     assert len(rows) == 146  # 150 scans, the first 4 have no past tuple
-    pred = np.array([[r.estimate.x, r.estimate.y, r.estimate.yaw] for r in rows])
+    pred = np.stack([r.pose for r in rows])
     gt = np.stack([r.gt for r in rows])
     s = summarise(*pose_errors(pred, gt))
     assert s.sr >= SR_THRESHOLD, f"SR {s.sr:.1f} % < {SR_THRESHOLD} % (measured {SR_MEASURED} %)"

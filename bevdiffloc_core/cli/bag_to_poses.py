@@ -10,7 +10,11 @@ Outputs appear only when complete; rerunning after an interruption completes the
 Exit codes: 0 done, 2 bad input (unreadable/truncated bag, no or ambiguous cloud topic, checkpoint
 that cannot be loaded or was trained on another map, output conflict).
 
-Example: ``bag_to_poses bags/sample_test --out runs/poses --batch-size 32``
+The poses are what the ``localizer`` node publishes for the same scans and parameters (one
+``Localizer`` object): read the node's own parameter file with ``--params-file`` and override any
+of its entries with the flag of the same name (``--num-samples 16``, ``--base-to-sensor 0.5 0 1.8 0 0 0``).
+
+Example: ``bag_to_poses bags/sample_test --out runs/poses --params-file config/localizer.yaml``
 """
 
 from __future__ import annotations
@@ -24,90 +28,74 @@ __all__ = ["main", "build_parser"]
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (flags documented in ``--help``)."""
+    from bevdiffloc_core.params import add_param_flags
+
     p = argparse.ArgumentParser(
         prog="bag_to_poses",
-        description="Localise every scan of rosbag2 bags (MCAP or sqlite3) with a BEVDiffLoc checkpoint; "
-        "write a pose bag, a TUM trajectory, a per-scan CSV and, with ground truth, the evaluation.",
+        description="Localise every scan of rosbag2 bags (MCAP or sqlite3) with a BEVDiffLoc checkpoint, as "
+        "the localizer node would with the same parameters; write a pose bag, a TUM trajectory, a "
+        "per-scan CSV and, with ground truth, the evaluation.",
     )
     p.add_argument("bags", nargs="+", type=Path, help="input bags (rosbag2 directories or bag files)")
     p.add_argument("--out", required=True, type=Path, help="output directory (one subdirectory per bag)")
     p.add_argument("--points-topic", default=None, help="PointCloud2 topic (default: the bag's only one)")
-    p.add_argument("--checkpoint", default=None, type=Path, help="model checkpoint (default: shipped model)")
-    p.add_argument("--pose-topic", default="/pose", help="topic of the output poses (default /pose)")
-    p.add_argument("--samples", type=int, default=8, help="pose samples S per scan (default 8)")
-    p.add_argument("--steps", type=int, default=10, help="DDIM steps (default 10)")
+    p.add_argument("--pose-topic", default=None,
+                   help="topic of the output poses (default: '/' + the node's output_topic, /pose)")
     p.add_argument("--batch-size", type=int, default=32, help="tuples per denoiser call (default 32)")
     p.add_argument(
         "--encode-batch-size", type=int, default=None,
         help="scans per encoder call (default: the model's hint, 16 for the small preset, 1 for paper)",
     )
-    p.add_argument(
-        "--spacing", type=int, default=2, help="frames between tuple frames: tuple i-2s, i-s, i (default 2)"
-    )
-    p.add_argument("--min-points", type=int, default=100, help="fewer points: failure 'too_few_points'")
-    p.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
-                   help="inference precision (default float32; bfloat16: faster on CPUs with AMX)")
     p.add_argument("--no-pipeline", action="store_true",
                    help="denoise in the reading thread (default: a second thread denoises meanwhile)")
     p.add_argument("--overwrite", action="store_true", help="replace outputs made with other settings")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_param_flags(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the tool; returns 0 on success, 2 on bad input (message on stderr)."""
     args = build_parser().parse_args(argv)
-    from bevdiffloc_core.batch import BatchError, BatchOptions, output_name, process_bag
+    from bevdiffloc_core.bags import BagError
+    from bevdiffloc_core.batch import BatchError, BatchOptions
+    from bevdiffloc_core.checkpoint import CheckpointError
+    from bevdiffloc_core.localizer import Localizer, load_estimator
+    from bevdiffloc_core.outputs import output_name, process_bag
+    from bevdiffloc_core.params import ParamError, checkpoint_path, params_from_args
 
     try:
-        options = BatchOptions(
-            spacing=args.spacing, num_samples=args.samples, steps=args.steps, batch_size=args.batch_size,
-            encode_batch_size=args.encode_batch_size, seed=args.seed, min_points=args.min_points,
-            pipelined=not args.no_pipeline,
-        )
+        params = params_from_args(args)
+        options = BatchOptions(batch_size=args.batch_size, encode_batch_size=args.encode_batch_size,
+                               pipelined=not args.no_pipeline)
         _check_bags(args.bags, output_name)
-    except BatchError as exc:
+    except (BatchError, ParamError) as exc:
         print(f"bag_to_poses: error: {exc}", file=sys.stderr)
         return 2
-
-    from bevdiffloc_core.bags import BagError
-    from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT, CheckpointError
-    from bevdiffloc_core.estimator import Estimator
-
-    checkpoint = Path(args.checkpoint) if args.checkpoint is not None else Path(DEFAULT_CHECKPOINT)
+    checkpoint = checkpoint_path(params.checkpoint)
+    pose_topic = args.pose_topic or "/" + params.output_topic.lstrip("/")
     try:
         try:
-            estimator = Estimator.from_checkpoint(checkpoint, device=args.device, threads=args.threads,
-                                                   precision=args.precision)
+            localizer = Localizer(load_estimator(params), params)
         except CheckpointError:
             raise
-        except (ValueError, RuntimeError) as exc:  # bad --threads, unknown or unavailable --device
+        except (ValueError, RuntimeError) as exc:  # unknown or unavailable device
             raise BatchError(
-                f"cannot run checkpoint {checkpoint} on device {args.device!r} with threads {args.threads}: "
-                f"{exc}. Fix: check --device (e.g. cpu, cuda) and --threads (>= 1)."
+                f"cannot run checkpoint {checkpoint} on device {params.device!r} with threads "
+                f"{params.threads}: {exc}. Fix: check --device (e.g. cpu, cuda) and --threads (>= 0)."
             ) from exc
-        size = int(getattr(estimator.config, "tuple_size", options.tuple_size))
-        if size != options.tuple_size:
-            options = BatchOptions(**{**options.__dict__, "tuple_size": size})
         summaries = []
         for bag in args.bags:
-            summaries.append(
-                process_bag(
-                    estimator, bag, args.out, options, points_topic=args.points_topic,
-                    pose_topic=args.pose_topic, checkpoint=str(checkpoint), overwrite=args.overwrite,
-                    progress=not args.no_progress,
-                )
-            )
+            summaries.append(process_bag(
+                localizer, bag, args.out, options, points_topic=args.points_topic, pose_topic=pose_topic,
+                checkpoint=str(checkpoint), overwrite=args.overwrite, progress=not args.no_progress))
             print(summaries[-1].line())
     except (BagError, BatchError, CheckpointError) as exc:
         print(f"bag_to_poses: error: {exc}", file=sys.stderr)
         return 2
     scans = sum(s.scans for s in summaries)
     posed = sum(s.posed for s in summaries)
-    print(f"total: {len(summaries)} bags, {scans} scans, {posed} poses, {scans - posed} failed")
+    print(f"total: {len(summaries)} bags, {scans} scans, {posed} poses, {scans - posed} without a pose")
     for s in summaries:
         if s.metrics:
             m = s.metrics

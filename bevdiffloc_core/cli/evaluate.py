@@ -1,8 +1,12 @@
 """evaluate: localise test bags with a checkpoint and report the paper's metrics, tables and figures.
 
-For every bag, each scan's past-only tuple (scans i - 2s, i - s, i) goes through the Estimator (the
-same path as the node and ``bag_to_poses``); the newest frame's pose is compared with the ground
-truth. Output directory:
+For every bag, each scan goes through the same ``Localizer`` as in the node and ``bag_to_poses``
+(past-only tuples t - 2s, t - s, t); the newest frame's pose is compared with the ground truth.
+The localizer's parameters come from the node's parameter file (``--params-file``, default: the
+node's defaults) and the flags of the same names (``--num-samples``, ``--tuple-spacing``,
+``--tuple-spacing-frames``...). With a non-zero ``base_to_sensor`` the model's poses and the ground
+truth are compared in the base frame (the retrieval baseline stays in the points' frame). Output
+directory:
 
 - ``evaluation.md``: Table I/II-shaped markdown (SR, mean e_t / e_y per sequence and overall), the
   detail table (mean and median errors, share inside the predicted 95 % ellipse) and, with
@@ -13,8 +17,8 @@ truth. Output directory:
 
 Example::
 
-    evaluate --checkpoint runs/small/model.pt --bags data/synth/test_* \\
-        --retrieval-bags data/synth/train_* --out docs/results/synth_small
+    evaluate --params-file config/localizer.yaml --checkpoint runs/small/model.pt \\
+        --bags data/synth/test_* --retrieval-bags data/synth/train_* --out docs/results/synth_small
 """
 
 from __future__ import annotations
@@ -31,24 +35,19 @@ __all__ = ["main", "build_parser", "evaluate_bags", "retrieval_baseline"]
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ..params import add_param_flags
+
     p = argparse.ArgumentParser(
         prog="evaluate",
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__,
     )
-    p.add_argument("--checkpoint", help="model checkpoint (default: the shipped synthetic-benchmark model)")
     p.add_argument("--bags", nargs="+", required=True, help="test bags with ground truth")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--spacing", type=int, default=2, help="frames between tuple frames (default 2)")
-    p.add_argument("--samples", type=int, default=8, help="pose samples per scan (default 8)")
-    p.add_argument("--steps", type=int, default=10, help="DDIM steps (default 10)")
-    p.add_argument("--batch-size", type=int, default=64, help="frames per network call (default 64)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="tuples per denoiser call (default: BatchOptions' default, 32)")
     p.add_argument("--every", type=int, default=1, help="evaluate every k-th frame (all frames are encoded)")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
-    p.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
-                   help="inference precision (default float32; bfloat16: see Estimator)")
     p.add_argument(
         "--retrieval-bags",
         nargs="*",
@@ -58,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", default="data/cache", help="scan cache of the retrieval database bags")
     p.add_argument("--method-name", default="BEVDiffLoc", help="row name of the model in the tables")
     p.add_argument("--no-progress", action="store_true")
+    add_param_flags(p)
     return p
 
 
@@ -65,36 +65,20 @@ def _seq_name(bag: str, info: dict) -> str:
     return str(info.get("sequence") or Path(bag).name)
 
 
-def evaluate_bags(
-    estimator,
-    bags,
-    *,
-    spacing=2,
-    samples=8,
-    steps=10,
-    batch_size=64,
-    seed=0,
-    every=1,
-    progress=True,
-    keep_images=False,
-):
+def evaluate_bags(localizer, bags, *, options=None, every=1, progress=True, keep_images=False):
     """Localise every bag -> {seq: dict(pred (N,3), gt (N,3), cov (N,3,3), conf, index, stamp[, images])}.
 
+    ``localizer``: a ``localizer.Localizer`` (its parameters decide the tuples, samples, seed and
+    ``base_to_sensor``: pred and gt are the base frame's); ``options``: ``batch.BatchOptions``.
+    ``cov`` is the model's covariance moved to the base frame (not inflated for flagged poses).
     Frames without a pose, ground truth or a complete tuple are left out (their count is kept).
     """
     from tqdm import tqdm
 
     from ..bags import BagReader
-    from ..batch import BatchOptions, localize_frames
+    from ..batch import localize_frames
 
-    opt = BatchOptions(
-        spacing=spacing,
-        num_samples=samples,
-        steps=steps,
-        batch_size=batch_size,
-        seed=seed,
-        tuple_size=estimator.config.tuple_size,
-    )
+    estimator = localizer.estimator
     out = {}
     for bag in bags:
         with BagReader(bag) as reader:
@@ -111,19 +95,21 @@ def evaluate_bags(
             bar = tqdm(
                 total=len(reader), desc=f"evaluate {name}", unit="scan", disable=not progress, leave=False
             )
-            for res in localize_frames(estimator, frames(), opt):
+            localizer.reset()  # every bag starts with an empty tuple buffer
+            for res in localize_frames(localizer, frames(), options):
                 bar.update(1)
                 if res.ok and res.gt is not None and res.index % every == 0:
                     rows.append(res)
             bar.close()
         if not rows:
             raise ValueError(
-                f"bag {bag}: no scan could be evaluated (needs ground truth and {spacing}-spaced tuples)"
+                f"bag {bag}: no scan could be evaluated (needs ground truth and complete tuples: check "
+                "tuple_spacing / tuple_spacing_frames against the bag's scan rate)"
             )
         rec = {
-            "pred": np.array([[r.estimate.x, r.estimate.y, r.estimate.yaw] for r in rows]),
+            "pred": np.stack([r.pose for r in rows]).astype(np.float64),
             "gt": np.stack([r.gt for r in rows]),
-            "cov": np.stack([np.asarray(r.estimate.covariance, dtype=np.float64) for r in rows]),
+            "cov": np.stack([r.cov3 for r in rows]),
             "conf": np.array([r.estimate.confidence for r in rows]),
             "index": np.array([r.index for r in rows]),
             "stamp": np.array([r.stamp_ns for r in rows], dtype=np.int64),
@@ -156,6 +142,12 @@ def retrieval_baseline(db_bags, queries: dict, bev, cache_dir, progress=True):
         q = np.stack([polar_descriptor(img, cfg) for img in rec["images"]])
         out[name] = index.query_batch(q)[0]
     return out
+
+
+def _spacing_text(params) -> str:
+    if params.tuple_spacing_frames:
+        return f"{params.tuple_spacing_frames} frames"
+    return f"{params.tuple_spacing:g} s"
 
 
 def _frame_rows(name, rec, pred, e_t, e_y, inside):
@@ -208,25 +200,20 @@ def main(argv=None) -> int:
 
 def _run(args) -> int:
     from .. import evaluate as ev
-    from ..estimator import Estimator
+    from ..batch import BatchOptions
+    from ..localizer import Localizer, load_estimator
+    from ..params import OFFLINE_PARAMS, checkpoint_path, params_from_args
 
     progress = not args.no_progress
+    params = params_from_args(args)
+    options = BatchOptions() if args.batch_size is None else BatchOptions(batch_size=args.batch_size)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    est = Estimator.from_checkpoint(args.checkpoint, threads=args.threads, precision=args.precision)
-    res = evaluate_bags(
-        est,
-        args.bags,
-        spacing=args.spacing,
-        samples=args.samples,
-        steps=args.steps,
-        batch_size=args.batch_size,
-        seed=args.seed,
-        every=args.every,
-        progress=progress,
-        keep_images=bool(args.retrieval_bags),
-    )
+    localizer = Localizer(load_estimator(params), params)
+    est = localizer.estimator
+    res = evaluate_bags(localizer, args.bags, options=options, every=args.every, progress=progress,
+                        keep_images=bool(args.retrieval_bags))
     t_model = time.perf_counter() - t0
     methods = {args.method_name: {}}
     preds = {args.method_name: {n: r["pred"] for n, r in res.items()}}
@@ -235,12 +222,9 @@ def _run(args) -> int:
             args.retrieval_bags, res, est.config.bev, args.cache_dir, progress
         )
     summary: dict = {
-        "checkpoint": str(args.checkpoint or "default"),
+        "checkpoint": str(checkpoint_path(params.checkpoint)),
         "bags": [str(b) for b in args.bags],
-        "samples": args.samples,
-        "steps": args.steps,
-        "spacing": args.spacing,
-        "precision": args.precision,
+        "params": {k: v for k, v in params.to_dict().items() if k in OFFLINE_PARAMS},
         "model_seconds": t_model,
         "methods": {},
     }
@@ -301,8 +285,8 @@ def _run(args) -> int:
     text.append(
         f"Evaluated frames: {', '.join(f'{n} {methods[args.method_name][n].frames}' for n in seqs)}; "
         f"left out (no complete tuple / ground truth, or --every): {skipped}. "
-        f"{args.samples} samples, {args.steps} DDIM steps, tuple spacing {args.spacing}, "
-        f"{args.precision}.\n"
+        f"{params.num_samples} samples, {params.steps} DDIM steps, tuple spacing "
+        f"{_spacing_text(params)}, {params.precision}.\n"
     )
     (out / "evaluation.md").write_text("\n".join(text), encoding="utf-8")
     (out / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")

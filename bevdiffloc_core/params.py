@@ -1,19 +1,36 @@
-"""The localizer's parameters, declared in one place: a typed dataclass mirrored as ROS parameters.
+"""The localizer's parameters, declared in one place for the node and the offline tools.
 
-Every field of :class:`LocalizerParams` is a ROS parameter of the same name, type and default
-(``config/localizer.yaml`` lists them all). ``validate()`` raises :class:`ParamError` naming the
-parameter and the allowed values; the node calls it at start (a bad value stops the node with that
-message) and for every runtime update (``ros2 param set``), which is rejected with the same reason.
-Fields in :data:`READ_ONLY` are fixed once the node runs (model, device, topics, QoS).
-This module does not import rclpy.
+Every field of :class:`LocalizerParams` is a ROS parameter of the ``localizer`` node with the same
+name, type and default (``config/localizer.yaml`` lists them all); ``bag_to_poses`` and
+``evaluate`` read the same file (``--params-file``, :func:`load_params_file`) and take the same
+names as flags (:func:`add_param_flags`, flags override the file). ``validate()`` raises
+:class:`ParamError` naming the parameter and the allowed values; the node calls it at start (a bad
+value stops the node with that message) and for every runtime update (``ros2 param set``), which is
+rejected with the same reason. Fields in :data:`READ_ONLY` are fixed once the node runs (model,
+device, topics, QoS). :func:`checkpoint_path` is the one place where "no checkpoint given" becomes
+the shipped model. No rclpy here.
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
 
-__all__ = ["LocalizerParams", "ParamError", "READ_ONLY", "DESCRIPTIONS", "QOS_CHOICES", "PRECISION_CHOICES"]
+__all__ = [
+    "LocalizerParams",
+    "ParamError",
+    "READ_ONLY",
+    "DESCRIPTIONS",
+    "QOS_CHOICES",
+    "PRECISION_CHOICES",
+    "OFFLINE_PARAMS",
+    "checkpoint_path",
+    "load_params_file",
+    "add_param_flags",
+    "params_from_args",
+]
 
 QOS_CHOICES = ("sensor_data", "reliable")
 PRECISION_CHOICES = ("float32", "bfloat16")
@@ -33,6 +50,8 @@ class LocalizerParams:
     (documentation of ``base_to_sensor``; it appears in the log and diagnostics).
     steps: DDIM steps K. num_samples: pose samples S per scan (covariance and confidence).
     tuple_spacing: seconds between the tuple's frames (0.2 s = 2 frames at 10 Hz, 4 at 20 Hz).
+    tuple_spacing_frames: 0 = tuples by stamp (tuple_spacing); N >= 1 = by frame index instead,
+    frames i - 2N, i - N, i (the training tuples; exact only, no stand-ins).
     tuple_tolerance: how far a cached scan may be from a wanted stamp (< tuple_spacing).
     tuple_fallback_tolerance: when the node skipped a scan a later tuple wants, the nearest cached
     scan at most this far away stands in (counted as ``substituted``); 0 = exact tuples only.
@@ -69,6 +88,7 @@ class LocalizerParams:
     steps: int = 10
     num_samples: int = 8
     tuple_spacing: float = 0.2
+    tuple_spacing_frames: int = 0
     tuple_tolerance: float = 0.05
     tuple_fallback_tolerance: float = 0.1
     device: str = "cpu"
@@ -121,7 +141,7 @@ class LocalizerParams:
                  "must be a non-empty name without spaces")
         need(isinstance(self.checkpoint, str), "checkpoint", "must be a path string ('' = shipped model)")
         for name, low in (("steps", 1), ("num_samples", 1), ("min_points", 1), ("relocalize_samples", 1),
-                          ("threads", 0)):
+                          ("threads", 0), ("tuple_spacing_frames", 0)):
             value = getattr(self, name)
             need(isinstance(value, int) and not isinstance(value, bool) and value >= low, name,
                  f"must be an integer >= {low}")
@@ -173,6 +193,7 @@ DESCRIPTIONS = {
     "steps": "DDIM denoising steps per sample (>= 1)",
     "num_samples": "pose samples per scan for pose, covariance and confidence (>= 1)",
     "tuple_spacing": "seconds between the 3 frames of a tuple",
+    "tuple_spacing_frames": "0 = tuples by stamp (tuple_spacing); N = by frame index i-2N, i-N, i",
     "tuple_tolerance": "largest stamp offset of a cached scan from a wanted tuple stamp, s",
     "tuple_fallback_tolerance": "stand-in distance for a skipped tuple scan, s (0 = exact tuples only)",
     "device": "torch device: cpu, cuda, cuda:N",
@@ -196,3 +217,115 @@ DESCRIPTIONS = {
     "log_period": "seconds between status log lines",
     "warn_period": "a repeated warning is printed at most once per warn_period seconds",
 }
+
+
+#: The parameters that change what a scan's pose is (the offline tools take these from the file and
+#: as flags; topics, QoS, diagnostics and the relocalize service are the node's alone).
+OFFLINE_PARAMS = ("checkpoint", "map_frame", "steps", "num_samples", "tuple_spacing", "tuple_spacing_frames",
+                  "tuple_tolerance", "tuple_fallback_tolerance", "device", "threads", "precision", "seed",
+                  "min_points", "max_points", "base_to_sensor", "confidence_threshold",
+                  "flag_covariance_scale", "unknown_variance")
+
+
+def checkpoint_path(checkpoint: str | Path | None) -> Path:
+    """The model file a ``checkpoint`` setting names: "" or None = the shipped model
+    (``checkpoint.DEFAULT_CHECKPOINT``). The one place this rule lives (node, tools, demo)."""
+    if checkpoint is None or str(checkpoint) == "":
+        from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
+
+        return Path(DEFAULT_CHECKPOINT)
+    return Path(checkpoint)
+
+
+def _check_type(name: str, value, default, source: str):
+    """``value`` with the type ROS would give the parameter (floats may not be written as ints)."""
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, float)
+    elif isinstance(default, list):
+        ok = isinstance(value, list) and all(isinstance(v, float) for v in value)
+        value = list(value) if ok else value
+    else:
+        ok = isinstance(value, str)
+    if not ok:
+        kind = "a list of floats (write 0.0, not 0)" if isinstance(default, list) else (
+            f"a {type(default).__name__}" + (" (write 1.0, not 1)" if isinstance(default, float) else ""))
+        raise ParamError(f"parameter {name} = {value!r} in {source} is invalid: must be {kind}")
+    return value
+
+
+def load_params_file(path: str | Path, node_name: str = "localizer") -> dict:
+    """Parameter values of a ROS 2 parameter file (``/**`` and ``[/]node_name`` sections, in file order).
+
+    Returns {name: value} for the names set in the file (a subset of :class:`LocalizerParams`).
+    Raises ParamError naming the file for a missing/unparsable file, an unknown name or a value of
+    the wrong type (the same rule as ROS: a float must be written with a decimal point).
+    """
+    import yaml
+
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError) as exc:
+        raise ParamError(f"cannot read parameter file {path}: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise ParamError(f"parameter file {path} is not a mapping; expected '/**: ros__parameters: ...'")
+    values: dict = {}
+    defaults = LocalizerParams()
+    for key, section in doc.items():
+        if str(key).strip("/") not in ("**", node_name):
+            continue
+        params = (section or {}).get("ros__parameters") if isinstance(section, dict) else None
+        if not isinstance(params, dict):
+            raise ParamError(f"parameter file {path}: section {key!r} has no 'ros__parameters' mapping")
+        for name, value in params.items():
+            if name not in LocalizerParams.names():
+                known = ", ".join(LocalizerParams.names())
+                raise ParamError(f"unknown parameter {name} in {path}; known: {known}")
+            values[name] = _check_type(name, value, getattr(defaults, name), str(path))
+    return values
+
+
+def add_param_flags(parser: argparse.ArgumentParser, names=OFFLINE_PARAMS) -> None:
+    """Add ``--params-file`` and one flag per parameter (``--num-samples`` for ``num_samples``...).
+
+    Flags default to None (= the file's value, else the parameter's default); ``base_to_sensor``
+    takes six numbers. Read them back with :func:`params_from_args`.
+    """
+    group = parser.add_argument_group(
+        "localizer parameters",
+        "the node's parameters (config/localizer.yaml); a flag overrides --params-file")
+    group.add_argument("--params-file", type=Path, default=None,
+                       help="ROS 2 parameter file of the localizer node, e.g. config/localizer.yaml")
+    defaults = LocalizerParams()
+    for name in names:
+        default = getattr(defaults, name)
+        flag = "--" + name.replace("_", "-")
+        text = f"{DESCRIPTIONS.get(name, name)} (default {default!r})"
+        if isinstance(default, bool):
+            group.add_argument(flag, type=_parse_bool, default=None, metavar="true|false", help=text)
+        elif isinstance(default, list):
+            group.add_argument(flag, type=float, nargs=len(default), default=None, metavar="V", help=text)
+        else:
+            group.add_argument(flag, type=type(default), default=None, help=text)
+
+
+def _parse_bool(text: str) -> bool:
+    if text.lower() not in ("true", "false"):
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return text.lower() == "true"
+
+
+def params_from_args(args: argparse.Namespace, names=OFFLINE_PARAMS) -> LocalizerParams:
+    """Validated LocalizerParams: defaults, then ``args.params_file``, then the flags that were given."""
+    values = load_params_file(args.params_file) if getattr(args, "params_file", None) else {}
+    for name in names:
+        flag = getattr(args, name, None)
+        if flag is not None:
+            values[name] = [float(v) for v in flag] if isinstance(flag, list) else flag
+    params = LocalizerParams(**values)
+    params.validate()
+    return params

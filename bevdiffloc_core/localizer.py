@@ -1,0 +1,393 @@
+"""The one path from a scan to a pose: :class:`Localizer`, for the node, ``bag_to_poses`` and ``evaluate``.
+
+``Localizer(estimator, params).feed(frame) -> Result`` takes one scan (a ``bags.Frame``: points
+(N, 3) float32 in the sensor frame, stamp, optional ground truth) at a time, in stamp order, and
+owns everything between the points and the published pose:
+
+* **input checks**, each with one reason of :data:`REASONS` (``REJECTED``, the scan is not cached):
+  ``bad_cloud`` (the cloud could not be decoded: ``Frame.error``, a missing x/y/z, a field past
+  ``point_step``, data shorter than the header says), ``too_many_points`` (> ``max_points``;
+  refused before decoding), ``empty_cloud``, ``all_non_finite`` (only NaN/inf points),
+  ``too_few_points`` (< ``min_points``);
+* **the tuple buffer** (``tuples.TupleBuffer``): every accepted scan is encoded once and cached; the
+  pose of scan ``t`` comes from the past-only tuple ``t - 2s, t - s, t``, by stamp
+  (``tuple_spacing`` s, each within ``tuple_tolerance``; a skipped scan may be stood in for by
+  its neighbour within ``tuple_fallback_tolerance``) or, with ``tuple_spacing_frames`` N, by frame
+  index (``i - 2N, i - N, i``, exact). No pose before a full tuple exists: ``BUFFERING`` with
+  ``no_tuple_yet``, or ``tuple_frame_invalid`` when the tuple wants a scan that was rejected
+  (``detail`` names it). A stamp at or before the previous one, or a gap longer than the tuple
+  span, resets the buffer (``buffer_event``) and the scan starts the new one;
+* **the pose**: the estimator's (x, y, yaw) of the sensor, refused when not finite
+  (``non_finite_pose``, or ``estimator_error`` when the estimator raised ValueError), moved to the
+  base frame through ``base_to_sensor`` with its covariance (:func:`sensor_to_base`), flagged
+  ``out_of_bounds`` / ``low_confidence`` (flagged covariances times ``flag_covariance_scale``),
+  expanded to the ROS 6 x 6 covariance (:func:`covariance6`).
+
+``feed`` = :meth:`Localizer.finish` (:meth:`Localizer.prepare` (frame)): ``prepare`` checks,
+encodes and updates the buffer (``READY`` with the tuple's ``features`` (T, D) when one exists),
+``finish`` samples and builds the pose; the node runs them in two threads. The batch scheduler
+(``batch.localize_frames``) calls the same pieces with batched network calls: :meth:`Localizer.check`,
+:meth:`Localizer.add` with a feature from ``encode_batch``, :meth:`Localizer.complete` with an
+estimate from ``localize_batch``. So node and offline tools agree by construction.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bevdiffloc_core.geometry import euler_to_matrix, inv_se3, pose2d_of, se3, se3_from_pose2d, wrap_angle
+from bevdiffloc_core.params import LocalizerParams, checkpoint_path
+from bevdiffloc_core.tuples import ADDED, TupleBuffer
+
+__all__ = [
+    "POSE", "READY", "BUFFERING", "REJECTED", "REASONS", "INPUT_REASONS",
+    "BAD_CLOUD", "TOO_MANY_POINTS", "EMPTY_CLOUD", "ALL_NON_FINITE", "TOO_FEW_POINTS", "NO_TUPLE_YET",
+    "TUPLE_FRAME_INVALID", "ESTIMATOR_ERROR", "NON_FINITE_POSE", "INTERNAL_ERROR",
+    "Result", "Localizer", "load_estimator", "covariance6", "sensor_to_base", "yaw_quaternion", "stamp_ns_of",
+]
+
+POSE, READY, BUFFERING, REJECTED = "pose", "ready", "buffering", "rejected"
+
+BAD_CLOUD = "bad_cloud"
+TOO_MANY_POINTS = "too_many_points"
+EMPTY_CLOUD = "empty_cloud"
+ALL_NON_FINITE = "all_non_finite"
+TOO_FEW_POINTS = "too_few_points"
+NO_TUPLE_YET = "no_tuple_yet"
+TUPLE_FRAME_INVALID = "tuple_frame_invalid"
+ESTIMATOR_ERROR = "estimator_error"
+NON_FINITE_POSE = "non_finite_pose"
+INTERNAL_ERROR = "internal_error"  # the node only: an unexpected exception while handling a scan
+INPUT_REASONS = (BAD_CLOUD, TOO_MANY_POINTS, EMPTY_CLOUD, ALL_NON_FINITE, TOO_FEW_POINTS)
+#: Why a scan got no pose: the one vocabulary of the node's counters, diagnostics and the tools' CSV.
+REASONS = INPUT_REASONS + (NO_TUPLE_YET, TUPLE_FRAME_INVALID, ESTIMATOR_ERROR, NON_FINITE_POSE,
+                           INTERNAL_ERROR)
+
+_NS = 1_000_000_000
+
+
+def stamp_ns_of(msg) -> int:
+    """Header stamp of a message in integer nanoseconds."""
+    return int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
+
+
+def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation by ``yaw`` radians about z (w >= 0 for yaw in (-pi, pi])."""
+    return 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+
+
+def covariance6(cov3: np.ndarray, unknown_variance: float = 1.0e6) -> np.ndarray:
+    """3 x 3 covariance of (x, y, yaw) -> 6 x 6 of (x, y, z, roll, pitch, yaw) (ROS order).
+
+    Rows/columns 0, 1, 5 take the symmetrised (x, y, yaw) block with its cross terms; z, roll and
+    pitch are not estimated and get ``unknown_variance`` on the diagonal (the ROS convention for
+    "unknown"), so the result is positive definite whenever ``cov3`` is.
+    """
+    c = np.asarray(cov3, dtype=np.float64).reshape(3, 3)
+    out = np.zeros((6, 6))
+    idx = np.array([0, 1, 5])
+    out[np.ix_(idx, idx)] = 0.5 * (c + c.T)
+    for k in (2, 3, 4):
+        out[k, k] = unknown_variance
+    return out
+
+
+def sensor_to_base(x: float, y: float, yaw: float, cov3: np.ndarray, T_sensor_base: np.ndarray,
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Planar pose (m, m, rad) + 3 x 3 covariance of the sensor -> those of the base frame (map frame).
+
+    T_map_base = T_map_sensor @ T_sensor_base, with T_map_sensor the planar pose (x, y, yaw);
+    the result is projected to (x, y, yaw). The covariance is propagated to first order:
+    J = d(x_b, y_b, yaw_b)/d(x, y, yaw) = [[1, 0, -s dx - c dy], [0, 1, c dx - s dy], [0, 0, 1]]
+    with (dx, dy) the base origin in the sensor frame and c, s = cos, sin(yaw).
+    """
+    pose = pose2d_of(se3_from_pose2d(x, y, yaw) @ T_sensor_base)
+    dx, dy = float(T_sensor_base[0, 3]), float(T_sensor_base[1, 3])
+    c, s = math.cos(yaw), math.sin(yaw)
+    J = np.array([[1.0, 0.0, -s * dx - c * dy], [0.0, 1.0, c * dx - s * dy], [0.0, 0.0, 1.0]])
+    pose[2] = float(wrap_angle(pose[2]))
+    return pose, J @ np.asarray(cov3, dtype=np.float64) @ J.T
+
+
+def load_estimator(params: LocalizerParams):
+    """The Estimator for ``params`` (checkpoint "" = the shipped model, device, threads 0 = all, precision).
+
+    Raises CheckpointError (missing or unreadable checkpoint), ValueError/RuntimeError (bad device).
+    """
+    from bevdiffloc_core.estimator import Estimator
+
+    return Estimator.from_checkpoint(checkpoint_path(params.checkpoint), device=params.device,
+                                     threads=params.threads or None, precision=params.precision)
+
+
+@dataclass
+class Result:
+    """What became of one scan (see the module docstring).
+
+    ``kind``: POSE, BUFFERING, REJECTED (or READY between ``prepare`` and ``finish``); ``reason``
+    one of :data:`REASONS` for every kind but POSE. For POSE: ``estimate`` (the estimator's
+    ``PoseEstimate`` of the sensor), ``pose`` (3,) = base-frame (x, y, yaw) in the map frame (m, rad),
+    ``cov3`` (3, 3) its covariance (not inflated), ``covariance`` (6, 6) the published one (ROS
+    order, flagged ones inflated), ``flags``. ``gt``: ground truth of the base frame (x, y, yaw)
+    when the frame has a pose. ``tuple``: frame indices of the tuple, oldest -> newest.
+    """
+
+    index: int
+    stamp_ns: int
+    kind: str
+    reason: str | None = None
+    detail: str = ""
+    points: int = 0
+    buffer_event: str = ADDED
+    estimate: Any = None
+    pose: np.ndarray | None = None
+    cov3: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    flags: tuple[str, ...] = ()
+    gt: np.ndarray | None = None
+    tuple: tuple[int, ...] | None = None
+    exact_tuple: bool = True
+    num_samples: int = 0
+    timings: dict = field(default_factory=dict)
+    features: Any = None  # READY: the tuple's features (T, D), oldest -> newest
+
+    @property
+    def ok(self) -> bool:
+        """True when the scan got a pose."""
+        return self.kind == POSE
+
+
+class Localizer:
+    """Scans in stamp order -> :class:`Result` (one object per stream; not thread-safe, except that
+    :meth:`finish` of one scan may run while :meth:`prepare` handles the next).
+
+    ``estimator`` needs ``encode(points) -> (D,)``, ``localize(features (T, D), num_samples, steps,
+    seed) -> PoseEstimate`` and ``config.tuple_size`` (the batch scheduler also uses ``encode_batch``
+    and ``localize_batch``). ``params``: LocalizerParams (validated here).
+    """
+
+    def __init__(self, estimator, params: LocalizerParams | None = None) -> None:
+        self.estimator = estimator
+        self.tuple_size = int(getattr(getattr(estimator, "config", None), "tuple_size", 3))
+        self.params = params or LocalizerParams()
+        self.params.validate()
+        self.buffer = self._make_buffer(self.params)
+        self._T_sensor_base = self._extrinsic(self.params)
+        self._rejected: deque[tuple[int, int, str]] = deque()  # (buffer key, index, reason), recent
+
+    # ------------------------------------------------------------------ settings
+    @staticmethod
+    def _extrinsic(p: LocalizerParams) -> np.ndarray:
+        x, y, z, roll, pitch, yaw = (float(v) for v in p.base_to_sensor)
+        return inv_se3(se3(euler_to_matrix(roll, pitch, yaw), [x, y, z]))
+
+    def _make_buffer(self, p: LocalizerParams) -> TupleBuffer:
+        if p.tuple_spacing_frames:  # by index: key = index seconds, exact picks only
+            return TupleBuffer(spacing_s=float(p.tuple_spacing_frames), size=self.tuple_size, tolerance_s=0.5)
+        return TupleBuffer(spacing_s=p.tuple_spacing, size=self.tuple_size, tolerance_s=p.tuple_tolerance,
+                           fallback_tolerance_s=p.tuple_fallback_tolerance)
+
+    def set_params(self, params: LocalizerParams) -> None:
+        """Apply new (validated) parameters; a new tuple spacing/tolerance empties the buffer."""
+        params.validate()
+        old, self.params = self.params, params
+        keys = ("tuple_spacing", "tuple_spacing_frames", "tuple_tolerance", "tuple_fallback_tolerance")
+        if any(getattr(old, k) != getattr(params, k) for k in keys):
+            self.buffer = self._make_buffer(params)
+            self._rejected.clear()
+        self._T_sensor_base = self._extrinsic(params)
+
+    def reset(self) -> None:
+        """Forget every cached scan (a new recording starts)."""
+        self.buffer.reset()
+        self._rejected.clear()
+
+    def _key(self, frame) -> int:
+        """The frame's position for the tuple buffer, ns: its stamp, or its index in seconds."""
+        return int(frame.index) * _NS if self.params.tuple_spacing_frames else int(frame.stamp_ns)
+
+    # ------------------------------------------------------------------ one scan, whole
+    def feed(self, frame, num_samples: int | None = None) -> Result:
+        """Check, encode, cache and (when a tuple exists) localise one frame."""
+        return self.finish(self.prepare(frame, num_samples))
+
+    def prepare(self, frame, num_samples: int | None = None) -> Result:
+        """Check, encode and cache one frame: REJECTED, BUFFERING, or READY with the tuple's
+        ``features`` and ``num_samples`` set for :meth:`finish` (only this step touches the buffer)."""
+        t0 = time.perf_counter()
+        rejected = self.check(frame)
+        if rejected is not None:
+            return self.reject(rejected)
+        t1 = time.perf_counter()
+        feature = self.estimator.encode(np.asarray(frame.points, dtype=np.float32))
+        out = self.add(frame, feature, num_samples)
+        out.timings.update(check=t1 - t0, encode=time.perf_counter() - t1)
+        return out
+
+    def finish(self, out: Result) -> Result:
+        """Localise a READY result (any other is returned as it is); safe in another thread than prepare."""
+        if out.kind != READY:
+            return out
+        t0 = time.perf_counter()
+        try:
+            est = self.estimator.localize(out.features, num_samples=out.num_samples, steps=self.params.steps,
+                                          seed=self.seed)
+        except ValueError as exc:  # e.g. every sample non-finite
+            est = exc
+        out.timings["localize"] = time.perf_counter() - t0
+        return self.complete(out, est)
+
+    @property
+    def seed(self) -> int | None:
+        """The sampler seed passed with every tuple (None = the estimator's running generator)."""
+        return None if self.params.seed < 0 else self.params.seed
+
+    def decode(self, msg, index: int = 0):
+        """A PointCloud2 (rclpy or rosbags message) -> ``bags.Frame`` (points (N, 3) float32, finite
+        only), or the REJECTED result (``too_many_points`` before decoding, ``bad_cloud``,
+        ``all_non_finite``); ``index``: the scan's position in the stream (frames-mode tuples)."""
+        from bevdiffloc_core.bags import Frame
+        from bevdiffloc_core.pointcloud import PointCloudError, cloud_dtype, read_xyz
+
+        stamp = stamp_ns_of(msg)
+        frame = Frame(stamp, np.zeros((0, 3), np.float32), None, str(msg.header.frame_id), None, int(index))
+        try:
+            declared = int(msg.height) * int(msg.width)
+        except (AttributeError, TypeError, ValueError) as exc:
+            return self.reject(self._fail(frame, REJECTED, BAD_CLOUD, f"unreadable height/width: {exc}"))
+        if declared > self.params.max_points:  # refused before any decoding work
+            return self.reject(self._too_many(frame, declared))
+        try:
+            cloud_dtype(msg)  # every field must fit in point_step, not only x, y, z
+            frame.points = read_xyz(msg)
+        except PointCloudError as exc:
+            return self.reject(self._fail(frame, REJECTED, BAD_CLOUD, str(exc), declared))
+        except (ValueError, TypeError, OverflowError) as exc:  # numpy on inconsistent buffers
+            text = f"cannot decode the cloud: {exc}"
+            return self.reject(self._fail(frame, REJECTED, BAD_CLOUD, text, declared))
+        if len(frame.points) == 0 and declared > 0:
+            return self.reject(self._fail(frame, REJECTED, ALL_NON_FINITE,
+                                          f"all {declared} points have NaN/inf coordinates", declared))
+        return frame
+
+    def prepare_cloud(self, msg, index: int = 0, num_samples: int | None = None) -> Result:
+        """:meth:`decode` then :meth:`prepare` (the node's first stage)."""
+        frame = self.decode(msg, index)
+        return frame if isinstance(frame, Result) else self.prepare(frame, num_samples)
+
+    # ------------------------------------------------------------------ the pieces
+    def _fail(self, frame, kind: str, reason: str, detail: str, points: int = 0) -> Result:
+        return Result(index=int(frame.index), stamp_ns=int(frame.stamp_ns), kind=kind, reason=reason,
+                      detail=detail, points=points, gt=self._gt(frame))
+
+    def _too_many(self, frame, n: int) -> Result:
+        return self._fail(frame, REJECTED, TOO_MANY_POINTS, f"cloud has {n} points > max_points="
+                          f"{self.params.max_points}; downsample it upstream or raise max_points", n)
+
+    def check(self, frame) -> Result | None:
+        """The REJECTED result for a frame that cannot be used by itself, else None (changes nothing)."""
+        p = self.params
+        if getattr(frame, "error", None) is not None:
+            return self._fail(frame, REJECTED, BAD_CLOUD, str(frame.error))
+        n = 0 if frame.points is None else len(frame.points)
+        if n > p.max_points:
+            return self._too_many(frame, n)
+        if n == 0:
+            return self._fail(frame, REJECTED, EMPTY_CLOUD, "cloud has no points")
+        if n < p.min_points:
+            text = f"{n} finite points < min_points={p.min_points}"
+            return self._fail(frame, REJECTED, TOO_FEW_POINTS, text, n)
+        return None
+
+    def reject(self, result: Result) -> Result:
+        """Record a rejected scan (a later tuple that wants it says so: ``tuple_frame_invalid``)."""
+        key = result.index * _NS if self.params.tuple_spacing_frames else result.stamp_ns
+        self._rejected.append((key, result.index, result.reason))
+        return result
+
+    def add(self, frame, feature, num_samples: int | None = None) -> Result:
+        """Cache an accepted frame's feature (D,): BUFFERING, or READY with the tuple's features (T, D)."""
+        import torch
+
+        key = self._key(frame)
+        event = self.buffer.add(key, (int(frame.index), feature))
+        if event != ADDED:
+            self._rejected.clear()
+        out = Result(index=int(frame.index), stamp_ns=int(frame.stamp_ns), kind=BUFFERING,
+                     points=len(frame.points), buffer_event=event, gt=self._gt(frame))
+        horizon = key - self.buffer.span_ns - self.buffer.tolerance_ns
+        while self._rejected and self._rejected[0][0] < horizon:
+            self._rejected.popleft()
+        selected = self.buffer.select()
+        if selected is None:
+            out.reason, out.detail = self._why_no_tuple(key)
+            return out
+        out.kind, out.exact_tuple = READY, self.buffer.last_exact
+        out.tuple = tuple(e.feature[0] for e in selected)
+        out.features = torch.stack([e.feature[1] for e in selected])
+        out.num_samples = int(num_samples or self.params.num_samples)
+        return out
+
+    def _why_no_tuple(self, key: int) -> tuple[str, str]:
+        wanted = self.buffer.wanted_stamps(key)[:-1]
+        tol = self.buffer.tolerance_ns
+        bad = [(i, r) for k, i, r in self._rejected if any(abs(k - w) < tol for w in wanted)]
+        if bad:
+            return TUPLE_FRAME_INVALID, "; ".join(f"scan {i}: {r}" for i, r in bad)
+        return NO_TUPLE_YET, "no full past tuple yet (buffer filling, or reset)"
+
+    def complete(self, out: Result, est) -> Result:
+        """A READY result with the estimator's ``PoseEstimate`` (or the ValueError it raised) -> POSE or
+        REJECTED (``estimator_error``, ``non_finite_pose``)."""
+        p = self.params
+        out.features = None
+        if isinstance(est, ValueError):
+            out.kind, out.reason, out.detail = REJECTED, ESTIMATOR_ERROR, str(est)
+            return out
+        cov3 = np.asarray(est.covariance, dtype=np.float64)
+        vals = np.array([est.x, est.y, est.yaw], dtype=np.float64)
+        if not (np.all(np.isfinite(vals)) and np.all(np.isfinite(cov3))):
+            out.kind, out.reason = REJECTED, NON_FINITE_POSE
+            out.detail = (f"the model returned x={est.x} y={est.y} yaw={est.yaw}, covariance finite: "
+                          f"{bool(np.all(np.isfinite(cov3)))}; nothing published")
+            return out
+        pose, cov_b = sensor_to_base(est.x, est.y, est.yaw, cov3, self._T_sensor_base)
+        flags = []
+        if not est.in_bounds:
+            flags.append("out_of_bounds")
+        if est.confidence < p.confidence_threshold:
+            flags.append("low_confidence")
+        cov6 = covariance6(cov_b * p.flag_covariance_scale if flags else cov_b, p.unknown_variance)
+        if not np.all(np.isfinite(cov6)):
+            out.kind, out.reason, out.detail = REJECTED, NON_FINITE_POSE, "the covariance overflowed"
+            return out
+        out.kind, out.reason, out.estimate = POSE, None, est
+        out.pose, out.cov3, out.covariance = pose, cov_b, cov6
+        out.flags = tuple(flags)
+        return out
+
+    def _gt(self, frame) -> np.ndarray | None:
+        """Ground truth of the base frame (x, y, yaw) from the frame's ``T_map_sensor``, or None."""
+        if getattr(frame, "pose", None) is None:
+            return None
+        return pose2d_of(np.asarray(frame.pose, dtype=np.float64) @ self._T_sensor_base)
+
+    def warmup(self, repeats: int = 2) -> float:
+        """Run encode + localize on a synthetic cloud (the buffer is untouched); returns seconds taken."""
+        import torch
+
+        rng = np.random.default_rng(0)
+        ang, rad = rng.uniform(-np.pi, np.pi, 20000), rng.uniform(3.0, 40.0, 20000)
+        pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-1.5, 3.0, 20000)], 1)
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            f = self.estimator.encode(pts.astype(np.float32))
+            self.estimator.localize(torch.stack([f] * self.tuple_size), num_samples=self.params.num_samples,
+                                    steps=self.params.steps, seed=0)
+        return time.perf_counter() - t0
