@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -268,6 +269,65 @@ def test_pipelined_encoder_waits_for_a_slow_denoiser_and_skips_input_instead(run
     assert after["tuples_done"] == after["tuples_ready"] and len(got) == ready  # each one posed
     assert got[-1] == stamps[-1]  # the newest scan is never the one dropped
     assert got == sorted(got) and set(got) <= set(stamps[18:]) and len(got) >= 3
+
+
+SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample_test"
+MOUNT = [0.9, -0.25, 1.7, 0.02, -0.01, 0.35]  # a LiDAR ahead of, beside and above base_link, turned
+
+
+@pytest.mark.skipif(not SAMPLE.exists(), reason="bags/sample_test is not in this checkout")
+def test_node_and_bag_to_poses_publish_the_same_poses_with_a_mount(running, cloud_pub, poses, checkpoint,
+                                                                   tmp_path):
+    """Issue 13: one Localizer, so the node's poses = bag_to_poses' output (1 mm), mount included."""
+    from rclpy.parameter import Parameter
+
+    from bevdiffloc_core.bags import BagReader
+    from bevdiffloc_core.cli import bag_to_poses
+    from bevdiffloc_core.pointcloud import make_pointcloud2
+
+    graph, node, _ = running
+    params = tmp_path / "robot.yaml"  # the robot's parameter file, read by both
+    params.write_text("/**:\n  ros__parameters:\n    base_to_sensor: [" + ", ".join(map(str, MOUNT)) + "]\n"
+                      "    num_samples: 8\n    seed: 0\n")
+    assert node.set_parameters([Parameter("base_to_sensor", value=MOUNT)])[0].successful
+    try:
+        with BagReader(SAMPLE) as reader:
+            frames = [f for _, f in zip(range(40), reader, strict=False)]
+        feed = Feeder(graph, node, cloud_pub)
+        start = len(poses)
+        for f in frames:
+            feed.send(make_pointcloud2(f.points, f.intensity, frame_id=f.frame_id, stamp_ns=f.stamp_ns))
+        assert graph.spin_until(lambda: len(poses) >= start + len(frames) - 4, 10.0)
+        live = {_stamp(m): m for m in poses.messages[start:]}
+    finally:
+        node.set_parameters([Parameter("base_to_sensor", value=[0.0] * 6)])
+    out = tmp_path / "out"
+    rc = bag_to_poses.main([str(SAMPLE), "--out", str(out), "--params-file", str(params), "--checkpoint",
+                            str(checkpoint), "--threads", "1", "--no-progress"])
+    assert rc == 0
+    import csv
+
+    with open(out / "sample_test" / "poses.csv", newline="") as fh:
+        offline = {int(r["stamp_ns"]): r for r in csv.DictReader(fh) if r["status"] == "pose"}
+    assert len(live) == len(frames) - 4 and set(live) <= set(offline)
+    for stamp, m in live.items():
+        r = offline[stamp]
+        p = m.pose.pose
+        assert p.position.x == pytest.approx(float(r["x"]), abs=1e-3)
+        assert p.position.y == pytest.approx(float(r["y"]), abs=1e-3)
+        yaw = 2 * math.atan2(p.orientation.z, p.orientation.w)
+        assert math.remainder(yaw - float(r["yaw"]), 2 * math.pi) == pytest.approx(0.0, abs=1e-4)
+        cov = np.array(m.pose.covariance).reshape(6, 6)[np.ix_([0, 1, 5], [0, 1, 5])]
+        np.testing.assert_allclose(cov.reshape(-1), [float(r[f"cov_{a}_{b}"]) for a in ("x", "y", "yaw")
+                                                     for b in ("x", "y", "yaw")], rtol=1e-3, atol=1e-9)
+    # the mount is applied: the CSV's ground truth is base_link's, |mount (x, y)| from the sensor's
+    from bevdiffloc_core.geometry import pose2d_of
+
+    with BagReader(SAMPLE) as reader:
+        sensor_gt = pose2d_of(reader.pose_at(frames[10].stamp_ns))
+    base_gt = [float(offline[frames[10].stamp_ns][k]) for k in ("gt_x", "gt_y")]
+    assert math.hypot(base_gt[0] - sensor_gt[0], base_gt[1] - sensor_gt[1]) == pytest.approx(
+        math.hypot(MOUNT[0], MOUNT[1]), abs=0.05)
 
 
 def test_runtime_parameter_updates_are_validated(running):
