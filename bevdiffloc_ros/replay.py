@@ -1,7 +1,8 @@
 """``replay``: play a bag's topics into a ROS 2 graph at the recorded rate (rosbag2's ``ros2 bag play``
 is not installable from PyPI; this covers what the localizer needs).
 
-Messages are read with rosbags and published as the raw CDR bytes stored in the bag (no
+Messages are read through the core's bag opening (``bevdiffloc_core.bags.open_reader``: rosbags with
+the package's typestore) and published as the raw CDR bytes stored in the bag (no
 deserialisation; ROS 1 bags are converted to CDR), by rclpy publishers created for each topic's type.
 Timing follows the bag's receive time: message ``k`` goes out ``(t_k - t_first) / rate`` seconds after
 the start. ``/clock`` (rosgraph_msgs/Clock) carries the bag time, so nodes with ``use_sim_time:=true``
@@ -29,8 +30,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rosbags.highlevel import AnyReader
-from rosbags.typesys import Stores, get_typestore
+from bevdiffloc_core.bags import BagError, open_reader
 
 __all__ = ["ReplayError", "ReplayOptions", "BagPlayer", "message_class", "plan", "main"]
 
@@ -152,11 +152,10 @@ class BagPlayer:
         self.path = Path(bag)
         if not self.path.exists():
             raise ReplayError(f"bag {str(self.path)!r} does not exist; pass a rosbag2 folder, .mcap or .bag")
-        try:
-            self._reader = AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
-            self._reader.open()
-        except Exception as exc:  # rosbags raises many types for unreadable input
-            raise ReplayError(f"cannot read bag {str(self.path)!r}: {exc}") from exc
+        try:  # the core's bag opening: the package's typestore, its list of read errors
+            self._reader = open_reader(self.path)
+        except BagError as exc:
+            raise ReplayError(f"{exc}; pass a rosbag2 folder, .mcap or .bag") from exc
         all_topics = {c.topic: c.msgtype for c in self._reader.connections}
         wanted = self.options.topics
         if wanted:

@@ -159,6 +159,24 @@ def test_bad_arguments_exit_2_with_a_message(graph, bag, args, needle):
     assert needle in proc.stderr
 
 
+def test_unreadable_bags_exit_2_naming_the_bag(graph, bag, tmp_path):
+    """Opened through the core's bag reader: a truncated file or a folder that is no bag is a clear
+    error naming it, not a traceback."""
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(bag[0], broken)
+    mcap_file = next(broken.glob("*.mcap"))
+    mcap_file.write_bytes(mcap_file.read_bytes()[: mcap_file.stat().st_size // 3])
+    empty = tmp_path / "not_a_bag"
+    empty.mkdir()
+    for path, needle in ((broken, "truncated or corrupt"), (empty, "metadata.yaml")):
+        proc = subprocess.run([sys.executable, "-m", "bevdiffloc_ros.replay", str(path)], env=graph.env,
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, proc.stderr
+        assert needle in proc.stderr and path.name in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_help_exits_0():
     proc = subprocess.run([sys.executable, "-m", "bevdiffloc_ros.replay", "--help"], capture_output=True,
                           text=True, timeout=60)
