@@ -69,6 +69,8 @@ def test_ament_index_resolves_the_prefix(install_space, monkeypatch):
     assert (share / "package.xml").is_file()
     assert (share / "config" / "localizer.yaml").is_file()
     assert (share / "config" / "fastdds_shm.xml").is_file()
+    # `ros2 launch bevdiffloc_ros localizer.launch.py` finds the launch file in share/PKG/launch/
+    assert (share / "launch" / "localizer.launch.py").is_file()
 
 
 def test_every_executable_runs_like_ros2_run(install_space):
