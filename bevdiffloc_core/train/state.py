@@ -15,6 +15,7 @@ plain lists so that ``weights_only`` loading accepts them.
 from __future__ import annotations
 
 import os
+import pickle
 import random
 from pathlib import Path
 
@@ -125,7 +126,7 @@ def read_state(path: str | os.PathLike) -> dict:
     kind of file (a model checkpoint, say)."""
     try:
         s = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, OSError, EOFError) as exc:
+    except (RuntimeError, OSError, EOFError, pickle.UnpicklingError) as exc:
         raise TrainError(f"training state {path} is unreadable ({exc}); delete it to start afresh") from exc
     if not is_state(s):
         raise TrainError(f"{path} is not a bevdiffloc training state")

@@ -60,7 +60,6 @@ from .state import (
     MODEL_FILE,
     STATE_FILE,
     STATE_FORMAT,
-    is_state,
     read_state,
     resume_key,
     rng_states,
@@ -215,10 +214,10 @@ class Trainer:
         """Start from a model checkpoint, or from a training state (``last_state.pt``: model and
         auxiliary head, for fine-tuning with another recipe); the optimiser and schedule start afresh."""
         try:
-            raw = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception:  # noqa: BLE001 - load_checkpoint below names what is wrong with the file
+            raw = read_state(path)
+        except TrainError:  # a model checkpoint, or unreadable: load_checkpoint below names which
             raw = None
-        if is_state(raw):
+        if raw is not None:
             theirs = TrainConfig.from_dict(raw["config"]).model_config().to_dict()
             if theirs != self.model_config.to_dict():
                 raise TrainError(
