@@ -1,0 +1,199 @@
+"""Stage 1 of the staged recipe: train the BEV encoder (MFA + ViT -> F_P) with objectives that
+converge fast on a CPU (REFERENCE §11-12).
+
+Objectives on F_P of single views (real training scans and encoder-split bank views):
+- place-cell classification: k-means cells over the training positions, cross-entropy with label
+  smoothing;
+- heading-bin classification (``heading_bins`` bins over the circle), label smoothing;
+- L1 regression of the pose code [(x - mu) / s, (y - mu) / s, cos, sin] (the auxiliary head of the
+  end-to-end recipe).
+Cheap image-space augmentation on every view (``imageaug``): exact 90-degree turns, integer-pixel
+shifts with the label moved by the same metres, dropout of occupied pixels.
+
+The heads stay outside the model (``EncoderHeads``); the model's denoiser is untouched here.
+Every step's data comes from (seed, step), so a resumed run continues exactly.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from ..model.network import BEVDiffLoc
+from ..model.posecode import PoseCodec
+from .config import lr_factor
+from .imageaug import augment_batch
+
+__all__ = ["EncoderStageConfig", "EncoderHeads", "kmeans", "ViewSet", "train_encoder", "heading_bin"]
+
+
+@dataclass(frozen=True)
+class EncoderStageConfig:
+    """Encoder-stage settings. steps x batch_size views are drawn (real_share of them real scans)."""
+
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 1.0e-3
+    weight_decay: float = 0.01
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    cells: int = 64
+    heading_bins: int = 16
+    label_smoothing: float = 0.1
+    w_cell: float = 1.0
+    w_heading: float = 1.0
+    w_pose: float = 1.0
+    real_share: float = 0.3
+    rotate: bool = True
+    max_shift: int = 4
+    drop: float = 0.1
+    checkpoint_every: int = 100
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1 or self.cells < 1 or self.heading_bins < 1:
+            raise ValueError("encoder stage: steps, batch_size, cells and heading_bins must be >= 1")
+        if not 0.0 <= self.real_share <= 1.0 or not 0.0 <= self.drop < 1.0:
+            raise ValueError("encoder stage: real_share must be in [0, 1] and drop in [0, 1)")
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> EncoderStageConfig:
+        d = dict(d or {})
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"encoder stage: unknown keys {sorted(unknown)}; known: "
+                             f"{sorted(cls.__dataclass_fields__)}")
+        return cls(**d)
+
+
+def kmeans(xy: np.ndarray, k: int, seed: int = 0, iters: int = 30) -> np.ndarray:
+    """k-means++ centres (k, 2) of positions xy (N, 2), metres (Lloyd iterations, deterministic)."""
+    rng = np.random.default_rng(seed)
+    xy = np.asarray(xy, dtype=np.float64)
+    k = min(k, len(xy))
+    centres = [xy[rng.integers(len(xy))]]
+    d2 = ((xy - centres[0]) ** 2).sum(1)
+    for _ in range(1, k):
+        centres.append(xy[rng.choice(len(xy), p=d2 / d2.sum())])
+        d2 = np.minimum(d2, ((xy - centres[-1]) ** 2).sum(1))
+    c = np.stack(centres)
+    for _ in range(iters):
+        lab = ((xy[:, None] - c[None]) ** 2).sum(-1).argmin(1)
+        for j in range(k):
+            if np.any(lab == j):
+                c[j] = xy[lab == j].mean(0)
+    return c
+
+
+def heading_bin(yaw, bins: int) -> np.ndarray:
+    """Bin (0..bins-1) of yaw (radians); bin 0 is centred on yaw 0."""
+    return (np.floor((np.asarray(yaw) / (2 * math.pi)) * bins + 0.5).astype(np.int64)) % bins
+
+
+class EncoderHeads(nn.Module):
+    """Heads on F_P (B, D): cell logits (B, C), heading logits (B, H), pose code (B, 4)."""
+
+    def __init__(self, dim: int, cells: int, heading_bins: int) -> None:
+        super().__init__()
+        self.cell = nn.Linear(dim, cells)
+        self.heading = nn.Linear(dim, heading_bins)
+        self.pose = nn.Sequential(nn.Linear(dim, 256), nn.ReLU(inplace=True), nn.Linear(256, 4))
+
+    def forward(self, f: torch.Tensor):
+        return self.cell(f), self.heading(f), self.pose(f)
+
+
+@dataclass
+class ViewSet:
+    """Single views to train on: ``dense(ks) -> (len, H, W)`` images and (x, y, yaw) poses (N, 3)."""
+
+    dense: object
+    poses: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def _draw(step: int, real: ViewSet, bank: ViewSet, cfg: EncoderStageConfig, resolution: float):
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, step, 11]))
+    n_real = int(rng.binomial(cfg.batch_size, cfg.real_share)) if len(bank) else cfg.batch_size
+    ki = rng.integers(0, len(real), n_real)
+    kb = rng.integers(0, len(bank), cfg.batch_size - n_real) if len(bank) else np.zeros(0, np.int64)
+    imgs = np.concatenate([real.dense(ki), bank.dense(kb)]) if len(kb) else real.dense(ki)
+    poses = np.concatenate([real.poses[ki], bank.poses[kb]]) if len(kb) else real.poses[ki]
+    return augment_batch(imgs, poses, rng, resolution, cfg.max_shift, cfg.drop, cfg.rotate)
+
+
+def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real: ViewSet, bank: ViewSet,
+                  cfg: EncoderStageConfig, out: Path, *, progress: bool = True, log=print) -> EncoderHeads:
+    """Train ``model.mfa`` + ``model.vit`` (+ heads) in place; state in ``out/encoder_state.pt``
+    (resumed when present). Returns the heads. A CSV log goes to ``out/encoder_log.csv``."""
+    out.mkdir(parents=True, exist_ok=True)
+    heads = EncoderHeads(model.config.feature_dim, len(centres), cfg.heading_bins)
+    params = list(model.mfa.parameters()) + list(model.vit.parameters()) + list(heads.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    state_path, log_path = out / "encoder_state.pt", out / "encoder_log.csv"
+    start = 0
+    if state_path.is_file():
+        st = torch.load(state_path, map_location="cpu", weights_only=True)
+        if st.get("config") != asdict(cfg):
+            raise ValueError(f"{state_path} was written by another encoder-stage config; delete it or "
+                             f"restore that config")
+        model.load_state_dict(st["model"])
+        heads.load_state_dict(st["heads"])
+        opt.load_state_dict(st["optimizer"])
+        start = int(st["step"])
+        log(f"encoder stage: resumed at step {start} of {cfg.steps}")
+    if start >= cfg.steps:
+        return heads
+    if start == 0:
+        log_path.write_text("step,lr,loss,cell_loss,heading_loss,pose_loss,cell_acc,heading_acc,wall_s\n")
+    cen = torch.as_tensor(centres, dtype=torch.float32)
+    model.train()
+    heads.train()
+    res = model.config.bev.resolution
+    bar = tqdm(range(start, cfg.steps), desc="encoder stage", unit="step", disable=not progress,
+               initial=start, total=cfg.steps)
+    t0 = time.perf_counter()
+    acc = []
+    for step in bar:
+        imgs, labels = _draw(step, real, bank, cfg, res)
+        lab = torch.as_tensor(labels, dtype=torch.float32)
+        cell = torch.cdist(lab[:, :2], cen).argmin(1)
+        head = torch.as_tensor(heading_bin(labels[:, 2], cfg.heading_bins))
+        code = torch.as_tensor(codec.encode(labels), dtype=torch.float32)
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr * lr_factor(step, cfg.warmup_steps, cfg.steps)
+        f = model.encode(torch.from_numpy(imgs).unsqueeze(1))
+        lc, lh, lp = heads(f)
+        l_cell = F.cross_entropy(lc, cell, label_smoothing=cfg.label_smoothing)
+        l_head = F.cross_entropy(lh, head, label_smoothing=cfg.label_smoothing)
+        l_pose = F.l1_loss(lp, code)
+        loss = cfg.w_cell * l_cell + cfg.w_heading * l_head + cfg.w_pose * l_pose
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        acc.append([(lc.argmax(1) == cell).float().mean().item(),
+                    (lh.argmax(1) == head).float().mean().item()])
+        bar.set_postfix(loss=f"{loss.item():.3f}", cell=f"{acc[-1][0]:.2f}")
+        with open(log_path, "a") as fh:
+            fh.write(f"{step + 1},{opt.param_groups[0]['lr']:.3e},{loss.item():.4f},{l_cell.item():.4f},"
+                     f"{l_head.item():.4f},{l_pose.item():.4f},{acc[-1][0]:.3f},{acc[-1][1]:.3f},"
+                     f"{time.perf_counter() - t0:.1f}\n")
+        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
+            tmp = state_path.with_suffix(".tmp")
+            torch.save({"config": asdict(cfg), "step": step + 1, "model": model.state_dict(),
+                        "heads": heads.state_dict(), "optimizer": opt.state_dict()}, tmp)
+            tmp.replace(state_path)
+    model.eval()
+    heads.eval()
+    return heads

@@ -1,0 +1,275 @@
+"""The staged recipe a CPU can afford: view bank -> encoder stage -> feature cache -> denoiser stage.
+
+``train --config config/train_small.yaml`` runs every stage in order; each stage keeps its state in
+the run folder (the bank in the cache folder, keyed by its config), so the same command resumes
+after a stop. See docs/results/synth_small/report.md for the measurements behind each choice.
+
+1. bank (``bank.py``): stitched-map view tuples with a first-surface visibility test, rendered once.
+2. encoder (``encoder_stage.py``): MFA + ViT trained on single views (real + encoder-split bank)
+   with cell / heading classification and pose regression, image-space augmentation.
+3. cache (``features.py``): every real training frame and every bank view encoded once.
+4. denoiser (``denoiser_stage.py``): the paper's Eq. 7 on cached features of tuples the encoder never
+   fitted (the bank's held-out split), with retrieval guidance from the feature database.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..bev import BEVConfig
+from ..checkpoint import save_checkpoint
+from ..model.network import BEVDiffLoc
+from ..model.presets import get_preset
+from .bank import BankConfig, SparseImages, ViewBank, build_bank
+from .dataset import SequenceCache, load_sequences, pose_stats
+from .denoiser_stage import DenoiserStageConfig, neighbour_table, train_denoiser
+from .encoder_stage import EncoderStageConfig, ViewSet, kmeans, train_encoder
+from .features import cached_features
+
+__all__ = ["StagedConfig", "Prepared", "FeatureCache", "prepare", "real_views", "bank_views", "run_encoder",
+           "run_cache", "database", "guided_model", "run_denoiser", "map_info_of", "run_all",
+           "load_staged_config"]
+
+
+@dataclass
+class StagedConfig:
+    """Settings of a staged run (YAML keys of the same names; bank / encoder / denoiser nested)."""
+
+    train_bags: list[str] = field(default_factory=list)
+    out_dir: str = "runs/staged"
+    cache_dir: str = "data/cache"
+    preset: str = "small"
+    model: dict = field(default_factory=dict)
+    spacing: int = 2
+    seed: int = 0
+    threads: int = 1
+    progress: bool = True
+    bank: BankConfig = field(default_factory=BankConfig)
+    encoder: EncoderStageConfig = field(default_factory=EncoderStageConfig)
+    denoiser: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.bank, dict):
+            self.bank = BankConfig.from_dict(self.bank)
+        if isinstance(self.encoder, dict):
+            self.encoder = EncoderStageConfig.from_dict(self.encoder)
+        self.train_bags = [str(b) for b in self.train_bags]
+        if not self.train_bags:
+            raise ValueError("staged training needs train_bags (the training drives' bags)")
+
+    def model_config(self):
+        """The ModelConfig of this run: the preset with the ``model`` overrides (``bev`` a mapping)."""
+        over = dict(self.model)
+        if isinstance(over.get("bev"), dict):
+            over["bev"] = BEVConfig(**{**dataclasses.asdict(get_preset(self.preset).bev), **over["bev"]})
+        return get_preset(self.preset, **over)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        return d
+
+
+@dataclass
+class Prepared:
+    """Everything the stages share: sequences (preset voxels), codec, cell centres, bank."""
+
+    sequences: list[SequenceCache]
+    codec: object
+    centres: np.ndarray
+    bank: ViewBank
+    bank_path: Path
+
+
+def prepare(cfg: StagedConfig, log=print) -> Prepared:
+    """Load the training scans, pose statistics, k-means cells and the view bank (built if missing)."""
+    mc = cfg.model_config()
+    seqs = load_sequences(cfg.train_bags, mc.bev, cfg.cache_dir, progress=cfg.progress)
+    src = BEVConfig(half_size=mc.bev.half_size, resolution=cfg.bank.map_leaf, leaf=cfg.bank.map_leaf,
+                    saturation=mc.bev.saturation, z_limit=mc.bev.z_limit)
+    fine = load_sequences(cfg.train_bags, src, cfg.cache_dir, progress=cfg.progress)
+    codec = pose_stats(seqs)
+    xy = np.concatenate([s.poses[s.valid][:, :2, 3] for s in seqs])
+    centres = kmeans(xy, cfg.encoder.cells, seed=cfg.seed)
+    t0 = time.perf_counter()
+    bank, path = build_bank(fine, mc.bev, cfg.bank, cfg.cache_dir, spacing=cfg.spacing,
+                            progress=cfg.progress, log=log)
+    log(f"bank: {bank.info['views']} views ({bank.info['views'] / bank.info['real_scans']:.1f}x the "
+        f"{bank.info['real_scans']} real scans), rendered in {bank.info['seconds']:.0f} s, "
+        f"{path.stat().st_size / 1e6:.0f} MB, loaded in {time.perf_counter() - t0:.1f} s")
+    return Prepared(seqs, codec, centres, bank, path)
+
+
+def real_views(seqs: list[SequenceCache], bev: BEVConfig) -> tuple[ViewSet, np.ndarray]:
+    """Every valid real training frame as a ViewSet, and its (seq, frame) index (N, 2)."""
+    imgs, poses, ids = [], [], []
+    for q, s in enumerate(seqs):
+        p2 = s.pose2d
+        for i in np.flatnonzero(s.valid):
+            imgs.append(bev.image(s.points(int(i))))
+            poses.append(p2[i])
+            ids.append((q, int(i)))
+    sp = SparseImages.from_images(imgs, bev.size)
+    return ViewSet(sp.dense, np.asarray(poses)), np.asarray(ids, np.int64)
+
+
+def bank_views(bank: ViewBank, holdout: bool | None) -> tuple[ViewSet, np.ndarray]:
+    """The bank's views of the encoder split (holdout False), the held-out split (True) or all
+    (None) as a ViewSet, and their view indices into ``bank.images``."""
+    sel = np.ones(len(bank), bool) if holdout is None else (bank.holdout == holdout)
+    tup = np.flatnonzero(sel)
+    views = (tup[:, None] * 3 + np.arange(3)).reshape(-1)
+    poses = bank.poses[tup].reshape(-1, 3)
+    return ViewSet(lambda ks: bank.images.dense(views[np.asarray(ks)]), poses), views
+
+
+def run_encoder(cfg: StagedConfig, prep: Prepared, log=print) -> tuple[BEVDiffLoc, object]:
+    """Stage 2: the encoder, trained (or resumed) in ``out_dir``."""
+    torch.manual_seed(cfg.seed)
+    model = BEVDiffLoc(cfg.model_config())
+    real, _ = real_views(prep.sequences, model.config.bev)
+    bank, _ = bank_views(prep.bank, holdout=False)
+    log(f"encoder stage: {len(real)} real views + {len(bank)} bank views, N_R = "
+        f"{model.config.num_rotations}, {cfg.encoder.steps} steps of {cfg.encoder.batch_size}")
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "staged_config.json").write_text(json.dumps(cfg.to_dict(), indent=1, default=str))
+    heads = train_encoder(model, prep.codec, prep.centres, real, bank, cfg.encoder, out,
+                          progress=cfg.progress, log=log)
+    return model, heads
+
+
+@dataclass
+class FeatureCache:
+    """Cached features of every real training frame and every bank view, with poses and ids."""
+
+    real: torch.Tensor
+    real_poses: np.ndarray
+    real_ids: np.ndarray
+    bank: torch.Tensor
+
+
+def run_cache(cfg: StagedConfig, prep: Prepared, model: BEVDiffLoc, log=print) -> FeatureCache:
+    """Encode every real training frame and every bank view once with the frozen encoder."""
+    out = Path(cfg.out_dir)
+    real, ids = real_views(prep.sequences, model.config.bev)
+    t0 = time.perf_counter()
+    f_real = cached_features(out / "features_real.pt", model, real.dense, len(real), cfg.progress,
+                             "encode real")
+    n = len(prep.bank.images)
+    f_bank = cached_features(out / "features_bank.pt", model, prep.bank.images.dense, n, cfg.progress,
+                             "encode bank")
+    log(f"feature cache: {len(real)} real + {n} bank views in {time.perf_counter() - t0:.0f} s")
+    return FeatureCache(f_real, real.poses, ids, f_bank)
+
+
+def database(prep: Prepared, cache: FeatureCache, views: tuple[int, ...]) -> tuple[torch.Tensor, np.ndarray,
+                                                                                   np.ndarray]:
+    """The retrieval database: every real training frame plus the chosen views (0 oldest .. 2
+    newest) of the bank's encoder-split tuples -> (features (N, D), poses (N, 3), ids (N, 2) =
+    (sequence, frame or anchor))."""
+    tup = np.flatnonzero(~prep.bank.holdout)
+    vi = (tup[:, None] * 3 + np.asarray(views)[None]).reshape(-1)
+    keys = torch.cat([cache.real, cache.bank[vi]])
+    poses = np.concatenate([cache.real_poses, prep.bank.poses.reshape(-1, 3)[vi]])
+    bank_ids = np.stack([prep.bank.seq, prep.bank.anchor], 1)[vi // 3]
+    return keys, poses, np.concatenate([cache.real_ids, bank_ids])
+
+
+def guided_model(encoder: BEVDiffLoc, heads, keys: torch.Tensor, codes: torch.Tensor, guide_k: int,
+                 probs: bool, seed: int = 0) -> BEVDiffLoc:
+    """A model with the trained encoder, a fresh guided denoiser, the retrieval database (when
+    guide_k > 0) and the encoder stage's classification heads (when ``probs``)."""
+    c = encoder.config
+    cfg = c.replace(guide_k=int(guide_k), db_size=len(keys) if guide_k else 0,
+                    guide_cells=heads.cell.out_features if probs else 0,
+                    guide_headings=heads.heading.out_features if probs else 0)
+    torch.manual_seed(seed)
+    model = BEVDiffLoc(cfg)
+    enc = {k: v for k, v in encoder.state_dict().items() if k.startswith(("mfa.", "vit."))}
+    missing = model.load_state_dict(enc, strict=False)
+    if missing.unexpected_keys:
+        raise ValueError(f"encoder weights do not fit the guided model: {missing.unexpected_keys}")
+    if guide_k:
+        model.set_database(keys, codes)
+    if probs:
+        model.cell_head.load_state_dict(heads.cell.state_dict())
+        model.heading_head.load_state_dict(heads.heading.state_dict())
+    return model.eval()
+
+
+def run_denoiser(cfg: StagedConfig, prep: Prepared, encoder: BEVDiffLoc, heads, cache: FeatureCache,
+                 log=print) -> BEVDiffLoc:
+    """Stage 4: the guided denoiser on cached features of the bank's held-out tuples."""
+    d = dict(cfg.denoiser)
+    guide_k = int(d.pop("guide_k", 8))
+    probs = bool(d.pop("class_guidance", False))
+    views = tuple(d.pop("database_views", (0, 1, 2)))
+    val_share = float(d.pop("val_share", 0.1))
+    dcfg = DenoiserStageConfig.from_dict(d)
+    keys, poses, ids = database(prep, cache, views)
+    codes_db = torch.as_tensor(prep.codec.encode(poses), dtype=torch.float32)
+    model = guided_model(encoder, heads, keys, codes_db, guide_k, probs, cfg.seed)
+    hold = np.flatnonzero(prep.bank.holdout)
+    rng = np.random.default_rng(cfg.seed)
+    val = np.zeros(len(hold), bool)
+    val[rng.permutation(len(hold))[: int(round(val_share * len(hold)))]] = True
+    train_t = hold[~val][:, None] * 3 + np.arange(3)
+    view_codes = torch.as_tensor(prep.codec.encode(prep.bank.poses.reshape(-1, 3)), dtype=torch.float32)
+    qids = np.repeat(np.stack([prep.bank.seq, prep.bank.anchor], 1), 3, axis=0)
+    table = neighbour_table(model, cache.bank, guide_k, qids, ids, dcfg.exclude_frames) if guide_k else None
+    p = model.class_probs(cache.bank).detach() if probs else None
+    log(f"denoiser stage: {len(train_t)} held-out bank tuples ({int(val.sum())} more for validation), "
+        f"database {len(keys)} entries, guide_k {guide_k}, class guidance {probs}")
+    train_denoiser(model, cache.bank, train_t, view_codes, table, p, dcfg, Path(cfg.out_dir),
+                   prep.codec.std_xy, progress=cfg.progress, log=log)
+    model.val_tuples = hold[val]  # plain attribute: the validation tuples, for reports
+    return model
+
+
+def map_info_of(sequences: list[SequenceCache], margin: float = 50.0) -> dict:
+    """Map metadata shared by the training bags (per-sequence keys dropped) plus the trained area's
+    bounds [xmin, ymin, xmax, ymax] (training positions + ``margin`` metres)."""
+    per_sequence = {"sequence", "split"}
+    info = {k: v for k, v in sequences[0].map_info.items()
+            if k not in per_sequence and all(s.map_info.get(k) == v for s in sequences)}
+    xy = np.concatenate([s.poses[s.valid][:, :2, 3] for s in sequences])
+    info["bounds"] = [float(xy[:, 0].min() - margin), float(xy[:, 1].min() - margin),
+                      float(xy[:, 0].max() + margin), float(xy[:, 1].max() + margin)]
+    info.setdefault("frame_id", str(info.get("map_frame", "map")))
+    return info
+
+
+def run_all(cfg: StagedConfig, log=print) -> Path:
+    """Every stage in order (each resumes from its state in ``out_dir``); writes ``out_dir/model.pt``,
+    a checkpoint the node, ``bag_to_poses`` and ``evaluate`` load. Returns its path."""
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    t0 = time.perf_counter()
+    prep = prepare(cfg, log)
+    encoder, heads = run_encoder(cfg, prep, log)
+    cache = run_cache(cfg, prep, encoder, log)
+    model = run_denoiser(cfg, prep, encoder, heads, cache, log)
+    info = {"recipe": "staged", "bank": {k: v for k, v in prep.bank.info.items() if k != "sequences"},
+            "encoder": dataclasses.asdict(cfg.encoder), "denoiser": dict(cfg.denoiser),
+            "train_bags": list(cfg.train_bags), "cells": prep.centres.tolist(),
+            "wall_s": time.perf_counter() - t0}
+    path = save_checkpoint(Path(cfg.out_dir) / "model.pt", model, pose_stats=prep.codec,
+                           map_info=map_info_of(prep.sequences), train_info=info)
+    log(f"staged training done: {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    return path
+
+
+def load_staged_config(d: dict) -> StagedConfig:
+    """StagedConfig from a config mapping (``recipe: staged`` and the keys of :class:`StagedConfig`)."""
+    d = {k: v for k, v in d.items() if k != "recipe"}
+    unknown = set(d) - {f.name for f in dataclasses.fields(StagedConfig)}
+    if unknown:
+        raise ValueError(f"staged train config: unknown keys {sorted(unknown)}; known: "
+                         f"{sorted(f.name for f in dataclasses.fields(StagedConfig))}")
+    return StagedConfig(**d)

@@ -1,0 +1,132 @@
+"""Staged training: view bank, encoder stage, feature cache, guided denoiser, end to end and resumed."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from scenes import wall_scene
+
+from bevdiffloc_core.bags import BagWriter, Frame
+from bevdiffloc_core.checkpoint import load_checkpoint
+from bevdiffloc_core.estimator import Estimator
+from bevdiffloc_core.geometry import pose2d_of, se3_from_pose2d
+from bevdiffloc_core.model.network import BEVDiffLoc
+from bevdiffloc_core.model.presets import get_preset
+from bevdiffloc_core.train.bank import SparseImages, tuple_poses, visible_mask
+from bevdiffloc_core.train.staged import load_staged_config, run_all
+
+TINY_MODEL = {
+    "bev": {"half_size": 12.8, "resolution": 0.8, "leaf": 0.8, "saturation": 5},
+    "num_rotations": 4, "cnn_stem": 4, "cnn_widths": [4, 8], "cnn_blocks": [1, 1],
+    "vit_dim": 16, "vit_depth": 1, "vit_heads": 2, "vit_mlp_ratio": 2.0, "vit_grid": 2,
+    "den_dim": 16, "den_layers": 1, "den_heads": 2, "den_ff": 32, "den_time_dim": 8,
+}
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    root = tmp_path_factory.mktemp("stagedbags")
+    world = wall_scene(0, walls=25, extent=30, half_length=3, points=300, height=5)
+    out = []
+    for s in range(2):
+        path = root / f"seq{s}"
+        with BagWriter(path, map_info={"map_frame": "map", "sequence": f"seq{s}", "dataset": "unit"}) as w:
+            for k in range(14):
+                T = se3_from_pose2d(0.7 * k - 5, 3.0 * s, 0.05 * k + s, 1.0)
+                p = (world - T[:3, 3]) @ T[:3, :3]
+                pts = p[np.abs(p[:, :2]).max(1) < 14].astype(np.float32)
+                w.write(Frame(stamp_ns=10**9 + k * 10**8, points=pts, pose=T, frame_id="lidar"))
+        out.append(str(path))
+    return out
+
+
+def _config(bags, tmp_path, **over) -> dict:
+    d = {
+        "recipe": "staged", "train_bags": bags, "out_dir": str(tmp_path / "run"),
+        "cache_dir": str(tmp_path / "cache"), "model": TINY_MODEL, "progress": False,
+        "bank": {"tuples_per_anchor": 2, "map_scans": 3, "map_stride": 3, "holdout": 0.5},
+        "encoder": {"steps": 4, "batch_size": 8, "cells": 4, "heading_bins": 8, "warmup_steps": 1,
+                    "checkpoint_every": 2},
+        "denoiser": {"steps": 4, "batch_size": 4, "draws": 2, "guide_k": 3, "class_guidance": True,
+                     "warmup_steps": 1, "checkpoint_every": 2},
+    }
+    d.update(over)
+    return d
+
+
+def test_visibility_keeps_the_first_surface_only():
+    wall = np.stack([np.full(200, 10.0), np.linspace(-1, 1, 200), np.zeros(200)], 1)  # 0.06 deg apart
+    behind = wall[::10] * 1.5  # the same directions, 5 m further
+    beside = np.array([[0.0, 10.0, 0.0]])
+    keep = visible_mask(np.concatenate([wall, behind, beside]), 0.5, 0.5)
+    assert keep[:200].all() and not keep[200:220].any() and keep[220]
+
+
+def test_opposite_tuple_drives_forwards_along_its_heading():
+    poses = np.stack([se3_from_pose2d(1.0 * k, 0.0, 0.0) for k in range(10)])
+    P = tuple_poses(poses, np.array([8, 6, 4]), reverse=True, lateral=2.0, longitudinal=0.0, yaw=0.0)
+    p2 = pose2d_of(P)
+    assert np.allclose(np.abs(p2[:, 2]), math.pi)
+    fwd = np.array([math.cos(p2[-1, 2]), math.sin(p2[-1, 2])])
+    assert np.all(np.diff(p2[:, :2], axis=0) @ fwd > 0)  # oldest -> newest moves forwards
+    assert np.allclose(p2[:, 1], -2.0)  # 2 m to the left of a car heading -x
+    same = pose2d_of(tuple_poses(poses, np.array([4, 6, 8]), False, 0.0, 0.0, 0.0))
+    np.testing.assert_allclose(same, pose2d_of(poses[[4, 6, 8]]))
+
+
+def test_sparse_images_are_exact():
+    rng = np.random.default_rng(0)
+    imgs = [np.floor(rng.random((8, 8)) * 6).clip(0, 5) / 5.0 for _ in range(3)]
+    imgs = [np.where(i <= 0.2, 0.0, i).astype(np.float32) for i in imgs]
+    sp = SparseImages.from_images(imgs, 8)
+    np.testing.assert_array_equal(sp.dense([2, 0]), np.stack([imgs[2], imgs[0]]))
+
+
+def test_guided_denoiser_database_round_trips_and_retrieves_itself(tmp_path):
+    cfg = get_preset("small", **{k: v for k, v in TINY_MODEL.items() if k != "bev"}).replace(
+        bev=get_preset("small").bev.__class__(**TINY_MODEL["bev"]), guide_k=2, db_size=5)
+    m = BEVDiffLoc(cfg)
+    keys = torch.randn(5, cfg.feature_dim)
+    m.set_database(keys, torch.randn(5, 4))
+    sims, idx = m.retrieve(keys)
+    assert torch.equal(idx[:, 0], torch.arange(5)) and torch.all(sims[:, 0] > 0.99)
+    from bevdiffloc_core.checkpoint import save_checkpoint
+    from bevdiffloc_core.model.posecode import PoseCodec
+    path = save_checkpoint(tmp_path / "g.pt", m, pose_stats=PoseCodec([0, 0], [1, 1]), map_info={})
+    m2, _ = load_checkpoint(path)
+    assert torch.equal(m2.db_keys, m.db_keys) and m2.config.guide_k == 2
+    assert m2.sample(torch.randn(2, 3, cfg.feature_dim), 3, 4).shape == (2, 3, 3, 4)
+
+
+def test_run_all_writes_a_checkpoint_the_estimator_uses_and_resumes(bags, tmp_path, capsys):
+    cfg = load_staged_config(_config(bags, tmp_path))
+    path = run_all(cfg, log=print)
+    model, meta = load_checkpoint(path)
+    assert model.config.guide_k == 3 and model.config.db_size > 0 and model.config.guide_cells == 4
+    assert meta["train_info"]["recipe"] == "staged" and meta["train_info"]["bank"]["views"] > 0
+    est = Estimator(model, meta, threads=1)
+    pts = np.random.default_rng(0).uniform(-10, 10, (500, 3)).astype(np.float32)
+    f = est.encode_batch([pts, pts, pts])
+    e = est.localize(f, num_samples=4, steps=3, seed=0)
+    assert np.isfinite(e.pose).all()
+    # the bank is reused and every stage resumes: a second run trains nothing again
+    capsys.readouterr()
+    run_all(load_staged_config(_config(bags, tmp_path)), log=print)
+    out = capsys.readouterr().out
+    assert "bank:" in out and "rendered" in out
+    assert "resumed at step 4 of 4" in out
+
+
+def test_cli_runs_the_staged_recipe_and_refuses_end_to_end_keys(bags, tmp_path, capsys):
+    from bevdiffloc_core.cli.train import main
+
+    cfg = tmp_path / "staged.yaml"
+    cfg.write_text(yaml.safe_dump(_config(bags, tmp_path)))
+    assert main(["--config", str(cfg), "--set", "encoder.steps=2", "--set", "denoiser.steps=2"]) == 0
+    assert (tmp_path / "run" / "model.pt").is_file()
+    assert main(["--config", str(cfg), "--set", "epochs=3"]) == 2
+    assert "end-to-end recipe" in capsys.readouterr().err
