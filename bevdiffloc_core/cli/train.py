@@ -1,14 +1,18 @@
-"""train: fit BEVDiffLoc on bags in the project's layout (paper recipe; CPU, one GPU or torchrun DDP).
+"""train: fit BEVDiffLoc on bags in the project's layout (staged CPU recipe, or the paper's end-to-end
+recipe on CPU, one GPU or torchrun DDP).
 
 Examples::
 
-    train --config config/train_small.yaml                       # resumes from out_dir if stopped
-    train --config config/train_small.yaml --set epochs=10 --set augment.enabled=false
-    train --train-bags data/synth/train_0 data/synth/train_1 --preset small --out runs/mine
+    train --config config/train_small.yaml                       # staged: bank, encoder, cache, denoiser
+    train --config config/train_small.yaml --set encoder.steps=500 --out runs/quick
+    train --config config/train_paper.yaml                       # end-to-end (paper recipe)
+    train --config config/train_e2e_small.yaml --set epochs=10 --set augment.enabled=false
     torchrun --nproc_per_node=4 -m bevdiffloc_core.cli.train --config config/train_paper.yaml
 
-The run directory holds ``model.pt`` (a checkpoint the localizer, ``bag_to_poses`` and ``evaluate``
-load), ``last_state.pt`` (exact resume), ``train_log.csv`` and ``config.json``.
+A config with ``recipe: staged`` runs the staged recipe (``bevdiffloc_core.train.staged``): every
+stage resumes from its state in the run directory, so rerunning the same command continues. The
+end-to-end recipe resumes from ``last_state.pt``. Either way the run directory ends with
+``model.pt``, a checkpoint the localizer, ``bag_to_poses`` and ``evaluate`` load.
 """
 
 from __future__ import annotations
@@ -85,9 +89,13 @@ def main(argv=None) -> int:
     from ..bags import BagError
     from ..checkpoint import CheckpointError
     from ..model.presets import ConfigError
+    from ..train.config import read_config
     from ..train.trainer import Trainer, TrainError, load_config
 
     try:
+        d = read_config(args.config, _overrides(args))
+        if d.get("recipe", "end_to_end") == "staged":
+            return _staged(d)
         cfg = load_config(args.config, _overrides(args))
         trainer = Trainer(cfg)
         history = trainer.fit()
@@ -99,6 +107,22 @@ def main(argv=None) -> int:
         print(
             f"train: {trainer.epoch} epochs, final loss {last['loss']:.4f}; model {trainer.out / 'model.pt'}"
         )
+    return 0
+
+
+_END_TO_END_ONLY = ("val_bags", "epochs", "batch_size", "device", "num_workers", "resume", "augment", "mfa")
+
+
+def _staged(d: dict) -> int:
+    """Run the staged recipe; settings of the end-to-end recipe are refused by name."""
+    from ..train.staged import load_staged_config, run_all
+
+    wrong = sorted(k for k in d if k in _END_TO_END_ONLY)
+    if wrong:
+        raise ValueError(f"{wrong} are settings of the end-to-end recipe; a 'recipe: staged' config sets "
+                         f"encoder.* / denoiser.* / bank.* instead (see config/train_small.yaml)")
+    path = run_all(load_staged_config(d))
+    print(f"train: model {path}")
     return 0
 
 

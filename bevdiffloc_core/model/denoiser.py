@@ -9,18 +9,44 @@ The pivot is the newest frame (last token), the frame whose pose is returned.
 The input Linear over the concatenation is stored as a sum of per-part Linears (the same map):
 the feature part does not change during sampling, so :meth:`condition` computes it once and
 :meth:`forward_cond` reuses it at every DDIM step.
+
+Guidance (optional, extra parts of the same token):
+- classification guidance: place-cell and heading-bin probabilities of each frame (``guide_probs``
+  numbers per frame) -> Linear, in the step-independent condition;
+- retrieval guidance: the pose codes n_j and similarities s_j of the K nearest database entries of
+  each frame. The static part [n_j, s_j] enters the condition; at every step the residuals
+  r_j = t_k - sqrt(abar_k) n_j (what is left of t_k if x_0 were n_j) enter too. The head then also
+  gives K selection logits w, and eps_hat = head_eps + sum_j softmax(w)_j (r_j / sqrt(1 - abar_k)):
+  the noise that neighbour j's pose implies, so choosing a right neighbour is exact and the head's
+  own output is a residual correction.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from bevdiffloc_core.model.vit import transformer
 
-__all__ = ["Denoiser", "harmonic_embedding", "timestep_embedding"]
+__all__ = ["Denoiser", "Guidance", "harmonic_embedding", "timestep_embedding"]
+
+
+@dataclass
+class Guidance:
+    """Per-frame guidance of a tuple: codes (B, T, K, P) and sims (B, T, K) of the K nearest database
+    entries (retrieval), probs (B, T, C + H) cell and heading probabilities (classification)."""
+
+    codes: torch.Tensor | None = None
+    sims: torch.Tensor | None = None
+    probs: torch.Tensor | None = None
+
+    def repeat_interleave(self, s: int) -> Guidance:
+        """Each tuple's guidance repeated for its S samples (B S, ...)."""
+        return Guidance(*(None if v is None else v.repeat_interleave(s, dim=0)
+                          for v in (self.codes, self.sims, self.probs)))
 
 
 def harmonic_embedding(x: torch.Tensor, n: int) -> torch.Tensor:
@@ -48,10 +74,16 @@ class Denoiser(nn.Module):
 
     def __init__(self, feature_dim: int, pose_dim: int = 4, tuple_size: int = 3, dim: int = 512,
                  layers: int = 8, heads: int = 4, ff: int = 1024, harmonics: int = 8,
-                 time_dim: int = 128) -> None:
+                 time_dim: int = 128, guide_k: int = 0, guide_probs: int = 0) -> None:
         super().__init__()
         self.pose_dim, self.tuple_size = pose_dim, tuple_size
         self.harmonics, self.time_dim = harmonics, time_dim
+        self.guide_k, self.guide_probs = int(guide_k), int(guide_probs)
+        if self.guide_k:
+            self.nbr_in = nn.Linear(self.guide_k * (pose_dim + 1), dim, bias=False)
+            self.res_in = nn.Linear(self.guide_k * pose_dim, dim, bias=False)
+        if self.guide_probs:
+            self.prob_in = nn.Linear(self.guide_probs, dim, bias=False)
         self.pose_in = nn.Linear(pose_dim * (2 * harmonics + 1), dim)
         self.time_mlp = nn.Sequential(nn.Linear(time_dim, time_dim), nn.SiLU(), nn.Linear(time_dim, time_dim))
         self.time_in = nn.Linear(time_dim, dim, bias=False)
@@ -60,18 +92,28 @@ class Denoiser(nn.Module):
         self.frame_pos = nn.Parameter(torch.zeros(1, tuple_size, dim))
         self.encoder = transformer(dim, layers, heads, ff)
         self.head = nn.Sequential(nn.Linear(dim, 128), nn.LayerNorm(128), nn.ReLU(inplace=True),
-                                  nn.Linear(128, pose_dim))
+                                  nn.Linear(128, pose_dim + self.guide_k))
         nn.init.trunc_normal_(self.frame_pos, std=0.02)
 
-    def condition(self, features: torch.Tensor) -> torch.Tensor:
-        """Step-independent part of the tokens: features (B, T, D) -> (B, T, d)."""
+    def condition(self, features: torch.Tensor, guide: Guidance | None = None) -> torch.Tensor:
+        """Step-independent part of the tokens: features (B, T, D) (+ guidance) -> (B, T, d)."""
         if features.dim() != 3 or features.shape[1] != self.tuple_size:
             raise ValueError(f"denoiser features must be (B, {self.tuple_size}, D), "
                              f"got {tuple(features.shape)}")
-        features = features.to(self.feat_in.weight.dtype)
+        dtype = self.feat_in.weight.dtype
+        features = features.to(dtype)
         flag = torch.zeros(1, self.tuple_size, 1, dtype=features.dtype, device=features.device)
         flag[:, -1] = 1.0  # pivot = newest frame
-        return self.feat_in(features) + self.pivot_in(flag) + self.frame_pos
+        cond = self.feat_in(features) + self.pivot_in(flag) + self.frame_pos
+        if self.guide_k or self.guide_probs:
+            if guide is None:
+                raise ValueError("this denoiser is guided: pass the guidance (BEVDiffLoc.guidance)")
+            if self.guide_k:
+                static = torch.cat([guide.codes, guide.sims.unsqueeze(-1)], dim=-1).flatten(-2)
+                cond = cond + self.nbr_in(static.to(dtype))
+            if self.guide_probs:
+                cond = cond + self.prob_in(guide.probs.to(dtype))
+        return cond
 
     def step_embedding(self, k: torch.Tensor) -> torch.Tensor:
         """F_D^k: (B,) long -> (B, 1, d)."""
@@ -79,15 +121,31 @@ class Denoiser(nn.Module):
         return self.time_in(self.time_mlp(emb)).unsqueeze(1)
 
     def forward_cond(self, x_k: torch.Tensor, k: torch.Tensor | None, cond: torch.Tensor,
-                     step_emb: torch.Tensor | None = None) -> torch.Tensor:
+                     step_emb: torch.Tensor | None = None, codes: torch.Tensor | None = None,
+                     abar: torch.Tensor | float | None = None) -> torch.Tensor:
         """Denoise with a precomputed :meth:`condition` (B, T, d); k (B,) or (1,) (broadcast), or
-        its precomputed :meth:`step_embedding` ``step_emb`` (B or 1, 1, d) with k None."""
+        its precomputed :meth:`step_embedding` ``step_emb`` (B or 1, 1, d) with k None.
+        Retrieval guidance: the neighbours' pose codes ``codes`` (B, T, K, P) and abar_k (a float or
+        (B,) tensor)."""
         dtype = self.pose_in.weight.dtype  # harmonics in float32 even for bfloat16 weights
         emb = harmonic_embedding(x_k.float(), self.harmonics).to(dtype)
         if step_emb is None:
             step_emb = self.step_embedding(k)
         tok = self.pose_in(emb) + cond + step_emb
-        return self.head(self.encoder(tok))
+        if not self.guide_k:
+            return self.head(self.encoder(tok))
+        if codes is None or abar is None:
+            raise ValueError("a retrieval-guided denoiser needs the neighbours' codes and abar_k")
+        ab = torch.as_tensor(abar, dtype=torch.float32, device=x_k.device)
+        ab = ab.view(-1, 1, 1, 1) if ab.dim() else ab
+        res = x_k.float().unsqueeze(2) - ab.sqrt() * codes.float()  # (B, T, K, P)
+        tok = tok + self.res_in(res.flatten(-2).to(dtype))
+        out = self.head(self.encoder(tok)).float()
+        w = torch.softmax(out[..., self.pose_dim:], dim=-1).unsqueeze(-1)
+        scale = (1.0 - ab).clamp_min(1e-8).sqrt()
+        return out[..., :self.pose_dim] + (w * res).sum(-2) / (scale.squeeze(-1) if scale.dim() else scale)
 
-    def forward(self, x_k: torch.Tensor, k: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        return self.forward_cond(x_k, k, self.condition(features))
+    def forward(self, x_k: torch.Tensor, k: torch.Tensor, features: torch.Tensor,
+                guide: Guidance | None = None, abar: torch.Tensor | None = None) -> torch.Tensor:
+        return self.forward_cond(x_k, k, self.condition(features, guide),
+                                 codes=None if guide is None else guide.codes, abar=abar)

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from bevdiffloc_core.model.denoiser import Denoiser
+from bevdiffloc_core.model.denoiser import Denoiser, Guidance
 from bevdiffloc_core.model.diffusion import DDIMScheduler
 from bevdiffloc_core.model.mfa import MFA, ResNetTrunk, trunk_output_size
 from bevdiffloc_core.model.presets import ModelConfig
@@ -61,7 +61,17 @@ class BEVDiffLoc(nn.Module):
                               config.vit_mlp_ratio, config.vit_grid)
         self.denoiser = Denoiser(config.feature_dim, config.pose_dim, config.tuple_size, config.den_dim,
                                  config.den_layers, config.den_heads, config.den_ff, config.den_harmonics,
-                                 config.den_time_dim)
+                                 config.den_time_dim, guide_k=config.guide_k,
+                                 guide_probs=config.guide_cells + config.guide_headings)
+        if config.guide_cells:
+            self.cell_head = nn.Linear(config.feature_dim, config.guide_cells)
+        if config.guide_headings:
+            self.heading_head = nn.Linear(config.feature_dim, config.guide_headings)
+        if config.db_size:
+            # feature database for retrieval guidance: unit-norm keys x 127 as int8, pose codes
+            self.register_buffer("db_keys", torch.zeros(config.db_size, config.feature_dim, dtype=torch.int8))
+            self.register_buffer("db_codes", torch.zeros(config.db_size, config.pose_dim))
+        self._db_float: tuple | None = None
         self.scheduler = DDIMScheduler(config.num_train_timesteps, config.beta_start, config.beta_end)
         pos, fpos = self.vit.pos.detach().clone(), self.denoiser.frame_pos.detach().clone()
         self.apply(init_weights)
@@ -112,16 +122,70 @@ class BEVDiffLoc(nn.Module):
         self.check_images(images)
         return self.vit(self.mfa(images))
 
+    # ---- guidance ------------------------------------------------------------------------------
+    @property
+    def guided(self) -> bool:
+        """Whether the denoiser takes guidance (retrieval and/or classification)."""
+        return bool(self.config.guide_k or self.config.guide_cells or self.config.guide_headings)
+
+    def set_database(self, keys: torch.Tensor, codes: torch.Tensor) -> None:
+        """Store the retrieval database: features (N, D) (any norm; stored unit-norm as int8) and
+        their pose codes (N, P). N must equal ``config.db_size``."""
+        want_k, want_c = tuple(self.db_keys.shape), tuple(self.db_codes.shape)
+        if tuple(keys.shape) != want_k or tuple(codes.shape) != want_c:
+            raise ValueError(f"database must be keys {want_k} and codes {want_c}, "
+                             f"got {tuple(keys.shape)} and {tuple(codes.shape)}")
+        with torch.no_grad():
+            self.db_keys.copy_(torch.round(F.normalize(keys.float(), dim=1) * 127).to(torch.int8))
+            self.db_codes.copy_(codes.float())
+
+    def _keys(self) -> torch.Tensor:
+        """float32 unit-norm database keys (N, D), converted once per stored version."""
+        tag = (self.db_keys.data_ptr(), self.db_keys._version, self.db_keys.device)
+        if self._db_float is None or self._db_float[0] != tag:
+            self._db_float = (tag, F.normalize(self.db_keys.float(), dim=1))
+        return self._db_float[1]
+
+    def retrieve(self, features: torch.Tensor, k: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Nearest database entries of features (..., D) by cosine similarity -> (similarities
+        (..., k), indices (..., k)), best first; k = ``config.guide_k`` by default."""
+        k = self.config.guide_k if k is None else int(k)
+        q = F.normalize(features.float().reshape(-1, features.shape[-1]), dim=1)
+        sims, idx = (q @ self._keys().T).topk(k, dim=1)
+        return sims.view(*features.shape[:-1], k), idx.view(*features.shape[:-1], k)
+
+    def class_probs(self, features: torch.Tensor) -> torch.Tensor:
+        """Cell and heading probabilities (..., C + H) of features (..., D) (classification guidance)."""
+        parts = [torch.softmax(head(features.float()), dim=-1)
+                 for head in (getattr(self, "cell_head", None), getattr(self, "heading_head", None))
+                 if head is not None]
+        return torch.cat(parts, dim=-1)
+
+    def guidance(self, features: torch.Tensor) -> Guidance | None:
+        """The denoiser's guidance for a batch of tuples' features (B, T, D) (None when unguided)."""
+        if not self.guided:
+            return None
+        g = Guidance()
+        if self.config.guide_k:
+            g.sims, idx = self.retrieve(features)
+            g.codes = self.db_codes[idx]
+        if self.config.guide_cells or self.config.guide_headings:
+            g.probs = self.class_probs(features)
+        return g
+
     # ---- denoiser ------------------------------------------------------------------------------
-    def denoise(self, x_k: torch.Tensor, k: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+    def denoise(self, x_k: torch.Tensor, k: torch.Tensor, features: torch.Tensor,
+                guide: Guidance | None = None) -> torch.Tensor:
         """D_theta (Eq. 5): x_k (B, T, P), k (B,) long, features (B, T, D) -> eps_hat (B, T, P)."""
-        return self.denoiser(x_k, k, features)
+        abar = self.scheduler.alphas_cumprod.to(x_k.device)[k].float() if self.config.guide_k else None
+        return self.denoiser(x_k, k, features, guide, abar)
 
     def loss(self, features: torch.Tensor, x0: torch.Tensor, generator: torch.Generator | None = None,
-             diff_weight: float | None = None) -> torch.Tensor:
+             diff_weight: float | None = None, guide: Guidance | None = None) -> torch.Tensor:
         """Training loss (Eq. 7): k ~ U{0..K-1}, eps ~ N(0, I), x_k by Eq. 4, L1(eps_hat, eps)
         + diff_weight * L1 of consecutive-frame differences of eps_hat vs eps (reference's extra term;
-        ``config.diff_loss_weight`` by default, 0 disables). features (B, T, D), x0 (B, T, P) pose codes."""
+        ``config.diff_loss_weight`` by default, 0 disables). features (B, T, D), x0 (B, T, P) pose codes.
+        guide: the guidance of a guided model (default: computed from the features)."""
         if x0.dim() != 3 or x0.shape[:2] != features.shape[:2] or x0.shape[-1] != self.config.pose_dim:
             raise ValueError(f"loss expects features (B, T, D) and pose codes "
                              f"(B, T, {self.config.pose_dim}), "
@@ -131,7 +195,9 @@ class BEVDiffLoc(nn.Module):
         k = torch.randint(0, self.config.num_train_timesteps, (b,), generator=generator, device=dev)
         eps = torch.randn(x0.shape, generator=generator, dtype=x0.dtype, device=dev)
         x_k = self.scheduler.add_noise(x0, eps, k)
-        eps_hat = self.denoise(x_k, k, features)
+        if guide is None and self.guided:
+            guide = self.guidance(features)
+        eps_hat = self.denoise(x_k, k, features, guide)
         loss = F.l1_loss(eps_hat, eps)
         w = self.config.diff_loss_weight if diff_weight is None else diff_weight
         if w > 0 and x0.shape[1] > 1:
@@ -158,7 +224,11 @@ class BEVDiffLoc(nn.Module):
             raise ValueError(f"num_samples must be >= 1, got {num_samples}")
         sched = self.scheduler
         sched.set_timesteps(steps)
-        cond = self.denoiser.condition(features).repeat_interleave(s, dim=0)  # (B S, T, d)
+        guide = self.guidance(features)
+        if guide is not None:
+            guide = guide.repeat_interleave(s)
+        cond = self.denoiser.condition(features.repeat_interleave(s, dim=0), guide)  # (B S, T, d)
+        codes = None if guide is None else guide.codes
         if noise is not None:
             if tuple(noise.shape) != (b, s, t, self.config.pose_dim):
                 raise ValueError(f"noise must be (B, S, T, P) = {(b, s, t, self.config.pose_dim)}, "
@@ -170,6 +240,7 @@ class BEVDiffLoc(nn.Module):
         ks = sched.timesteps.tolist()
         step_emb = self.denoiser.step_embedding(torch.tensor(ks, device=features.device))  # (n, 1, d)
         for i, k in enumerate(ks):
-            eps = self.denoiser.forward_cond(x, None, cond, step_emb=step_emb[i:i + 1]).float()
+            eps = self.denoiser.forward_cond(x, None, cond, step_emb=step_emb[i:i + 1], codes=codes,
+                                             abar=sched.alpha_bar(k)).float()
             x = sched.step(eps, k, x, clip_range=clip_range).prev_sample
         return x.view(b, s, t, -1)

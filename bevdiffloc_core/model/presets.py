@@ -11,7 +11,9 @@ from dataclasses import dataclass, field, fields
 
 from bevdiffloc_core.bev import BEVConfig
 
-__all__ = ["ModelConfig", "get_preset", "PRESETS", "ConfigError"]
+__all__ = ["ModelConfig", "get_preset", "PRESETS", "ConfigError", "GUIDANCE_FIELDS"]
+
+GUIDANCE_FIELDS = frozenset({"guide_k", "db_size", "guide_cells", "guide_headings"})
 
 
 class ConfigError(ValueError):
@@ -30,6 +32,10 @@ class ModelConfig:
     num_train_timesteps, beta_start, beta_end: diffusion schedule (K, linear beta range, Eq. 4).
     tuple_size: frames per tuple T (past only, oldest -> newest); pose_dim: P = 4 (PoseCodec).
     diff_loss_weight: weight of the L1 loss on consecutive-frame differences of eps (0 disables).
+    guide_k: retrieval guidance, the K nearest entries of the feature database per frame (0 = off).
+    db_size: entries of the feature database stored in the model (keys + pose codes; 0 = none).
+    guide_cells, guide_headings: classification guidance, the probabilities of place cells and
+    heading bins predicted from F_P by heads inside the model (0 = off).
     """
 
     bev: BEVConfig = field(default_factory=BEVConfig)
@@ -54,6 +60,10 @@ class ModelConfig:
     tuple_size: int = 3
     pose_dim: int = 4
     diff_loss_weight: float = 1.0
+    guide_k: int = 0
+    db_size: int = 0
+    guide_cells: int = 0
+    guide_headings: int = 0
     name: str = "custom"
 
     def __post_init__(self) -> None:
@@ -77,6 +87,12 @@ class ModelConfig:
             raise ConfigError(f"pose_dim must be 4 ([x, y, cos yaw, sin yaw]), got {self.pose_dim}")
         if not 0.0 < self.beta_start <= self.beta_end < 1.0:
             raise ConfigError(f"need 0 < beta_start <= beta_end < 1, got {self.beta_start}, {self.beta_end}")
+        for name in ("guide_k", "db_size", "guide_cells", "guide_headings"):
+            if int(getattr(self, name)) < 0:
+                raise ConfigError(f"ModelConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.guide_k and self.db_size < self.guide_k:
+            raise ConfigError(f"retrieval guidance with guide_k {self.guide_k} needs a feature database of "
+                              f"at least that many entries (db_size {self.db_size})")
         if self.diff_loss_weight < 0:
             raise ConfigError(f"diff_loss_weight must be >= 0, got {self.diff_loss_weight}")
 
@@ -99,7 +115,8 @@ class ModelConfig:
         if not isinstance(d, dict):
             raise ConfigError(f"model config must be a dict, got {type(d).__name__}")
         names = {f.name for f in fields(cls)}
-        unknown, missing = sorted(set(d) - names), sorted(names - set(d))
+        # guidance fields came later: a config without them is an unguided model
+        unknown, missing = sorted(set(d) - names), sorted(names - set(d) - GUIDANCE_FIELDS)
         if unknown or missing:
             raise ConfigError(f"model config keys do not match this version: unknown {unknown}, "
                               f"missing {missing}")

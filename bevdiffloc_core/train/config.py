@@ -20,7 +20,7 @@ import numpy as np
 from ..model.presets import ModelConfig, get_preset
 from .augment import AugmentConfig
 
-__all__ = ["TrainConfig", "TrainError", "load_config", "lr_factor", "epoch_order"]
+__all__ = ["TrainConfig", "TrainError", "load_config", "read_config", "lr_factor", "epoch_order"]
 
 
 class TrainError(ValueError):
@@ -144,6 +144,11 @@ def _set_dotted(d: dict, key: str, value) -> None:
 
 def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> TrainConfig:
     """TrainConfig from a YAML file plus `key=value` overrides (dotted keys, YAML values: augment.tau=3)."""
+    return TrainConfig.from_dict(read_config(path, overrides))
+
+
+def read_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> dict:
+    """The mapping of a YAML config file with `key=value` overrides applied (dotted keys, YAML values)."""
     import yaml
 
     d: dict = {}
@@ -164,7 +169,7 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
             )
         k, v = item.split("=", 1)
         _set_dotted(d, k.strip(), yaml.safe_load(v))
-    return TrainConfig.from_dict(d)
+    return d
 
 
 def lr_factor(step: int, warmup_steps: int, total_steps: int, min_ratio: float = 0.0) -> float:
