@@ -144,22 +144,22 @@ def main(argv: list[str] | None = None) -> int:
             est = make_estimator(preset, Path(tmp), args.threads, precision)
             n = args.frames if preset == "small" else args.frames_paper
             frames = synthetic_frames(n, args.points)
-            params = LocalizerParams(num_samples=args.samples, steps=args.steps)
+            lp = LocalizerParams(num_samples=args.samples, steps=args.steps)
             opt = BatchOptions(batch_size=1, encode_batch_size=1)
             params = sum(q.numel() for q in est.model.parameters()) / 1e6
             size = est.config.bev.size
             print(f"\n== preset {preset} {precision} ({params:.1f} M parameters, BEV {size} px), "
                   f"{n} scans ==")
-            batched(est, frames[:6], params, opt)  # warm-up (allocator, kernels)
-            base = min(node_like(est, frames, params) for _ in range(args.repeats))
+            batched(est, frames[:6], lp, opt)  # warm-up (allocator, kernels)
+            base = min(node_like(est, frames, lp) for _ in range(args.repeats))
             print(f"{'mode':<14}{'frames/s':>10}{'x node':>8}{'enc ms/f':>10}{'den ms/f':>10}")
-            enc1, den1 = np.min([parts(est, frames, params, opt, 1) for _ in range(args.repeats)], axis=0)
+            enc1, den1 = np.min([parts(est, frames, lp, opt, 1) for _ in range(args.repeats)], axis=0)
             print(f"{'node-like':<14}{n / base:>10.2f}{1.0:>8.2f}{1e3 * enc1:>10.1f}{1e3 * den1:>10.1f}")
             for b, pipe in [(b, p) for b in args.batch_sizes for p in (False, True)]:
                 eb = min(b, args.encode_max or est.encode_batch_hint())
                 ob = BatchOptions(batch_size=b, encode_batch_size=eb, pipelined=pipe)
-                dt = min(batched(est, frames, params, ob) for _ in range(args.repeats))
-                enc, den = np.min([parts(est, frames, params, ob, eb) for _ in range(args.repeats)], axis=0)
+                dt = min(batched(est, frames, lp, ob) for _ in range(args.repeats))
+                enc, den = np.min([parts(est, frames, lp, ob, eb) for _ in range(args.repeats)], axis=0)
                 row = f"{n / dt:>10.2f}{base / dt:>8.2f}{1e3 * enc:>10.1f}{1e3 * den:>10.1f}"
                 print(f"{f'batch {b}' + (' pipe' if pipe else ''):<14}{row}")
     return 0
