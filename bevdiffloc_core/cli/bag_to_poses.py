@@ -41,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--points-topic", default=None, help="PointCloud2 topic (default: the bag's only one)")
     p.add_argument("--pose-topic", default=None,
                    help="topic of the output poses (default: '/' + the node's output_topic, /pose)")
-    p.add_argument("--batch-size", type=int, default=32, help="tuples per denoiser call (default 32)")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="tuples per denoiser call (default: BatchOptions' default, 32)")
     p.add_argument(
         "--encode-batch-size", type=int, default=None,
         help="scans per encoder call (default: the model's hint, 16 for the small preset, 1 for paper)",
@@ -66,7 +67,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         params = params_from_args(args)
-        options = BatchOptions(batch_size=args.batch_size, encode_batch_size=args.encode_batch_size,
+        given = {"batch_size": args.batch_size, "encode_batch_size": args.encode_batch_size}
+        options = BatchOptions(**{k: v for k, v in given.items() if v is not None},
                                pipelined=not args.no_pipeline)
         _check_bags(args.bags, output_name)
     except (BatchError, ParamError) as exc:
