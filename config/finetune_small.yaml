@@ -1,10 +1,10 @@
 # Fine-tuning the small preset on the synthetic benchmark from a training state (model + auxiliary
 # head; optimiser and schedule start afresh): a second warm-up + cosine at a lower peak learning rate,
-# with clutter drop-out on. Same data and model as config/train_small.yaml, whose keys it repeats.
+# with clutter drop-out on. Same data and model as config/train_e2e_small.yaml, whose keys it repeats.
 # The shipped model came from three runs, each resumable (run the same command again after a stop):
-#   train --config config/train_small.yaml                # runs/small: 50 epochs, then resumed with
+#   train --config config/train_e2e_small.yaml                # runs/small: 50 epochs, then resumed with
 #                                                         # --set epochs=75, 130, 150, 115 (report, run 3)
-#   train --config config/train_small.yaml --set out_dir=runs/ft_clutter \
+#   train --config config/train_e2e_small.yaml --set out_dir=runs/ft_clutter \
 #         --set init_checkpoint=runs/small/last_state.pt --set lr=2.0e-4 --set warmup_epochs=0.5 \
 #         --set epochs=20 --set val_every=10 --set augment.clutter_prob=0.5      # stage 1
 #   train --config config/finetune_small.yaml                                     # stage 2: runs/ft2

@@ -1,8 +1,14 @@
-# Small preset on the synthetic benchmark (data/synth, `make_benchmark`), sized for a 2-core CPU shared
-# with other work: about an hour of training, resumable (run the same command again after a stop).
+# The staged recipe for a CPU (bevdiffloc_core/train/staged.py), small preset, synthetic benchmark
+# (data/synth from `make_benchmark`). One command runs every stage; rerun it after a stop and each
+# stage resumes from its state in out_dir (the view bank is reused from cache_dir):
 #   train --config config/train_small.yaml
-# The paper's recipe (AdamW 5e-4, wd 0.01, warm-up then cosine, batch 16, clip 1.0) on a shorter
-# schedule: 50 epochs of 1,600 tuples drawn afresh from the ~5,400 training tuples.
+# 1. view bank: stitched-map view tuples with occlusion, 4 per training frame (12x the real scans)
+# 2. encoder: plain CNN + ViT (N_R = 1 measured better than MFA N_R = 4 at equal CPU time), cell /
+#    heading classification + pose regression on single views, image-space augmentation
+# 3. feature cache: every real frame and bank view encoded once
+# 4. denoiser: Eq. 7 on cached features of held-out bank tuples, retrieval guidance
+# The measurements behind each choice: docs/results/synth_small/report.md.
+recipe: staged
 train_bags:
   - data/synth/train_00
   - data/synth/train_01
@@ -11,48 +17,50 @@ train_bags:
 out_dir: runs/small
 cache_dir: data/cache
 preset: small
-# N_R = 1 (plain CNN, the preset's modules without the rotation set) instead of the preset's 8: about
-# 3x less CPU per step. With N_R = 4 (exact 90-degree MFA) the encoder had learnt no position after 500
-# steps (1.7 s each); learning to place 5,400 frames needs several thousand steps, which only the
-# plain CNN reaches in this budget. Rotation robustness comes from the augmentation (real scans turned
-# by up to 180 degrees, stitched views at uniform yaw).
 model:
-  num_rotations: 1
-mfa: true
+  num_rotations: 1        # plain CNN: MFA N_R = 4 costs 2.2x a step and placed held-out views worse
+  cnn_stem: 32            # a wider CNN and a 2-layer ViT cost the same as the preset's 16/32 + 4 layers
+  cnn_widths: [32, 64]
+  vit_depth: 2
 spacing: 2
-epochs: 50
-tuples_per_epoch: 1600
-batch_size: 16
-lr: 5.0e-4
-weight_decay: 0.01
-warmup_epochs: 1
-min_lr: 0.0
-grad_clip: 1.0
-amp: true
-cpu_bf16: false           # bfloat16 autocast on the CPU: faster on AVX512-BF16/AMX CPUs, accuracy not compared
 seed: 0
-device: auto
 threads: 1
-num_workers: 1
-checkpoint_every: 1
-checkpoint_every_steps: 0
-val_every: 5
-val_tuples: 64
-val_samples: 8
-val_steps: 10
-cache_images: true
-# Auxiliary L1 regression of each frame's pose code from its feature (a head outside the model): with
-# the Eq. 7 loss alone the denoiser had not started to use the image features after 600 steps
-# (loss with shuffled features = with the true ones, SR 0 on training frames), far too slow for this
-# budget. 0 gives the paper's loss alone.
-aux_pose_weight: 1.0
-augment:
-  enabled: true
-  stitch_prob: 0.3        # stitched-map views (M = 5 scans, S = 20 frames apart)
+bank:
+  tuples_per_anchor: 4    # 2 along the training direction, 2 the other way (reverse frame order)
   map_scans: 5
   map_stride: 20
-  tau: 2.0                # metres; test lanes lie within a few metres of the training lanes
-  center: anchor
-  yaw_uniform: true       # stitched views: yaw ~ U[0, 2 pi)
-  rotate_prob: 0.6        # real tuples turned by U(-180, 180) degrees, labels yaw - psi
-  rotate_max_deg: 180.0
+  map_leaf: 0.4
+  lateral_min: -4.0       # metres left of the training lane: the whole 12 m street
+  lateral_max: 8.0
+  longitudinal: 1.0
+  yaw_jitter: 10.0        # degrees around either direction; 90-degree turns in the encoder stage
+  azimuth_bin: 0.5
+  visible_margin: 0.5
+  holdout: 0.25           # tuples kept from the encoder stage: the denoiser trains on them
+  seed: 0
+encoder:
+  steps: 3500
+  batch_size: 64
+  lr: 1.0e-3
+  weight_decay: 0.01
+  warmup_steps: 100
+  cells: 64
+  heading_bins: 16
+  label_smoothing: 0.1
+  real_share: 0.3
+  rotate: true
+  max_shift: 4
+  drop: 0.1
+  checkpoint_every: 100
+  seed: 0
+denoiser:
+  guide_k: 8
+  class_guidance: false
+  database_views: [0, 1, 2]
+  steps: 1500
+  batch_size: 128
+  draws: 4
+  lr: 1.0e-3
+  warmup_steps: 100
+  checkpoint_every: 100
+  seed: 0
