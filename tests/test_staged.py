@@ -130,3 +130,14 @@ def test_cli_runs_the_staged_recipe_and_refuses_end_to_end_keys(bags, tmp_path, 
     assert (tmp_path / "run" / "model.pt").is_file()
     assert main(["--config", str(cfg), "--set", "epochs=3"]) == 2
     assert "end-to-end recipe" in capsys.readouterr().err
+
+
+def test_plot_staged_draws_a_run_folder_and_refuses_other_folders(bags, tmp_path):
+    from tools.plot_staged import main, smooth
+
+    assert smooth([1.0, 3.0, 5.0], 2) == [1.0, 2.0, 4.0]
+    run_all(load_staged_config(_config(bags, tmp_path)), log=lambda *_: None)
+    png = tmp_path / "curve.png"
+    assert main([str(tmp_path / "run"), "--out", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    assert main([str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
