@@ -16,9 +16,10 @@ Guidance (optional, extra parts of the same token):
 - retrieval guidance: the pose codes n_j and similarities s_j of the K nearest database entries of
   each frame. The static part [n_j, s_j] enters the condition; at every step the residuals
   r_j = t_k - sqrt(abar_k) n_j (what is left of t_k if x_0 were n_j) enter too. The head then also
-  gives K selection logits w, and eps_hat = head_eps + sum_j softmax(w)_j (r_j / sqrt(1 - abar_k)):
-  the noise that neighbour j's pose implies, so choosing a right neighbour is exact and the head's
-  own output is a residual correction.
+  gives K selection logits w and a correction c: x0_hat = sum_j softmax(w)_j n_j + RESIDUAL_SCALE c
+  and eps_hat = (t_k - sqrt(abar_k) x0_hat) / sqrt(1 - abar_k) (Eq. 4 solved for eps). Choosing a
+  right neighbour is then exact, and the correction stays a bounded step in pose-code space at
+  every noise level (an eps-space correction would be amplified 1 / sqrt(abar_k), 13x at k = 99).
 """
 
 from __future__ import annotations
@@ -31,7 +32,13 @@ from torch import nn
 
 from bevdiffloc_core.model.vit import transformer
 
-__all__ = ["Denoiser", "Guidance", "harmonic_embedding", "timestep_embedding"]
+__all__ = ["Denoiser", "Guidance", "harmonic_embedding", "timestep_embedding", "RESIDUAL_SCALE"]
+
+# pose-code units per unit of the guided head's correction output (about 0.65 m at a 130 m position
+# spread, about 0.3 degree of yaw): the selection does the coarse work, the correction the fine
+RESIDUAL_SCALE = 0.005
+POINTER_DIM = 64
+CONSISTENCY_SCALE = 0.03  # pose-code units (about 4 m at a 130 m position spread)
 
 
 @dataclass
@@ -80,8 +87,12 @@ class Denoiser(nn.Module):
         self.harmonics, self.time_dim = harmonics, time_dim
         self.guide_k, self.guide_probs = int(guide_k), int(guide_probs)
         if self.guide_k:
-            self.nbr_in = nn.Linear(self.guide_k * (pose_dim + 1), dim, bias=False)
+            self.nbr_in = nn.Linear(self.guide_k * (pose_dim + 2), dim, bias=False)
             self.res_in = nn.Linear(self.guide_k * pose_dim, dim, bias=False)
+            # pointer head: one score per neighbour from its own embedding and the frame's token
+            self.nbr_embed = nn.Sequential(nn.Linear(2 * pose_dim + 2, POINTER_DIM), nn.ReLU(inplace=True),
+                                           nn.Linear(POINTER_DIM, POINTER_DIM))
+            self.query = nn.Linear(dim, POINTER_DIM)
         if self.guide_probs:
             self.prob_in = nn.Linear(self.guide_probs, dim, bias=False)
         self.pose_in = nn.Linear(pose_dim * (2 * harmonics + 1), dim)
@@ -92,7 +103,7 @@ class Denoiser(nn.Module):
         self.frame_pos = nn.Parameter(torch.zeros(1, tuple_size, dim))
         self.encoder = transformer(dim, layers, heads, ff)
         self.head = nn.Sequential(nn.Linear(dim, 128), nn.LayerNorm(128), nn.ReLU(inplace=True),
-                                  nn.Linear(128, pose_dim + self.guide_k))
+                                  nn.Linear(128, pose_dim))
         nn.init.trunc_normal_(self.frame_pos, std=0.02)
 
     def condition(self, features: torch.Tensor, guide: Guidance | None = None) -> torch.Tensor:
@@ -109,11 +120,29 @@ class Denoiser(nn.Module):
             if guide is None:
                 raise ValueError("this denoiser is guided: pass the guidance (BEVDiffLoc.guidance)")
             if self.guide_k:
-                static = torch.cat([guide.codes, guide.sims.unsqueeze(-1)], dim=-1).flatten(-2)
+                static = self._static(guide.codes, guide.sims).flatten(-2)
                 cond = cond + self.nbr_in(static.to(dtype))
             if self.guide_probs:
                 cond = cond + self.prob_in(guide.probs.to(dtype))
         return cond
+
+    @staticmethod
+    def consistency(codes: torch.Tensor) -> torch.Tensor:
+        """How well each neighbour agrees with the other frames' neighbours: codes (B, T, K, P) ->
+        (B, T, K), the mean over the other frames of the distance (x, y code units / CONSISTENCY_SCALE,
+        capped at 10) to their nearest neighbour. A right place is one where every frame's
+        neighbours gather (the tuple spans a few metres)."""
+        xy = codes[..., :2].float()
+        b, t, k, _ = xy.shape
+        d = torch.cdist(xy.reshape(b, t * k, 2), xy.reshape(b, t * k, 2)).view(b, t, k, t, k).amin(-1)
+        other = ~torch.eye(t, dtype=torch.bool, device=codes.device)  # (T, T')
+        d = (d * other[None, :, None, :]).sum(-1) / max(t - 1, 1)
+        return (d / CONSISTENCY_SCALE).clamp_max(10.0)
+
+    def _static(self, codes: torch.Tensor, sims: torch.Tensor) -> torch.Tensor:
+        """Per-neighbour static inputs (B, T, K, P + 2): code, similarity, consistency."""
+        cons = self.consistency(codes).unsqueeze(-1)
+        return torch.cat([codes.float(), sims.float().unsqueeze(-1), cons], -1)
 
     def step_embedding(self, k: torch.Tensor) -> torch.Tensor:
         """F_D^k: (B,) long -> (B, 1, d)."""
@@ -121,12 +150,12 @@ class Denoiser(nn.Module):
         return self.time_in(self.time_mlp(emb)).unsqueeze(1)
 
     def forward_cond(self, x_k: torch.Tensor, k: torch.Tensor | None, cond: torch.Tensor,
-                     step_emb: torch.Tensor | None = None, codes: torch.Tensor | None = None,
+                     step_emb: torch.Tensor | None = None, guide: Guidance | None = None,
                      abar: torch.Tensor | float | None = None) -> torch.Tensor:
         """Denoise with a precomputed :meth:`condition` (B, T, d); k (B,) or (1,) (broadcast), or
         its precomputed :meth:`step_embedding` ``step_emb`` (B or 1, 1, d) with k None.
-        Retrieval guidance: the neighbours' pose codes ``codes`` (B, T, K, P) and abar_k (a float or
-        (B,) tensor)."""
+        Retrieval guidance: the guidance (neighbours' codes (B, T, K, P) and similarities) and abar_k
+        (a float or (B,) tensor)."""
         dtype = self.pose_in.weight.dtype  # harmonics in float32 even for bfloat16 weights
         emb = harmonic_embedding(x_k.float(), self.harmonics).to(dtype)
         if step_emb is None:
@@ -134,18 +163,22 @@ class Denoiser(nn.Module):
         tok = self.pose_in(emb) + cond + step_emb
         if not self.guide_k:
             return self.head(self.encoder(tok))
-        if codes is None or abar is None:
+        if guide is None or guide.codes is None or abar is None:
             raise ValueError("a retrieval-guided denoiser needs the neighbours' codes and abar_k")
+        codes = guide.codes
         ab = torch.as_tensor(abar, dtype=torch.float32, device=x_k.device)
         ab = ab.view(-1, 1, 1, 1) if ab.dim() else ab
         res = x_k.float().unsqueeze(2) - ab.sqrt() * codes.float()  # (B, T, K, P)
         tok = tok + self.res_in(res.flatten(-2).to(dtype))
-        out = self.head(self.encoder(tok)).float()
-        w = torch.softmax(out[..., self.pose_dim:], dim=-1).unsqueeze(-1)
-        scale = (1.0 - ab).clamp_min(1e-8).sqrt()
-        return out[..., :self.pose_dim] + (w * res).sum(-2) / (scale.squeeze(-1) if scale.dim() else scale)
+        h = self.encoder(tok)
+        out = self.head(h).float()
+        nb = self.nbr_embed(torch.cat([self._static(codes, guide.sims), res], -1).to(dtype))
+        logits = (self.query(h).unsqueeze(-2) * nb).sum(-1).float() / POINTER_DIM ** 0.5  # (B, T, K)
+        w = torch.softmax(logits, dim=-1).unsqueeze(-1)
+        x0 = (w * codes.float()).sum(-2) + RESIDUAL_SCALE * out
+        ab = ab.squeeze(-1) if ab.dim() else ab
+        return (x_k.float() - ab.sqrt() * x0) / (1.0 - ab).clamp_min(1e-8).sqrt()
 
     def forward(self, x_k: torch.Tensor, k: torch.Tensor, features: torch.Tensor,
                 guide: Guidance | None = None, abar: torch.Tensor | None = None) -> torch.Tensor:
-        return self.forward_cond(x_k, k, self.condition(features, guide),
-                                 codes=None if guide is None else guide.codes, abar=abar)
+        return self.forward_cond(x_k, k, self.condition(features, guide), guide=guide, abar=abar)

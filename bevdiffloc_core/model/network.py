@@ -228,7 +228,6 @@ class BEVDiffLoc(nn.Module):
         if guide is not None:
             guide = guide.repeat_interleave(s)
         cond = self.denoiser.condition(features.repeat_interleave(s, dim=0), guide)  # (B S, T, d)
-        codes = None if guide is None else guide.codes
         if noise is not None:
             if tuple(noise.shape) != (b, s, t, self.config.pose_dim):
                 raise ValueError(f"noise must be (B, S, T, P) = {(b, s, t, self.config.pose_dim)}, "
@@ -240,7 +239,7 @@ class BEVDiffLoc(nn.Module):
         ks = sched.timesteps.tolist()
         step_emb = self.denoiser.step_embedding(torch.tensor(ks, device=features.device))  # (n, 1, d)
         for i, k in enumerate(ks):
-            eps = self.denoiser.forward_cond(x, None, cond, step_emb=step_emb[i:i + 1], codes=codes,
+            eps = self.denoiser.forward_cond(x, None, cond, step_emb=step_emb[i:i + 1], guide=guide,
                                              abar=sched.alpha_bar(k)).float()
             x = sched.step(eps, k, x, clip_range=clip_range).prev_sample
         return x.view(b, s, t, -1)
