@@ -1,6 +1,6 @@
 """Where does the trained model lose the pose: in the encoder's features or in the denoiser?
 
-Produces the "Diagnosis" figures of ``docs/results/synth_small/report.md``. From a run's training
+Produces the "Diagnosis" figures of ``docs/results/synth_small_e2e/report.md``. From a run's training
 state (``last_state.pt``, which also holds the auxiliary pose head) and its checkpoint it
 
 1. encodes every frame of the training and test bags once (frozen features);

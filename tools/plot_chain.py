@@ -6,11 +6,11 @@ chain. ``--run LABEL=CSV`` runs follow each other (each starts where the previou
 ``--control LABEL=CSV`` is a control arm drawn dashed from where the preceding run started. A log
 that does not exist is skipped with a note on stderr. The shipped model's chain::
 
-    python -m tools.plot_chain --out docs/results/synth_small/learning_curve_chain.png \\
-        --run "main run (runs/small)=docs/results/synth_small/train_log.csv" \\
-        --run "fine-tune 1, clutter drop-out=docs/results/synth_small/train_log_ft1_clutter.csv" \\
-        --control "fine-tune 1, control=docs/results/synth_small/train_log_ft1_ctrl.csv" \\
-        --run "fine-tune 2=docs/results/synth_small/train_log_ft2.csv"
+    python -m tools.plot_chain --out docs/results/synth_small_e2e/learning_curve_chain.png \\
+        --run "main run (runs/small)=docs/results/synth_small_e2e/train_log.csv" \\
+        --run "fine-tune 1, clutter drop-out=docs/results/synth_small_e2e/train_log_ft1_clutter.csv" \\
+        --control "fine-tune 1, control=docs/results/synth_small_e2e/train_log_ft1_ctrl.csv" \\
+        --run "fine-tune 2=docs/results/synth_small_e2e/train_log_ft2.csv"
 """
 
 from __future__ import annotations
