@@ -55,6 +55,7 @@ __all__ = [
     "pose_stats",
     "load_sequences",
     "item_rng",
+    "map_info_of",
 ]
 
 CACHE_VERSION = 1
@@ -259,6 +260,19 @@ def pose_stats(sequences: Sequence[SequenceCache]) -> PoseCodec:
     if len(xy) == 0:
         raise ValueError("pose_stats: the training bags hold no frame with both points and a pose")
     return PoseCodec.from_poses(xy)
+
+
+def map_info_of(sequences: list[SequenceCache], margin: float = 50.0) -> dict:
+    """Map metadata shared by the training bags (per-sequence keys dropped) plus the trained area's
+    bounds [xmin, ymin, xmax, ymax] (training positions + ``margin`` metres)."""
+    per_sequence = {"sequence", "split"}
+    info = {k: v for k, v in sequences[0].map_info.items()
+            if k not in per_sequence and all(s.map_info.get(k) == v for s in sequences)}
+    xy = np.concatenate([s.poses[s.valid][:, :2, 3] for s in sequences])
+    info["bounds"] = [float(xy[:, 0].min() - margin), float(xy[:, 1].min() - margin),
+                      float(xy[:, 0].max() + margin), float(xy[:, 1].max() + margin)]
+    info.setdefault("frame_id", str(info.get("map_frame", "map")))
+    return info
 
 
 def item_rng(seed: int, epoch: int, index: int, salt: int = 0) -> np.random.Generator:

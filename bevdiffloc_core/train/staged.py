@@ -28,7 +28,7 @@ from ..checkpoint import save_checkpoint
 from ..model.network import BEVDiffLoc
 from ..model.presets import get_preset
 from .bank import BankConfig, SparseImages, ViewBank, build_bank
-from .dataset import SequenceCache, load_sequences, pose_stats
+from .dataset import SequenceCache, load_sequences, map_info_of, pose_stats
 from .denoiser_stage import DenoiserStageConfig, neighbour_table, train_denoiser
 from .encoder_stage import EncoderStageConfig, ViewSet, kmeans, train_encoder
 from .features import cached_features
@@ -232,18 +232,6 @@ def run_denoiser(cfg: StagedConfig, prep: Prepared, encoder: BEVDiffLoc, heads, 
     model.val_tuples = hold[val]  # plain attribute: the validation tuples, for reports
     return model
 
-
-def map_info_of(sequences: list[SequenceCache], margin: float = 50.0) -> dict:
-    """Map metadata shared by the training bags (per-sequence keys dropped) plus the trained area's
-    bounds [xmin, ymin, xmax, ymax] (training positions + ``margin`` metres)."""
-    per_sequence = {"sequence", "split"}
-    info = {k: v for k, v in sequences[0].map_info.items()
-            if k not in per_sequence and all(s.map_info.get(k) == v for s in sequences)}
-    xy = np.concatenate([s.poses[s.valid][:, :2, 3] for s in sequences])
-    info["bounds"] = [float(xy[:, 0].min() - margin), float(xy[:, 1].min() - margin),
-                      float(xy[:, 0].max() + margin), float(xy[:, 1].max() + margin)]
-    info.setdefault("frame_id", str(info.get("map_frame", "map")))
-    return info
 
 
 def run_all(cfg: StagedConfig, log=print) -> Path:

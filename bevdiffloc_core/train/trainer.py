@@ -43,7 +43,7 @@ from ..checkpoint import load_checkpoint, plain, save_checkpoint
 from ..model.network import BEVDiffLoc
 from ..model.posecode import PoseCodec
 from .config import TrainConfig, TrainError, epoch_order, load_config, lr_factor
-from .dataset import TupleDataset, load_sequences, pose_stats
+from .dataset import TupleDataset, load_sequences, map_info_of, pose_stats
 from .distributed import (
     DistSyncBatchNorm,
     barrier,
@@ -191,24 +191,8 @@ class Trainer:
                                   progress=self.cfg.progress and self.rank == 0)
 
     def map_info(self) -> dict:
-        """Map metadata shared by the training bags (per-sequence keys dropped) plus the trained
-        area's bounds [xmin, ymin, xmax, ymax] (training positions + 50 m margin)."""
-        per_sequence = {"sequence", "split"}
-        info = {
-            k: v
-            for k, v in self.sequences[0].map_info.items()
-            if k not in per_sequence and all(s.map_info.get(k) == v for s in self.sequences)
-        }
-        xy = np.concatenate([s.poses[s.valid][:, :2, 3] for s in self.sequences])
-        margin = 50.0
-        info["bounds"] = [
-            float(xy[:, 0].min() - margin),
-            float(xy[:, 1].min() - margin),
-            float(xy[:, 0].max() + margin),
-            float(xy[:, 1].max() + margin),
-        ]
-        info.setdefault("frame_id", str(info.get("map_frame", "map")))
-        return info
+        """Map metadata shared by the training bags plus the trained area's bounds (+ 50 m)."""
+        return map_info_of(self.sequences)
 
     def _init_from(self, path) -> None:
         """Start from a model checkpoint, or from a training state (``last_state.pt``: model and
