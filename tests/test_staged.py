@@ -141,3 +141,17 @@ def test_plot_staged_draws_a_run_folder_and_refuses_other_folders(bags, tmp_path
     assert main([str(tmp_path / "run"), "--out", str(png)]) == 0
     assert png.stat().st_size > 10_000
     assert main([str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
+
+
+def test_shipped_configs_load_for_their_recipes():
+    from pathlib import Path
+
+    from bevdiffloc_core.train.config import load_config, read_config
+
+    repo = Path(__file__).resolve().parents[1]
+    staged = load_staged_config(read_config(repo / "config" / "train_small.yaml"))
+    assert staged.model_config().num_rotations == 1 and staged.bank.tuples_per_anchor == 4
+    assert staged.denoiser["guide_k"] > 0
+    for name in ("train_e2e_small.yaml", "finetune_small.yaml", "train_paper.yaml"):
+        assert read_config(repo / "config" / name).get("recipe", "end_to_end") == "end_to_end"
+        load_config(repo / "config" / name)
