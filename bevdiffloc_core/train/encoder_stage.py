@@ -6,7 +6,10 @@ Objectives on F_P of single views (real training scans and encoder-split bank vi
   smoothing;
 - heading-bin classification (``heading_bins`` bins over the circle), label smoothing;
 - L1 regression of the pose code [(x - mu) / s, (y - mu) / s, cos, sin] (the auxiliary head of the
-  end-to-end recipe).
+  end-to-end recipe);
+- L1 regression of the position's offset from its cell centre in units of ``offset_scale`` metres
+  (``w_offset``): a metre is 0.1 units here against about 0.007 in the pose code, so the features
+  learn where in the street they are, and the pixel-shift augmentation's moved labels matter.
 Cheap image-space augmentation on every view (``imageaug``): exact 90-degree turns, integer-pixel
 shifts with the label moved by the same metres, dropout of occupied pixels.
 
@@ -51,6 +54,9 @@ class EncoderStageConfig:
     w_cell: float = 1.0
     w_heading: float = 1.0
     w_pose: float = 1.0
+    w_offset: float = 0.0
+    offset_scale: float = 10.0
+    init_state: str | None = None
     real_share: float = 0.3
     rotate: bool = True
     max_shift: int = 4
@@ -99,16 +105,18 @@ def heading_bin(yaw, bins: int) -> np.ndarray:
 
 
 class EncoderHeads(nn.Module):
-    """Heads on F_P (B, D): cell logits (B, C), heading logits (B, H), pose code (B, 4)."""
+    """Heads on F_P (B, D): cell logits (B, C), heading logits (B, H), pose code (B, 4), offset from
+    the cell centre (B, 2)."""
 
     def __init__(self, dim: int, cells: int, heading_bins: int) -> None:
         super().__init__()
         self.cell = nn.Linear(dim, cells)
         self.heading = nn.Linear(dim, heading_bins)
         self.pose = nn.Sequential(nn.Linear(dim, 256), nn.ReLU(inplace=True), nn.Linear(256, 4))
+        self.offset = nn.Sequential(nn.Linear(dim, 256), nn.ReLU(inplace=True), nn.Linear(256, 2))
 
     def forward(self, f: torch.Tensor):
-        return self.cell(f), self.heading(f), self.pose(f)
+        return self.cell(f), self.heading(f), self.pose(f), self.offset(f)
 
 
 @dataclass
@@ -132,6 +140,13 @@ def _draw(step: int, real: ViewSet, bank: ViewSet, cfg: EncoderStageConfig, reso
     return augment_batch(imgs, poses, rng, resolution, cfg.max_shift, cfg.drop, cfg.rotate)
 
 
+def _same_config(saved: dict, cfg: EncoderStageConfig) -> bool:
+    """Whether a state's config is ``cfg``; fields added since it was written must be at their
+    defaults (so runs from before them still resume)."""
+    now, default = asdict(cfg), asdict(EncoderStageConfig())
+    return all(saved.get(k, default[k]) == v for k, v in now.items()) and set(saved) <= set(now)
+
+
 def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real: ViewSet, bank: ViewSet,
                   cfg: EncoderStageConfig, out: Path, *, progress: bool = True, log=print) -> EncoderHeads:
     """Train ``model.mfa`` + ``model.vit`` (+ heads) in place; state in ``out/encoder_state.pt``
@@ -144,18 +159,28 @@ def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real
     start = 0
     if state_path.is_file():
         st = torch.load(state_path, map_location="cpu", weights_only=True)
-        if st.get("config") != asdict(cfg):
+        if not _same_config(st.get("config") or {}, cfg):
             raise ValueError(f"{state_path} was written by another encoder-stage config; delete it or "
                              f"restore that config")
         model.load_state_dict(st["model"])
-        heads.load_state_dict(st["heads"])
+        heads.load_state_dict(st["heads"], strict=False)  # a state from before the offset head
         opt.load_state_dict(st["optimizer"])
         start = int(st["step"])
         log(f"encoder stage: resumed at step {start} of {cfg.steps}")
+    elif cfg.init_state:
+        init = Path(cfg.init_state)
+        if not init.is_file():
+            raise ValueError(f"encoder.init_state {init} does not exist; give an encoder_state.pt of a "
+                             f"finished encoder stage")
+        st = torch.load(init, map_location="cpu", weights_only=True)
+        model.load_state_dict(st["model"])
+        heads.load_state_dict(st["heads"], strict=False)  # heads added since then start afresh
+        log(f"encoder stage: weights from {init} (step {st['step']}), fresh optimiser and schedule")
     if start >= cfg.steps:
         return heads
     if start == 0:
-        log_path.write_text("step,lr,loss,cell_loss,heading_loss,pose_loss,cell_acc,heading_acc,wall_s\n")
+        log_path.write_text("step,lr,loss,cell_loss,heading_loss,pose_loss,cell_acc,heading_acc,wall_s,"
+                            "offset_loss\n")
     cen = torch.as_tensor(centres, dtype=torch.float32)
     model.train()
     heads.train()
@@ -173,11 +198,12 @@ def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real
         for g in opt.param_groups:
             g["lr"] = cfg.lr * lr_factor(step, cfg.warmup_steps, cfg.steps)
         f = model.encode(torch.from_numpy(imgs).unsqueeze(1))
-        lc, lh, lp = heads(f)
+        lc, lh, lp, lo = heads(f)
         l_cell = F.cross_entropy(lc, cell, label_smoothing=cfg.label_smoothing)
         l_head = F.cross_entropy(lh, head, label_smoothing=cfg.label_smoothing)
         l_pose = F.l1_loss(lp, code)
-        loss = cfg.w_cell * l_cell + cfg.w_heading * l_head + cfg.w_pose * l_pose
+        l_off = F.l1_loss(lo, (lab[:, :2] - cen[cell]) / cfg.offset_scale)
+        loss = cfg.w_cell * l_cell + cfg.w_heading * l_head + cfg.w_pose * l_pose + cfg.w_offset * l_off
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
@@ -188,7 +214,7 @@ def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real
         with open(log_path, "a") as fh:
             fh.write(f"{step + 1},{opt.param_groups[0]['lr']:.3e},{loss.item():.4f},{l_cell.item():.4f},"
                      f"{l_head.item():.4f},{l_pose.item():.4f},{acc[-1][0]:.3f},{acc[-1][1]:.3f},"
-                     f"{time.perf_counter() - t0:.1f}\n")
+                     f"{time.perf_counter() - t0:.1f},{l_off.item():.4f}\n")
         if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
             tmp = state_path.with_suffix(".tmp")
             torch.save({"config": asdict(cfg), "step": step + 1, "model": model.state_dict(),
