@@ -1,18 +1,15 @@
 """The shipped checkpoint still localises the committed sample bag.
 
-`bevdiffloc_core/models/bevdiffloc_small_synth.pt` (trained with `config/train_small.yaml`, then
-fine-tuned with `config/finetune_small.yaml`; report in
-`docs/results/synth_small/`) on `bags/sample_test` (150 scans of the benchmark's test_00) through the
-batch path (Estimator, past-only tuples i-4, i-2, i, 8 samples, 10 DDIM steps, seed 0). A change to
-the simulator, the BEV, the model or the sampler that breaks localisation fails here.
+`bevdiffloc_core/models/bevdiffloc_small_synth.pt` (the staged recipe, `config/train_small.yaml`;
+report in `docs/results/synth_small/`) on `bags/sample_test` (150 scans of the benchmark's test_00)
+through the batch path (Localizer + Estimator, past-only tuples i-4, i-2, i, 8 samples, 10 DDIM
+steps, seed 0). A change to the simulator, the BEV, the model, the retrieval guidance or the sampler
+that breaks localisation fails here.
 
-Thresholds. SR: the SR measured on this bag when the checkpoint was committed minus 5 points, or
-80 %, whichever is lower. The committed checkpoint is under-trained (CPU budget, see the report):
-it measured SR 0.0 % here, so the SR bound is vacuous (-5 %); the test therefore also bounds the
-median position error at 1.5 x the measured 19.7 m (29.6 m) and the median yaw error at 2 x the
-measured 6.15 deg (12.3 deg). Earlier checkpoints scored 31.9 m / 4.54 deg (11,500 steps) and 37.3 m
-/ 6.3 deg (5,000 steps), and a barely trained network (600 steps) 640 m / 56 deg (mean) here. Set the
-*_MEASURED values anew whenever a better checkpoint is committed.
+Thresholds: the SR measured on this bag when the checkpoint was committed minus 5 points (or 80 %,
+whichever is lower), the median position error at 1.5 x and the median yaw error at 2 x the
+measured values. The end-to-end checkpoint this one replaced scored SR 0.0 %, 19.7 m / 6.15 deg
+here. Set the *_MEASURED values anew whenever a better checkpoint is committed.
 """
 
 from __future__ import annotations
@@ -27,9 +24,9 @@ from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "bags" / "sample_test"
 # measured when the checkpoint was committed (docs/results/synth_small/report.md, "Sample bag")
-SR_MEASURED = 0.0  # percent
-MEDIAN_T_MEASURED = 19.74  # metres
-MEDIAN_Y_MEASURED = 6.15  # degrees
+SR_MEASURED = 19.2  # percent
+MEDIAN_T_MEASURED = 4.18  # metres
+MEDIAN_Y_MEASURED = 0.81  # degrees
 SR_THRESHOLD = min(SR_MEASURED - 5.0, 80.0)
 
 
