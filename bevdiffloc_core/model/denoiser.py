@@ -49,11 +49,12 @@ class Guidance:
     codes: torch.Tensor | None = None
     sims: torch.Tensor | None = None
     probs: torch.Tensor | None = None
+    static: torch.Tensor | None = None  # the denoiser's per-neighbour inputs, set by its condition()
 
     def repeat_interleave(self, s: int) -> Guidance:
         """Each tuple's guidance repeated for its S samples (B S, ...)."""
         return Guidance(*(None if v is None else v.repeat_interleave(s, dim=0)
-                          for v in (self.codes, self.sims, self.probs)))
+                          for v in (self.codes, self.sims, self.probs, self.static)))
 
 
 def harmonic_embedding(x: torch.Tensor, n: int) -> torch.Tensor:
@@ -120,8 +121,9 @@ class Denoiser(nn.Module):
             if guide is None:
                 raise ValueError("this denoiser is guided: pass the guidance (BEVDiffLoc.guidance)")
             if self.guide_k:
-                static = self._static(guide.codes, guide.sims).flatten(-2)
-                cond = cond + self.nbr_in(static.to(dtype))
+                # per-neighbour inputs, fixed over the DDIM steps: computed once here
+                guide.static = self._static(guide.codes, guide.sims)
+                cond = cond + self.nbr_in(guide.static.flatten(-2).to(dtype))
             if self.guide_probs:
                 cond = cond + self.prob_in(guide.probs.to(dtype))
         return cond
@@ -172,7 +174,8 @@ class Denoiser(nn.Module):
         tok = tok + self.res_in(res.flatten(-2).to(dtype))
         h = self.encoder(tok)
         out = self.head(h).float()
-        nb = self.nbr_embed(torch.cat([self._static(codes, guide.sims), res], -1).to(dtype))
+        static = guide.static if guide.static is not None else self._static(codes, guide.sims)
+        nb = self.nbr_embed(torch.cat([static, res], -1).to(dtype))
         logits = (self.query(h).unsqueeze(-2) * nb).sum(-1).float() / POINTER_DIM ** 0.5  # (B, T, K)
         w = torch.softmax(logits, dim=-1).unsqueeze(-1)
         x0 = (w * codes.float()).sum(-2) + RESIDUAL_SCALE * out

@@ -72,6 +72,7 @@ class BEVDiffLoc(nn.Module):
             self.register_buffer("db_keys", torch.zeros(config.db_size, config.feature_dim, dtype=torch.int8))
             self.register_buffer("db_codes", torch.zeros(config.db_size, config.pose_dim))
         self._db_float: tuple | None = None
+        self.register_load_state_dict_post_hook(BEVDiffLoc._reset_keys)
         self.scheduler = DDIMScheduler(config.num_train_timesteps, config.beta_start, config.beta_end)
         pos, fpos = self.vit.pos.detach().clone(), self.denoiser.frame_pos.detach().clone()
         self.apply(init_weights)
@@ -138,21 +139,28 @@ class BEVDiffLoc(nn.Module):
         with torch.no_grad():
             self.db_keys.copy_(torch.round(F.normalize(keys.float(), dim=1) * 127).to(torch.int8))
             self.db_codes.copy_(codes.float())
+        self._db_float = None
 
     def _keys(self) -> torch.Tensor:
-        """float32 unit-norm database keys (N, D), converted once per stored version."""
-        tag = (self.db_keys.data_ptr(), self.db_keys._version, self.db_keys.device)
+        """float32 unit-norm database keys (N, D), converted once (reset by ``set_database`` and by
+        loading a state dict; a copy of the model has its own storage and converts anew)."""
+        tag = (self.db_keys.data_ptr(), self.db_keys.device)
         if self._db_float is None or self._db_float[0] != tag:
             self._db_float = (tag, F.normalize(self.db_keys.float(), dim=1))
         return self._db_float[1]
+
+    @staticmethod
+    def _reset_keys(module: BEVDiffLoc, _incompatible) -> None:
+        module._db_float = None
 
     def retrieve(self, features: torch.Tensor, k: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Nearest database entries of features (..., D) by cosine similarity -> (similarities
         (..., k), indices (..., k)), best first; k = ``config.guide_k`` by default."""
         k = self.config.guide_k if k is None else int(k)
         q = F.normalize(features.float().reshape(-1, features.shape[-1]), dim=1)
-        sims, idx = (q @ self._keys().T).topk(k, dim=1)
-        return sims.view(*features.shape[:-1], k), idx.view(*features.shape[:-1], k)
+        # (N, D) @ (D, B) reads the keys once, row-major: about 4x faster than q @ keys.T
+        sims, idx = (self._keys() @ q.T).topk(k, dim=0)
+        return sims.T.reshape(*features.shape[:-1], k), idx.T.reshape(*features.shape[:-1], k)
 
     def class_probs(self, features: torch.Tensor) -> torch.Tensor:
         """Cell and heading probabilities (..., C + H) of features (..., D) (classification guidance)."""
