@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from scenes import wall_scene
+from scenes import TINY_MODEL, line_bags
 
-from bevdiffloc_core.bags import BagWriter, Frame
 from bevdiffloc_core.checkpoint import load_checkpoint
 from bevdiffloc_core.estimator import Estimator
 from bevdiffloc_core.geometry import pose2d_of, se3_from_pose2d
@@ -19,29 +18,10 @@ from bevdiffloc_core.model.presets import get_preset
 from bevdiffloc_core.train.bank import SparseImages, tuple_poses, visible_mask
 from bevdiffloc_core.train.staged import load_staged_config, run_all
 
-TINY_MODEL = {
-    "bev": {"half_size": 12.8, "resolution": 0.8, "leaf": 0.8, "saturation": 5},
-    "num_rotations": 4, "cnn_stem": 4, "cnn_widths": [4, 8], "cnn_blocks": [1, 1],
-    "vit_dim": 16, "vit_depth": 1, "vit_heads": 2, "vit_mlp_ratio": 2.0, "vit_grid": 2,
-    "den_dim": 16, "den_layers": 1, "den_heads": 2, "den_ff": 32, "den_time_dim": 8,
-}
-
 
 @pytest.fixture(scope="module")
 def bags(tmp_path_factory):
-    root = tmp_path_factory.mktemp("stagedbags")
-    world = wall_scene(0, walls=25, extent=30, half_length=3, points=300, height=5)
-    out = []
-    for s in range(2):
-        path = root / f"seq{s}"
-        with BagWriter(path, map_info={"map_frame": "map", "sequence": f"seq{s}", "dataset": "unit"}) as w:
-            for k in range(14):
-                T = se3_from_pose2d(0.7 * k - 5, 3.0 * s, 0.05 * k + s, 1.0)
-                p = (world - T[:3, 3]) @ T[:3, :3]
-                pts = p[np.abs(p[:, :2]).max(1) < 14].astype(np.float32)
-                w.write(Frame(stamp_ns=10**9 + k * 10**8, points=pts, pose=T, frame_id="lidar"))
-        out.append(str(path))
-    return out
+    return line_bags(tmp_path_factory.mktemp("stagedbags"), sequences=2, frames=14)
 
 
 def _config(bags, tmp_path, **over) -> dict:
