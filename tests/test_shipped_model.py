@@ -1,7 +1,7 @@
 """The shipped checkpoint still localises the committed sample bag.
 
-`bevdiffloc_core/models/bevdiffloc_small_synth.pt` (the staged recipe, `config/train_small.yaml`;
-report in `docs/results/synth_small/`) on `bags/sample_test` (150 scans of the benchmark's test_00)
+`bevdiffloc_core/models/bevdiffloc_small_synth.pt` (the staged recipe, `config/train_small.yaml`
+then `config/finetune_staged_small.yaml`; report in `docs/results/synth_small/`) on `bags/sample_test` (150 scans of the benchmark's test_00)
 through the batch path (Localizer + Estimator, past-only tuples i-4, i-2, i, 8 samples, 10 DDIM
 steps, seed 0). A change to the simulator, the BEV, the model, the retrieval guidance or the sampler
 that breaks localisation fails here.
@@ -24,9 +24,9 @@ from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "bags" / "sample_test"
 # measured when the checkpoint was committed (docs/results/synth_small/report.md, "Sample bag")
-SR_MEASURED = 19.2  # percent
-MEDIAN_T_MEASURED = 4.18  # metres
-MEDIAN_Y_MEASURED = 0.81  # degrees
+SR_MEASURED = 35.6  # percent
+MEDIAN_T_MEASURED = 3.37  # metres
+MEDIAN_Y_MEASURED = 1.37  # degrees
 SR_THRESHOLD = min(SR_MEASURED - 5.0, 80.0)
 
 
