@@ -233,9 +233,9 @@ class BEVDiffLoc(nn.Module):
         sched = self.scheduler
         sched.set_timesteps(steps)
         guide = self.guidance(features)
+        cond = self.denoiser.condition(features, guide).repeat_interleave(s, dim=0)  # (B S, T, d)
         if guide is not None:
-            guide = guide.repeat_interleave(s)
-        cond = self.denoiser.condition(features.repeat_interleave(s, dim=0), guide)  # (B S, T, d)
+            guide = guide.repeat_interleave(s)  # with the per-neighbour inputs condition() computed
         if noise is not None:
             if tuple(noise.shape) != (b, s, t, self.config.pose_dim):
                 raise ValueError(f"noise must be (B, S, T, P) = {(b, s, t, self.config.pose_dim)}, "

@@ -43,6 +43,7 @@ from ..bev import BEVConfig
 from ..geometry import pose2d_of
 from ..sim.lidar import HDL32E_ELEVATIONS_DEG
 from .augment import rot_z, stitch_map, window_indices
+from .config import strict_from_dict
 from .dataset import SequenceCache, tuple_indices
 
 __all__ = ["BankConfig", "ViewBank", "SparseImages", "visible_mask", "render_view", "build_bank",
@@ -83,12 +84,7 @@ class BankConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> BankConfig:
-        d = dict(d or {})
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"bank: unknown keys {sorted(unknown)}; "
-                             f"known: {sorted(cls.__dataclass_fields__)}")
-        return cls(**d)
+        return strict_from_dict(cls, d, "bank")
 
 
 _ELEV = np.deg2rad(np.asarray(HDL32E_ELEVATIONS_DEG, dtype=np.float64))

@@ -20,7 +20,8 @@ import numpy as np
 from ..model.presets import ModelConfig, get_preset
 from .augment import AugmentConfig
 
-__all__ = ["TrainConfig", "TrainError", "load_config", "read_config", "lr_factor", "epoch_order"]
+__all__ = ["TrainConfig", "TrainError", "load_config", "read_config", "strict_from_dict", "lr_factor",
+           "epoch_order"]
 
 
 class TrainError(ValueError):
@@ -140,6 +141,16 @@ def _set_dotted(d: dict, key: str, value) -> None:
         if not isinstance(cur, dict):
             raise TrainError(f"override {key}: {p} is not a mapping")
     cur[parts[-1]] = value
+
+
+def strict_from_dict(cls, d: dict | None, what: str):
+    """``cls(**d)`` for a dataclass, refusing unknown keys by name (``what`` names the YAML section)."""
+    d = dict(d or {})
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - known
+    if unknown:
+        raise ValueError(f"{what}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
+    return cls(**d)
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> TrainConfig:

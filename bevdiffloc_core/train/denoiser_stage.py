@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from ..model.denoiser import Guidance
 from ..model.network import BEVDiffLoc
-from .config import lr_factor
+from .config import lr_factor, strict_from_dict
 
 __all__ = ["DenoiserStageConfig", "GuideTable", "train_denoiser", "neighbour_table"]
 
@@ -56,12 +56,7 @@ class DenoiserStageConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> DenoiserStageConfig:
-        d = dict(d or {})
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"denoiser stage: unknown keys {sorted(unknown)}; known: "
-                             f"{sorted(cls.__dataclass_fields__)}")
-        return cls(**d)
+        return strict_from_dict(cls, d, "denoiser stage")
 
 
 @dataclass

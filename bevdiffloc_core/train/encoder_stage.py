@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from ..model.network import BEVDiffLoc
 from ..model.posecode import PoseCodec
-from .config import lr_factor
+from .config import lr_factor, strict_from_dict
 from .imageaug import augment_batch
 
 __all__ = ["EncoderStageConfig", "EncoderHeads", "kmeans", "ViewSet", "train_encoder", "heading_bin"]
@@ -72,12 +72,7 @@ class EncoderStageConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> EncoderStageConfig:
-        d = dict(d or {})
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"encoder stage: unknown keys {sorted(unknown)}; known: "
-                             f"{sorted(cls.__dataclass_fields__)}")
-        return cls(**d)
+        return strict_from_dict(cls, d, "encoder stage")
 
 
 def kmeans(xy: np.ndarray, k: int, seed: int = 0, iters: int = 30) -> np.ndarray:

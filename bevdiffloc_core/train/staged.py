@@ -34,8 +34,8 @@ from .encoder_stage import EncoderStageConfig, ViewSet, kmeans, train_encoder
 from .features import cached_features
 
 __all__ = ["StagedConfig", "Prepared", "FeatureCache", "prepare", "real_views", "bank_views", "run_encoder",
-           "run_cache", "database", "guided_model", "run_denoiser", "map_info_of", "run_all",
-           "load_staged_config"]
+           "run_cache", "database", "guided_model", "denoiser_split", "run_denoiser", "map_info_of",
+           "run_all", "load_staged_config"]
 
 
 @dataclass
@@ -204,6 +204,15 @@ def guided_model(encoder: BEVDiffLoc, heads, keys: torch.Tensor, codes: torch.Te
     return model.eval()
 
 
+def denoiser_split(bank: ViewBank, seed: int, val_share: float) -> tuple[np.ndarray, np.ndarray]:
+    """The bank's held-out tuples (indices) the denoiser trains on, and the ``val_share`` of them
+    kept for its validation score (a seeded permutation)."""
+    hold = np.flatnonzero(bank.holdout)
+    val = np.zeros(len(hold), bool)
+    val[np.random.default_rng(seed).permutation(len(hold))[: int(round(val_share * len(hold)))]] = True
+    return hold[~val], hold[val]
+
+
 def run_denoiser(cfg: StagedConfig, prep: Prepared, encoder: BEVDiffLoc, heads, cache: FeatureCache,
                  log=print) -> BEVDiffLoc:
     """Stage 4: the guided denoiser on cached features of the bank's held-out tuples."""
@@ -216,20 +225,16 @@ def run_denoiser(cfg: StagedConfig, prep: Prepared, encoder: BEVDiffLoc, heads, 
     keys, poses, ids = database(prep, cache, views)
     codes_db = torch.as_tensor(prep.codec.encode(poses), dtype=torch.float32)
     model = guided_model(encoder, heads, keys, codes_db, guide_k, probs, cfg.seed)
-    hold = np.flatnonzero(prep.bank.holdout)
-    rng = np.random.default_rng(cfg.seed)
-    val = np.zeros(len(hold), bool)
-    val[rng.permutation(len(hold))[: int(round(val_share * len(hold)))]] = True
-    train_t = hold[~val][:, None] * 3 + np.arange(3)
+    train_tuples, val_tuples = denoiser_split(prep.bank, cfg.seed, val_share)
+    train_t = train_tuples[:, None] * 3 + np.arange(3)
     view_codes = torch.as_tensor(prep.codec.encode(prep.bank.poses.reshape(-1, 3)), dtype=torch.float32)
     qids = np.repeat(np.stack([prep.bank.seq, prep.bank.anchor], 1), 3, axis=0)
     table = neighbour_table(model, cache.bank, guide_k, qids, ids, dcfg.exclude_frames) if guide_k else None
     p = model.class_probs(cache.bank).detach() if probs else None
-    log(f"denoiser stage: {len(train_t)} held-out bank tuples ({int(val.sum())} more for validation), "
+    log(f"denoiser stage: {len(train_t)} held-out bank tuples ({len(val_tuples)} more for validation), "
         f"database {len(keys)} entries, guide_k {guide_k}, class guidance {probs}")
     train_denoiser(model, cache.bank, train_t, view_codes, table, p, dcfg, Path(cfg.out_dir),
                    prep.codec.std_xy, progress=cfg.progress, log=log)
-    model.val_tuples = hold[val]  # plain attribute: the validation tuples, for reports
     return model
 
 
