@@ -1,10 +1,11 @@
 """The shipped checkpoint still localises the committed sample bag.
 
-`bevdiffloc_core/models/bevdiffloc_small_synth.pt` (the staged recipe, `config/train_small.yaml`
-then `config/finetune_staged_small.yaml`; report in `docs/results/synth_small/`) on `bags/sample_test` (150 scans of the benchmark's test_00)
-through the batch path (Localizer + Estimator, past-only tuples i-4, i-2, i, 8 samples, 10 DDIM
-steps, seed 0). A change to the simulator, the BEV, the model, the retrieval guidance or the sampler
-that breaks localisation fails here.
+`bevdiffloc_core/models/bevdiffloc_small_synth.pt` (the staged recipe: `config/train_small.yaml`,
+then `config/finetune_staged_small.yaml`; report in `docs/results/synth_small/`) on
+`bags/sample_test` (150 scans of the benchmark's test_00) through the batch path (Localizer +
+Estimator, past-only tuples i-4, i-2, i, 8 samples, 10 DDIM steps, seed 0). A change to the
+simulator, the BEV, the model, the retrieval guidance or the sampler that breaks localisation fails
+here.
 
 Thresholds: the SR measured on this bag when the checkpoint was committed minus 5 points (or 80 %,
 whichever is lower), the median position error at 1.5 x and the median yaw error at 2 x the
