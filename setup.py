@@ -24,6 +24,7 @@ EXECUTABLES = {
     "train": "bevdiffloc_core.cli.train:main",
     "evaluate": "bevdiffloc_core.cli.evaluate:main",
     "bag_to_poses": "bevdiffloc_core.cli.bag_to_poses:main",
+    "build_map": "bevdiffloc_core.cli.build_map:main",
 }
 
 setup(
@@ -32,7 +33,7 @@ setup(
     packages=find_packages(
         include=["bevdiffloc_core", "bevdiffloc_core.*", "bevdiffloc_ros", "bevdiffloc_ros.*"]
     ),
-    package_data={"bevdiffloc_core": ["models/*.pt", "models/*.json"], "bevdiffloc_ros": ["config/*"]},
+    package_data={"bevdiffloc_core": ["models/*.pt", "models/*.json", "models/*.map.npz"], "bevdiffloc_ros": ["config/*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

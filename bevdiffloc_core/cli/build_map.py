@@ -1,0 +1,75 @@
+"""build_map: the point map a model's poses are verified against, from its training bags.
+
+Every scan of the bags (``--every`` N: every N-th) is moved into the map frame by its ground truth
+and voxelised (``--voxel`` m); voxels hit by fewer than ``--min-hits`` scans (cars driving by) are
+left out. Writes ``OUT.map.npz`` (points, the training poses, the map frame's metadata) and prints
+its size, point count and build time. Give the map to the localizer with ``map:=OUT.map.npz``, or
+name it ``MODEL.map.npz`` beside ``MODEL.pt`` so that ``map: ""`` finds it; ``--checkpoint`` checks
+that the map is in that model's map frame.
+
+Examples:
+  build_map data/synth/train_00 data/synth/train_01 data/synth/train_02 data/synth/train_03 \\
+      --out bevdiffloc_core/models/bevdiffloc_small_synth --checkpoint bevdiffloc_core/models/bevdiffloc_small_synth.pt
+  build_map bags/oxford/2019-01-11-14-02-26 bags/oxford/2019-01-14-12-05-52 --out maps/oxford
+
+Exit codes: 0 done, 2 bad arguments, unreadable bags, a bag without ground truth, bags of different
+map frames, or a map that does not belong to ``--checkpoint``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main", "build_parser"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="build_map", description="Build the point map that poses are verified "
+                                "against from bags with ground truth (a model's training drives).")
+    p.add_argument("bags", nargs="+", type=Path, help="bags with ground truth, all in one map frame")
+    p.add_argument("--out", required=True, type=Path, help="output file (.map.npz is appended)")
+    p.add_argument("--voxel", type=float, default=0.4, help="map voxel size in metres (default 0.4)")
+    p.add_argument("--every", type=int, default=1, help="use every N-th scan (default 1)")
+    p.add_argument("--min-hits", type=int, default=3,
+                   help="least number of scans that hit a voxel for it to stay (default 3; 1 keeps all)")
+    p.add_argument("--max-range", type=float, default=60.0, help="points farther from the sensor are left out (m)")
+    p.add_argument("--points-topic", default=None, help="PointCloud2 topic (default: auto-detect)")
+    p.add_argument("--checkpoint", type=Path, default=None, help="check the map against this model's map frame")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from bevdiffloc_core.bags import BagError
+    from bevdiffloc_core.mapping import MapError
+    from bevdiffloc_core.mapping.build import build_map
+
+    try:
+        point_map = build_map(args.bags, voxel=args.voxel, every=args.every, min_hits=args.min_hits,
+                              max_range=args.max_range, points_topic=args.points_topic,
+                              progress=not args.no_progress)
+        if args.checkpoint is not None:
+            from bevdiffloc_core.checkpoint import CheckpointError, load_checkpoint
+
+            try:
+                _, meta = load_checkpoint(args.checkpoint)
+            except CheckpointError as exc:
+                print(f"build_map: {exc}", file=sys.stderr)
+                return 2
+            point_map.check_against(meta.get("map_info"), f"checkpoint {args.checkpoint}")
+        path = point_map.save(args.out)
+    except (MapError, BagError) as exc:
+        print(f"build_map: {exc}", file=sys.stderr)
+        return 2
+    info = point_map.info
+    print(f"map {path}: {len(point_map):,} points at {point_map.voxel:g} m from {info['scans']} scans of "
+          f"{', '.join(info['sources'])} ({info['voxels_seen']:,} voxels seen, those hit by fewer than "
+          f"{info['min_hits']} scans left out); {path.stat().st_size / 1e6:.1f} MB; built in {info['seconds']:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,132 @@
+""":class:`MapMatcher`: scan-to-map registration with small_gicp, and the inlier test that verifies a pose.
+
+small_gicp (PyPI ``small_gicp``) does the registration; nothing here iterates correspondences itself.
+Settings measured on the synthetic benchmark (docs/results/synth_small/map_report.md):
+
+* **coarse** stage: GICP against the map's KdTree, the scan at ``coarse_source`` (1.2 m) voxels,
+  correspondences up to ``coarse_distance`` (4 m): the wide basin that repairs a model pose metres off;
+* **fine** stage: VGICP on a Gaussian voxel map of ``fine_voxel`` (1 m), the scan at
+  ``fine_source`` (0.8 m), correspondences up to ``fine_distance`` (1 m); tracking uses it alone;
+* **inlier ratio**: the share of the fine-stage scan points within ``inlier_distance`` (1 m) of a
+  map point after registration. Right poses score near 1, wrong ones far lower.
+
+Poses are ``T_map_sensor`` (4 x 4). All iteration counts are fixed, so a result does not depend on
+the host's speed. Thread-safe: the map structures are read-only after construction, and every call
+takes its own ``threads``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from bevdiffloc_core.mapping.pointmap import MapError, PointMap
+
+__all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration"]
+
+
+@dataclass(frozen=True)
+class MatcherConfig:
+    """Registration settings (metres, iterations); see the module docstring."""
+
+    coarse_source: float = 1.2
+    coarse_distance: float = 4.0
+    coarse_iterations: int = 15
+    fine_voxel: float = 1.0
+    fine_source: float = 0.8
+    fine_distance: float = 1.0
+    fine_iterations: int = 10
+    inlier_distance: float = 1.0
+    neighbours: int = 10
+
+
+@dataclass
+class Scan:
+    """A scan prepared once for any number of registrations: small_gicp clouds at the two source voxels
+    (with covariances) and the fine cloud's points (n, 3) float64 in the sensor frame."""
+
+    coarse: object
+    fine: object
+    fine_points: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.fine_points)
+
+
+@dataclass
+class Registration:
+    """One registration's outcome: ``T`` (4 x 4) the refined ``T_map_sensor``, ``inlier_ratio`` in
+    [0, 1], ``hessian`` (6 x 6, small_gicp's order rx ry rz tx ty tz, in the sensor frame),
+    ``iterations`` of both stages, ``seconds``."""
+
+    T: np.ndarray
+    inlier_ratio: float
+    hessian: np.ndarray
+    iterations: int
+    seconds: float
+
+
+class MapMatcher:
+    """Registration of scans against one :class:`PointMap` (see the module docstring)."""
+
+    def __init__(self, point_map: PointMap, config: MatcherConfig | None = None, threads: int = 1) -> None:
+        try:
+            import small_gicp
+        except ImportError as exc:  # pragma: no cover - a dependency of the package
+            raise MapError("the map needs the small_gicp package: pip install -r requirements.txt") from exc
+        if len(point_map) < 10:
+            raise MapError(f"map {point_map.path or '(in memory)'} has {len(point_map)} points; too few to "
+                           "register against")
+        self._sg = small_gicp
+        self.map = point_map
+        self.config = config or MatcherConfig()
+        self.threads = max(1, int(threads))
+        t0 = time.perf_counter()
+        pts = point_map.points.astype(np.float64)
+        self.cloud = small_gicp.PointCloud(pts)
+        self.tree = small_gicp.KdTree(self.cloud, num_threads=self.threads)
+        small_gicp.estimate_covariances(self.cloud, self.tree, num_neighbors=self.config.neighbours,
+                                        num_threads=self.threads)
+        self.voxels = small_gicp.GaussianVoxelMap(self.config.fine_voxel)
+        self.voxels.insert(self.cloud)
+        self.build_seconds = time.perf_counter() - t0
+
+    def prepare(self, points: np.ndarray) -> Scan:
+        """Scan points (N, 3) in the sensor frame -> a :class:`Scan` for :meth:`register`."""
+        c = self.config
+        pts = np.asarray(points, dtype=np.float64)[:, :3]
+        coarse, _ = self._sg.preprocess_points(pts, c.coarse_source, num_neighbors=c.neighbours, num_threads=1)
+        fine, _ = self._sg.preprocess_points(pts, c.fine_source, num_neighbors=c.neighbours, num_threads=1)
+        return Scan(coarse=coarse, fine=fine, fine_points=np.asarray(fine.points())[:, :3].copy())
+
+    def inlier_ratio(self, scan: Scan, T: np.ndarray, threads: int = 1, max_points: int = 0) -> float:
+        """Share of the scan's fine points within ``inlier_distance`` of a map point at pose ``T``
+        (``max_points`` > 0: of an evenly spaced subset of about that many points, a cheap score)."""
+        if len(scan) == 0:
+            return 0.0
+        pts = scan.fine_points
+        if max_points and len(pts) > max_points:
+            pts = pts[:: -(-len(pts) // max_points)]
+        p = pts @ T[:3, :3].T + T[:3, 3]
+        _, sq = self.tree.batch_nearest_neighbor_search(p, num_threads=threads)
+        return float(np.count_nonzero(np.asarray(sq) <= self.config.inlier_distance ** 2)) / len(p)
+
+    def register(self, scan: Scan, T_init: np.ndarray, coarse: bool = True, threads: int = 1) -> Registration:
+        """Refine ``T_init`` (T_map_sensor): the coarse stage (when ``coarse``), then the fine stage."""
+        c = self.config
+        t0 = time.perf_counter()
+        T = np.asarray(T_init, dtype=np.float64)
+        iterations = 0
+        if coarse:
+            r = self._sg.align(self.cloud, scan.coarse, self.tree, init_T_target_source=T, registration_type="GICP",
+                               max_correspondence_distance=c.coarse_distance, num_threads=threads,
+                               max_iterations=c.coarse_iterations)
+            T, iterations = np.asarray(r.T_target_source), iterations + int(r.iterations)
+        r = self._sg.align(self.voxels, scan.fine, init_T_target_source=T, max_correspondence_distance=c.fine_distance,
+                           num_threads=threads, max_iterations=c.fine_iterations)
+        T = np.asarray(r.T_target_source)
+        ratio = self.inlier_ratio(scan, T, threads)
+        return Registration(T=T, inlier_ratio=ratio, hessian=np.asarray(r.H), iterations=iterations + int(r.iterations),
+                            seconds=time.perf_counter() - t0)

@@ -1,0 +1,253 @@
+"""The model proposes, the map verifies: hypotheses registered against the map, and tracking.
+
+**Global step** (:meth:`MapVerifier.global_step`): the pose hypotheses of one scan, in order,
+
+1. the densest cluster of the model's diffusion samples (its pose);
+2. that pose moved sideways across the road by ``lateral_offsets`` (the model's typical miss is a
+   lane off);
+3. the centres of the samples' other clusters;
+4. the ``neighbours`` nearest entries of the model's feature database (:class:`FeatureDatabase`);
+
+deduplicated (``dedup_distance``, ``dedup_yaw``), are registered one after another (coarse + fine
+stage, :class:`MapMatcher`). The first whose inlier ratio reaches ``early_accept_ratio`` wins;
+otherwise the best of at most ``max_hypotheses``. The winner is **verified** when its ratio reaches
+``accept_ratio``. The search is bounded by counts (hypotheses, iterations), never by time, so its
+result does not depend on the host's speed.
+
+**Tracking** (:meth:`MapVerifier.track`, :class:`Tracker`): the last verified pose moved by the last
+motion, fine stage only, held to the same inlier test.
+
+**Covariance** (:meth:`MapVerifier.covariance`): the inverse of the fine stage's Hessian (the Gauss-
+Newton information small_gicp returns), marginalised to (x, y, yaw), turned into the map frame and
+multiplied by ``cov_scale_xy`` / ``cov_scale_yaw``, fitted on validation drives so that the 95 %
+ellipse holds about 95 % of the errors.
+
+Poses: ``T_map_sensor`` 4 x 4; planar poses (3,) [x, y, yaw] of the sensor in the map frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bevdiffloc_core.geometry import pose2d_of, wrap_angle
+from bevdiffloc_core.mapping.matcher import MapMatcher, Registration, Scan
+
+__all__ = ["VerifierConfig", "Verdict", "MapVerifier", "Tracker", "hypotheses_of", "SOURCES"]
+
+#: Where a hypothesis came from (the CSV's ``source`` column).
+SOURCES = ("model", "lateral", "cluster", "neighbour", "track")
+
+
+@dataclass(frozen=True)
+class VerifierConfig:
+    """Decision settings of the verifier (ratios in [0, 1], metres, radians); see the module docstring."""
+
+    accept_ratio: float = 0.9
+    early_accept_ratio: float = 0.95
+    max_hypotheses: int = 12
+    neighbours: int = 16
+    lateral_offsets: tuple[float, ...] = (3.0, -3.0, 6.0, -6.0)
+    dedup_distance: float = 2.0
+    dedup_yaw: float = math.radians(10.0)
+    switch_margin: float = 0.02
+    score_points: int = 256
+    cov_scale_xy: float = 1.0
+    cov_scale_yaw: float = 1.0
+    cov_floor_xy: float = 0.01
+    cov_floor_yaw: float = math.radians(0.05)
+
+
+@dataclass
+class Verdict:
+    """What the map says about a scan: the best registration (``T``, ``inlier_ratio``), ``verified``,
+    ``source`` of the winning hypothesis, ``cov3`` (3 x 3, x y yaw, map frame, scaled), the initial
+    ``hypotheses`` (H, 3) that were registered, ``tried`` (their number), ``seconds``."""
+
+    T: np.ndarray
+    inlier_ratio: float
+    verified: bool
+    source: str
+    cov3: np.ndarray
+    hypotheses: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    tried: int = 0
+    seconds: float = 0.0
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(3,) planar pose of the refined ``T``."""
+        return pose2d_of(self.T)
+
+
+def _lateral(pose: np.ndarray, offset: float) -> np.ndarray:
+    x, y, yaw = pose
+    return np.array([x - math.sin(yaw) * offset, y + math.cos(yaw) * offset, yaw])
+
+
+def hypotheses_of(estimate, neighbours: np.ndarray | None, config: VerifierConfig,
+                  r_xy: float = 2.0, r_yaw: float = math.radians(10.0)) -> list[tuple[np.ndarray, str]]:
+    """The global step's hypotheses (pose (3,), source) in trial order, deduplicated (module docstring).
+
+    ``estimate``: the model's ``PoseEstimate`` (pose and samples) or None; ``neighbours`` (K, 3): poses
+    of the nearest database entries, best first, or None.
+    """
+    from bevdiffloc_core.estimator import cluster_pose
+
+    out: list[tuple[np.ndarray, str]] = []
+    if estimate is not None:
+        pose = np.asarray(estimate.pose, dtype=np.float64)
+        out.append((pose, "model"))
+        out += [(_lateral(pose, d), "lateral") for d in config.lateral_offsets]
+        rest = np.asarray(estimate.samples, dtype=np.float64).reshape(-1, 3)
+        rest = rest[np.all(np.isfinite(rest), axis=1)]
+        while len(rest):
+            centre, members = cluster_pose(rest, r_xy, r_yaw)
+            out.append((centre, "cluster"))
+            rest = rest[~members]
+    if neighbours is not None:
+        out += [(np.asarray(p, dtype=np.float64), "neighbour") for p in neighbours]
+    kept: list[tuple[np.ndarray, str]] = []
+    for pose, source in out:
+        if not np.all(np.isfinite(pose)):
+            continue
+        if any(np.hypot(*(pose[:2] - k[:2])) < config.dedup_distance
+               and abs(wrap_angle(pose[2] - k[2])) < config.dedup_yaw for k, _ in kept):
+            continue
+        kept.append((pose, source))
+    return kept
+
+
+class MapVerifier:
+    """Global step, tracking step and covariance against one map (see the module docstring).
+    Stateless apart from its settings: the :class:`Tracker` holds the track."""
+
+    def __init__(self, matcher: MapMatcher, config: VerifierConfig | None = None) -> None:
+        from scipy.spatial import cKDTree
+
+        self.matcher = matcher
+        self.config = config or VerifierConfig()
+        poses = matcher.map.poses
+        self._heights = poses[:, 2].astype(np.float64) if len(poses) else np.zeros(1)
+        self._pose_tree = cKDTree(poses[:, :2]) if len(poses) else None
+
+    def initial_T(self, pose: np.ndarray) -> np.ndarray:
+        """4 x 4 start of a planar hypothesis: its x, y, yaw, the height of the nearest training scan
+        (the map's poses), roll = pitch = 0 (the coarse stage estimates all six degrees of freedom)."""
+        x, y, yaw = (float(v) for v in pose)
+        z = float(self._heights[self._pose_tree.query([x, y])[1]]) if self._pose_tree is not None else 0.0
+        c, s = math.cos(yaw), math.sin(yaw)
+        return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
+
+    def covariance(self, reg: Registration) -> np.ndarray:
+        """3 x 3 covariance of (x, y, yaw) in the map frame from the fine stage's Hessian (module docstring)."""
+        c = self.config
+        H = np.asarray(reg.hessian, dtype=np.float64)
+        try:
+            full = np.linalg.inv(H + np.eye(6) * 1e-9)
+        except np.linalg.LinAlgError:
+            full = np.full((6, 6), np.nan)
+        idx = [3, 4, 2]  # tx, ty, rz in small_gicp's (rx ry rz tx ty tz) order, sensor frame
+        local = full[np.ix_(idx, idx)]
+        yaw = math.atan2(reg.T[1, 0], reg.T[0, 0])
+        J = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        cov = J @ local @ J.T
+        if not np.all(np.isfinite(cov)):
+            cov = np.diag([1.0, 1.0, math.radians(5.0) ** 2])
+        s = np.sqrt([c.cov_scale_xy, c.cov_scale_xy, c.cov_scale_yaw])
+        cov = cov * np.outer(s, s)
+        return 0.5 * (cov + cov.T) + np.diag([c.cov_floor_xy ** 2, c.cov_floor_xy ** 2, c.cov_floor_yaw ** 2])
+
+    def _verdict(self, reg: Registration, source: str, hyps: np.ndarray, tried: int, seconds: float) -> Verdict:
+        return Verdict(T=reg.T, inlier_ratio=reg.inlier_ratio, verified=reg.inlier_ratio >= self.config.accept_ratio,
+                       source=source, cov3=self.covariance(reg), hypotheses=hyps, tried=tried, seconds=seconds)
+
+    def ranked(self, scan: Scan, hypotheses: list[tuple[np.ndarray, str]]) -> list[tuple[np.ndarray, str]]:
+        """Hypotheses sorted by their inlier ratio before registration (on ``score_points`` scan points;
+        ties keep the given order): the right one is then usually registered first."""
+        scores = [self.matcher.inlier_ratio(scan, self.initial_T(p), max_points=self.config.score_points)
+                  for p, _ in hypotheses]
+        order = sorted(range(len(hypotheses)), key=lambda i: -scores[i])
+        return [hypotheses[i] for i in order]
+
+    def global_step(self, scan: Scan, hypotheses: list[tuple[np.ndarray, str]], threads: int = 1) -> Verdict | None:
+        """Rank the hypotheses (:meth:`ranked`), register them in that order (early accept, at most
+        ``max_hypotheses``); None when there are none. ``hypotheses`` of the verdict: all, ranked."""
+        c = self.config
+        best: tuple[Registration, str] | None = None
+        tried, seconds = 0, 0.0
+        hypotheses = self.ranked(scan, hypotheses)
+        for pose, source in hypotheses[: c.max_hypotheses]:
+            reg = self.matcher.register(scan, self.initial_T(pose), coarse=True, threads=threads)
+            tried += 1
+            seconds += reg.seconds
+            if best is None or reg.inlier_ratio > best[0].inlier_ratio:
+                best = (reg, source)
+            if reg.inlier_ratio >= c.early_accept_ratio:
+                break
+        if best is None:
+            return None
+        hyps = np.array([p for p, _ in hypotheses], dtype=np.float64).reshape(-1, 3)
+        return self._verdict(best[0], best[1], hyps, tried, seconds)
+
+    def track(self, scan: Scan, T_pred: np.ndarray, threads: int = 1) -> Verdict:
+        """Fine stage from the predicted pose; verified by the same inlier test."""
+        reg = self.matcher.register(scan, T_pred, coarse=False, threads=threads)
+        return self._verdict(reg, "track", pose2d_of(T_pred)[None], 1, reg.seconds)
+
+
+class Tracker:
+    """The track: the last verified poses and stamps, the constant-velocity prediction, the model-check clock.
+
+    ``check_period_s``: while tracking, the model's global step also runs on a scan when this much
+    time passed since the last one (0 = on every scan), so a wrong track cannot survive.
+    """
+
+    def __init__(self, check_period_s: float = 1.0) -> None:
+        self.check_period_ns = int(round(check_period_s * 1e9))
+        self.reset()
+
+    def reset(self) -> None:
+        """Lose the track (the next scan needs a global step)."""
+        self.T: np.ndarray | None = None
+        self.stamp = 0
+        self.motion = np.eye(4)
+        self.motion_dt = 0
+        self.last_check = None
+
+    @property
+    def active(self) -> bool:
+        return self.T is not None
+
+    def predict(self, stamp_ns: int) -> np.ndarray | None:
+        """T_map_sensor at ``stamp_ns``: the last pose moved by the last motion, scaled to the time step
+        (translation and yaw linearly; None without a track)."""
+        if self.T is None:
+            return None
+        if self.motion_dt <= 0:
+            return self.T.copy()
+        r = min(max((stamp_ns - self.stamp) / self.motion_dt, 0.0), 3.0)
+        M = self.motion
+        yaw = math.atan2(M[1, 0], M[0, 0]) * r
+        step = np.eye(4)
+        step[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+        step[:3, 3] = M[:3, 3] * r
+        return self.T @ step
+
+    def update(self, T: np.ndarray, stamp_ns: int) -> None:
+        """A new verified pose: the motion from the previous one becomes the prediction's."""
+        T = np.asarray(T, dtype=np.float64)
+        if self.T is not None and stamp_ns > self.stamp:
+            self.motion = np.linalg.inv(self.T) @ T
+            self.motion_dt = stamp_ns - self.stamp
+        else:
+            self.motion, self.motion_dt = np.eye(4), 0
+        self.T, self.stamp = T, int(stamp_ns)
+
+    def check_due(self, stamp_ns: int) -> bool:
+        """Whether the model's global step should run on this scan while tracking."""
+        return self.last_check is None or stamp_ns - self.last_check >= self.check_period_ns
+
+    def checked(self, stamp_ns: int) -> None:
+        self.last_check = int(stamp_ns)

@@ -1,0 +1,162 @@
+"""bevdiffloc_core.mapping: map build (moving objects out), file round trip, metadata checks, the
+build_map tool, and which map a ``map`` parameter names."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scenes import line_bags, wall_scene
+
+from bevdiffloc_core.mapping import MapError, PointMap, map_path_for
+from bevdiffloc_core.mapping.build import build_map
+
+
+def _moving_car_bag(path, frames: int = 12):
+    """A sensor standing still in a wall scene while a car (a 2 m box of points) drives past it,
+    2.5 m a scan: the walls are hit by every scan, each voxel of the car's path by one or two."""
+    from bevdiffloc_core.bags import BagWriter, Frame
+    from bevdiffloc_core.geometry import se3_from_pose2d
+
+    world = wall_scene(1, walls=10, extent=12, half_length=3, points=400, height=3)
+    rng = np.random.default_rng(0)
+    box = rng.uniform([-1, -0.8, 0], [1, 0.8, 1.5], (300, 3))
+    T = se3_from_pose2d(0.0, 0.0, 0.0, 1.0)
+    with BagWriter(path, map_info={"map_frame": "map", "dataset": "unit", "map_origin": [5.0, 6.0, 0.0]}) as w:
+        for k in range(frames):
+            car = box + [k * 2.5 - 15.0, 20.0, 0.0]  # the car's lane, far from the walls (|y| <= 15)
+            pts = np.concatenate([world, car]) - T[:3, 3]
+            w.write(Frame(stamp_ns=10**9 + k * 10**8, points=pts.astype(np.float32), pose=T, frame_id="lidar"))
+    return path
+
+
+def test_moving_objects_are_left_out_and_static_structure_kept(tmp_path):
+    bag = _moving_car_bag(tmp_path / "car")
+    m = build_map([bag], voxel=0.4, min_hits=3, progress=False)
+    on_car_lane = np.abs(m.points[:, 1] - 20.0) < 1.0
+    assert not on_car_lane.any()  # every car voxel was hit by fewer than 3 scans
+    assert len(m) > 500  # the walls stay
+    everything = build_map([bag], voxel=0.4, min_hits=1, progress=False)
+    assert (np.abs(everything.points[:, 1] - 20.0) < 1.0).sum() > 50  # the car is there with min_hits 1
+    assert m.info["map_origin"] == [5.0, 6.0, 0.0] and m.info["dataset"] == "unit"
+    assert m.info["scans"] == 12 and m.info["sources"] == ["car"]
+    assert m.poses.shape == (12, 6)
+
+
+def test_map_points_are_in_the_map_frame(tmp_path):
+    bags = line_bags(tmp_path, sequences=2, frames=10)
+    m = build_map(bags, voxel=0.4, min_hits=2, progress=False)
+    world = wall_scene(0, walls=25, extent=30, half_length=3, points=300, height=5)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(world).query(m.points.astype(np.float64))
+    assert np.percentile(d, 95) < 0.4  # each map point is the mean of world points in its voxel
+    assert m.info["sources"] == ["seq0", "seq1"]
+
+
+def test_save_load_round_trip_is_compact_and_exact_to_2mm(tmp_path):
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([-300, -200, -5], [300, 200, 20], (20000, 3)).astype(np.float32)
+    m = PointMap(points=pts, voxel=0.4, poses=np.zeros((3, 6)), info={"map_origin": [1.0, 2.0, 0.0]})
+    path = m.save(tmp_path / "town")
+    assert path.name == "town.map.npz"
+    back = PointMap.load(path)
+    a = pts[np.lexsort(np.floor(pts / 0.4).T[::-1])]  # the file stores points in voxel order
+    assert np.abs(back.points - a).max() < 0.4 / 255 + 1e-4
+    assert back.info["map_origin"] == [1.0, 2.0, 0.0] and back.voxel == pytest.approx(0.4)
+    assert path.stat().st_size < 12 * len(pts)  # below float32 coordinates even for random points
+
+
+def test_load_errors_name_the_file_and_the_fix(tmp_path):
+    with pytest.raises(MapError, match="does not exist.*build_map"):
+        PointMap.load(tmp_path / "missing.map.npz")
+    bad = tmp_path / "bad.map.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(MapError, match="bad.map.npz.*not a readable"):
+        PointMap.load(bad)
+    other = tmp_path / "other.map.npz"
+    np.savez_compressed(other, cells=np.zeros((1, 3), np.int32), offsets=np.zeros((1, 3), np.uint8),
+                        poses=np.zeros((0, 6), np.float32), info=np.frombuffer(b'{"format": "x"}', np.uint8))
+    with pytest.raises(MapError, match="format 'x'"):
+        PointMap.load(other)
+
+
+def test_check_against_the_checkpoints_map_frame():
+    m = PointMap(points=np.zeros((20, 3)), voxel=0.4,
+                 info={"map_origin": [0.0, 0.0, 0.0], "dataset": "bevdiffloc-synth", "map_frame": "map"})
+    m.check_against({"map_origin": [0.5, 0.0, 0.0], "dataset": "bevdiffloc-synth"}, "model")
+    m.check_against({}, "a model without map info")
+    with pytest.raises(MapError, match="map_origin.*does not belong|does not belong.*map_origin"):
+        m.check_against({"origin": [620000.0, 5735000.0, 0.0]}, "checkpoint oxford.pt")
+    with pytest.raises(MapError, match="dataset 'bevdiffloc-synth' \\(map\\) vs 'oxford'"):
+        m.check_against({"dataset": "oxford"}, "checkpoint oxford.pt")
+
+
+def test_bags_of_different_map_frames_are_refused(tmp_path):
+    from bevdiffloc_core.bags import BagWriter, Frame
+    from bevdiffloc_core.geometry import se3_from_pose2d
+
+    paths = []
+    for name, origin in (("a", [0.0, 0.0, 0.0]), ("b", [100.0, 0.0, 0.0])):
+        with BagWriter(tmp_path / name, map_info={"map_frame": "map", "map_origin": origin}) as w:
+            w.write(Frame(stamp_ns=10**9, points=np.ones((10, 3), np.float32), pose=se3_from_pose2d(0, 0, 0),
+                          frame_id="lidar"))
+        paths.append(tmp_path / name)
+    with pytest.raises(MapError, match="map_origin"):
+        build_map(paths, progress=False)
+
+
+def test_a_bag_without_ground_truth_is_refused(tmp_path):
+    from bevdiffloc_core.bags import BagWriter, Frame
+
+    with BagWriter(tmp_path / "nogt", map_info={"map_frame": "map"}) as w:
+        w.write(Frame(stamp_ns=10**9, points=np.ones((10, 3), np.float32), pose=None, frame_id="lidar"))
+    with pytest.raises(MapError, match="no ground truth"):
+        build_map([tmp_path / "nogt"], progress=False)
+
+
+def test_build_map_tool_writes_the_map_and_reports_it(tmp_path, capsys):
+    from bevdiffloc_core.cli.build_map import main
+
+    bags = line_bags(tmp_path, sequences=2, frames=8)
+    assert main([*bags, "--out", str(tmp_path / "unit"), "--min-hits", "2", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "unit.map.npz" in text and "points" in text and "MB" in text and "built in" in text
+    assert len(PointMap.load(tmp_path / "unit.map.npz")) > 100
+    assert main([str(tmp_path / "missing"), "--out", str(tmp_path / "x"), "--no-progress"]) == 2
+
+
+def test_the_map_parameter_names_a_file():
+    from bevdiffloc_core.localizer import map_file
+    from bevdiffloc_core.params import LocalizerParams, ParamError
+
+    assert map_file(LocalizerParams(map="none")) is None
+    assert map_file(LocalizerParams(map="NONE")) is None
+    assert map_file(LocalizerParams(map="/maps/town.map.npz")).as_posix() == "/maps/town.map.npz"
+    assert map_file(LocalizerParams(map="", checkpoint="/m/model.pt")).as_posix() == "/m/model.map.npz"
+    assert map_path_for("runs/small/model.pt").as_posix() == "runs/small/model.map.npz"
+    with pytest.raises(ParamError, match="model_check_period"):
+        LocalizerParams(model_check_period=-1.0).validate()
+    with pytest.raises(ParamError, match="verify_ratio"):
+        LocalizerParams(verify_ratio=1.5).validate()
+
+
+def test_load_verifier_default_named_and_none(tmp_path):
+    from types import SimpleNamespace
+
+    from bevdiffloc_core.localizer import load_verifier
+    from bevdiffloc_core.params import LocalizerParams
+
+    est = SimpleNamespace(map_info={"map_origin": [0.0, 0.0, 0.0]})
+    ckpt = tmp_path / "model.pt"
+    # a checkpoint without a map beside it: the model alone
+    assert load_verifier(LocalizerParams(checkpoint=str(ckpt)), est) is None
+    assert load_verifier(LocalizerParams(map="none"), est) is None
+    with pytest.raises(MapError, match="does not exist"):
+        load_verifier(LocalizerParams(map=str(tmp_path / "named.map.npz")), est)
+    rng = np.random.default_rng(0)
+    PointMap(points=rng.uniform(-20, 20, (2000, 3)), voxel=0.4, info={"map_origin": [0.0, 0.0, 0.0]}).save(
+        map_path_for(ckpt))
+    v = load_verifier(LocalizerParams(checkpoint=str(ckpt)), est)
+    assert v is not None and len(v.matcher.map) == 2000
+    with pytest.raises(MapError, match="does not belong"):
+        load_verifier(LocalizerParams(checkpoint=str(ckpt)), SimpleNamespace(map_info={"map_origin": [900.0, 0, 0]}))
