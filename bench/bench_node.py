@@ -115,17 +115,19 @@ class Feeder:
 
 
 def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, args, domain: int,
-              log: Path, pipelined: bool = True) -> dict:
+              log: Path, pipelined: bool = True, map_: str = "", tracking: bool = True) -> dict:
     from bevdiffloc_core.pointcloud import make_pointcloud2, pointcloud_to_cdr
 
     feeder = Feeder(domain)
     cmd, _ = executable("localizer")
     params = [f"checkpoint:={ckpt}", f"threads:={threads}", f"precision:={precision}",
               f"pipelined:={'true' if pipelined else 'false'}",
-              "diagnostics_period:=0.1", "confidence_threshold:=0.0", "log_period:=1000.0"]
+              "diagnostics_period:=0.1", "confidence_threshold:=0.0", "log_period:=1000.0",
+              f"map:={map_ or chr(34) * 2}", f"tracking:={'true' if tracking else 'false'}"]
     loc = start_process(cmd + ["--ros-args"] + sum((["-p", p] for p in params), []), env=ros_env(domain),
                         log_path=log)
-    result = {"preset": preset, "precision": precision, "threads": threads, "pipelined": pipelined}
+    result = {"preset": preset, "precision": precision, "threads": threads, "pipelined": pipelined,
+              "map": map_ or "(checkpoint's)", "tracking": tracking}
     try:
         if not feeder.spin_until(lambda: loc.poll() is not None or (
                 feeder.pub.get_subscription_count() > 0 and feeder.node.count_publishers("/pose") > 0), 180):
@@ -194,8 +196,9 @@ def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, arg
             got = len(feeder.received) - got_before
             skipped = int(feeder.diag.get("skipped", 0)) - int(before.get("skipped", 0))
             frames_in = int(feeder.diag.get("frames_in", 0)) - int(before.get("frames_in", 0))
+            verified = int(feeder.diag.get("verified", 0)) - int(before.get("verified", 0))
             result[f"open_{rate:g}hz"] = (f"in {frames_in}/{len(clouds)}, out {got}/{posable}, "
-                                          f"skipped {skipped}")
+                                          f"skipped {skipped}, verified {verified}")
     finally:
         stop_process(loc)
         feeder.close()
@@ -219,6 +222,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="input rate of the saturated measurement, Hz (above what the node can take)")
     p.add_argument("--flood-seconds", type=float, default=8.0, help="length of the saturated measurement, s")
     p.add_argument("--bag", default=str(REPO_ROOT / "bags" / "sample_test"))
+    p.add_argument("--map", nargs="+", default=[""],
+                   help="the node's map parameter(s): '' = the checkpoint's map, none = the model alone")
+    p.add_argument("--tracking", nargs="+", default=["true"], choices=["true", "false"],
+                   help="the node's tracking parameter(s), with a map")
     args = p.parse_args(argv)
     clouds = _clouds(Path(args.bag), args.frames)
     print(f"bench_node: {len(clouds)} clouds ({np.mean([len(c) for c in clouds]):.0f} points avg), "
@@ -235,16 +242,19 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"bench_node: no checkpoint {ckpt}", file=sys.stderr)
                 return 2
             for precision in ["float32"] + (["bfloat16"] if preset in (args.bf16 or []) else []):
-                for threads, pipe in [(t, q == "true") for t in args.threads for q in args.pipelined]:
+                combos = [(t, q == "true", m, tr == "true") for t in args.threads for q in args.pipelined
+                          for m in args.map for tr in (args.tracking if m.lower() != "none" else ["true"])]
+                for threads, pipe, map_, tracking in combos:
                     domain = 1 + (os.getpid() + 7 * n + len(rows)) % 100
                     try:
                         rows.append(_run_case(preset, precision, threads, ckpt, clouds, args, domain,
-                                              tmp / f"{preset}_{precision}_{threads}_{pipe}.log", pipe))
+                                              tmp / f"{preset}_{precision}_{threads}_{pipe}_{len(rows)}.log", pipe,
+                                              map_, tracking))
                     except RuntimeError as exc:
                         print(f"{preset}/{precision}/{threads}: {exc}", file=sys.stderr)
                         return 1
                     print(rows[-1], flush=True)
-    keys = ["preset", "precision", "threads", "pipelined", "saturated_hz", "saturated_out", "closed_loop_hz",
+    keys = ["preset", "precision", "threads", "pipelined", "map", "tracking", "saturated_hz", "saturated_out", "closed_loop_hz",
             "node_p50_ms", "node_p95_ms", "e2e_p50_ms"] + [
         f"open_{r:g}hz" for r in args.rate]
     print("\n| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))

@@ -113,7 +113,10 @@ class _Scheduler:
                 continue
             slot.result = self.loc.add(frame, feats[k])
             k += 1
-            if slot.result.kind == READY:
+            if slot.result.kind == READY and self.loc.sequential:  # tracking: in order, as the node does
+                slot.result = self.loc.finish(slot.result)
+                slot.done = True
+            elif slot.result.kind == READY:
                 self.waiting.append(slot)
             else:
                 slot.done = True

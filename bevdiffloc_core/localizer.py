@@ -43,13 +43,14 @@ import numpy as np
 
 from bevdiffloc_core.geometry import euler_to_matrix, inv_se3, pose2d_of, se3, se3_from_pose2d, wrap_angle
 from bevdiffloc_core.params import LocalizerParams, checkpoint_path
+from bevdiffloc_core.mapping.verifier import Tracker, VerifierConfig
 from bevdiffloc_core.tuples import ADDED, TupleBuffer
 
 __all__ = [
     "POSE", "READY", "BUFFERING", "REJECTED", "REASONS", "INPUT_REASONS",
     "BAD_CLOUD", "TOO_MANY_POINTS", "EMPTY_CLOUD", "ALL_NON_FINITE", "TOO_FEW_POINTS", "NO_TUPLE_YET",
     "TUPLE_FRAME_INVALID", "ESTIMATOR_ERROR", "NON_FINITE_POSE", "INTERNAL_ERROR",
-    "Result", "Localizer", "load_estimator", "covariance6", "sensor_to_base", "yaw_quaternion", "stamp_ns_of",
+    "Result", "Localizer", "load_estimator", "load_localizer", "load_verifier", "map_file", "verifier_config", "covariance6", "sensor_to_base", "yaw_quaternion", "stamp_ns_of",
 ]
 
 POSE, READY, BUFFERING, REJECTED = "pose", "ready", "buffering", "rejected"
@@ -118,12 +119,73 @@ def sensor_to_base(x: float, y: float, yaw: float, cov3: np.ndarray, T_sensor_ba
 def load_estimator(params: LocalizerParams):
     """The Estimator for ``params`` (checkpoint "" = the shipped model, device, threads 0 = all, precision).
 
+    Threads: with ``pipelined`` (the node's encoder and denoiser threads, or the batch tools' two
+    stages, share one Estimator) every stage runs on one torch thread, set once here and never changed
+    afterwards (``thread_policy="fixed"``): each pipeline thread then has a core of its own, and no
+    thread changes the process-wide count while the other computes. Without ``pipelined`` the
+    "auto" policy gives heavy stages up to ``threads``. This function is the one owner of the count.
+
     Raises CheckpointError (missing or unreadable checkpoint), ValueError/RuntimeError (bad device).
     """
     from bevdiffloc_core.estimator import Estimator
 
+    if params.pipelined:
+        return Estimator.from_checkpoint(checkpoint_path(params.checkpoint), device=params.device, threads=1,
+                                         precision=params.precision, thread_policy="fixed")
     return Estimator.from_checkpoint(checkpoint_path(params.checkpoint), device=params.device,
                                      threads=params.threads or None, precision=params.precision)
+
+
+def verifier_config(params: LocalizerParams, base: VerifierConfig | None = None) -> VerifierConfig:
+    """The verifier's settings from the localizer parameters (the rest from ``base``)."""
+    from dataclasses import replace
+
+    return replace(base or VerifierConfig(), accept_ratio=params.verify_ratio,
+                   early_accept_ratio=max(params.early_accept_ratio, params.verify_ratio),
+                   max_hypotheses=params.max_hypotheses, neighbours=params.neighbour_hypotheses,
+                   cov_scale_xy=params.registration_covariance_scale[0],
+                   cov_scale_yaw=params.registration_covariance_scale[1])
+
+
+def load_verifier(params: LocalizerParams, estimator, checkpoint_name: str = "the checkpoint"):
+    """The map verifier for ``params.map`` ("" = the checkpoint's own map, ``none`` = no map) or None.
+
+    The map is checked against the estimator's ``map_info`` (MapError when it belongs to another
+    map frame). A missing checkpoint map with ``map: ""`` gives None (the model alone) for models
+    shipped without one; a named map that is missing raises MapError.
+    """
+    from bevdiffloc_core.mapping import PointMap
+    from bevdiffloc_core.mapping.matcher import MapMatcher
+    from bevdiffloc_core.mapping.verifier import MapVerifier
+
+    path = map_file(params)
+    if path is None:
+        return None
+    if not path.is_file() and params.map == "":
+        return None
+    point_map = PointMap.load(path)
+    point_map.check_against(getattr(estimator, "map_info", None), checkpoint_name)
+    return MapVerifier(MapMatcher(point_map), verifier_config(params))
+
+
+def load_localizer(params: LocalizerParams) -> Localizer:
+    """The Localizer of ``params``: its estimator (:func:`load_estimator`) and its map (:func:`load_verifier`).
+    Raises CheckpointError / MapError naming the file and the fix."""
+    est = load_estimator(params)
+    return Localizer(est, params, load_verifier(params, est, f"checkpoint {checkpoint_path(params.checkpoint)}"))
+
+
+def map_file(params: LocalizerParams):
+    """The map file ``params.map`` names: "" = beside the checkpoint (``model.map.npz``), ``none`` = None."""
+    from pathlib import Path
+
+    from bevdiffloc_core.mapping import map_path_for
+
+    if params.map.lower() == "none":
+        return None
+    if params.map == "":
+        return map_path_for(checkpoint_path(params.checkpoint))
+    return Path(params.map)
 
 
 @dataclass
@@ -155,7 +217,15 @@ class Result:
     exact_tuple: bool = True
     num_samples: int = 0
     timings: dict = field(default_factory=dict)
-    features: Any = None  # READY: the tuple's features (T, D), oldest -> newest
+    features: Any = None  # READY: the tuple's features (T, D), oldest -> newest (None: tracking only)
+    verified: bool | None = None  # with a map: the pose passed the inlier test (None: no map)
+    inlier_ratio: float = math.nan  # with a map: the published (or best) registration's inlier ratio
+    mode: str = ""  # "model" (no map), "global", "tracking" or "unverified"
+    source: str = ""  # with a map: the hypothesis that won (verifier.SOURCES)
+    hypotheses: np.ndarray | None = None  # base-frame (x, y, yaw) of the hypotheses registered, (H, 3)
+    model_pose: np.ndarray | None = None  # base-frame (x, y, yaw) of the model's own pose when it ran
+    cloud: Any = None  # READY with a map: the newest scan's points (N, 3), until finished
+    scan: Any = None  # READY with a map: the scan prepared for registration, until finished
 
     @property
     def ok(self) -> bool:
@@ -172,7 +242,7 @@ class Localizer:
     and ``localize_batch``). ``params``: LocalizerParams (validated here).
     """
 
-    def __init__(self, estimator, params: LocalizerParams | None = None) -> None:
+    def __init__(self, estimator, params: LocalizerParams | None = None, verifier=None) -> None:
         self.estimator = estimator
         self.tuple_size = int(getattr(getattr(estimator, "config", None), "tuple_size", 3))
         self.params = params or LocalizerParams()
@@ -180,6 +250,26 @@ class Localizer:
         self.buffer = self._make_buffer(self.params)
         self._T_sensor_base = self._extrinsic(self.params)
         self._rejected: deque[tuple[int, int, str]] = deque()  # (buffer key, index, reason), recent
+        self.verifier = verifier  # mapping.MapVerifier, or None: the model alone
+        self.tracker = Tracker(self.params.model_check_period)
+        self._database = None
+        self._force_global = False
+        if verifier is not None:
+            from bevdiffloc_core.database import FeatureDatabase
+
+            net = getattr(estimator, "net", None)
+            if net is not None and int(getattr(net.config, "db_size", 0) or 0):
+                self._database = FeatureDatabase(net, estimator.codec)
+
+    @property
+    def sequential(self) -> bool:
+        """Whether each scan's pose depends on the previous scan's (tracking against a map): the batch
+        scheduler then finishes scans one by one, in order, exactly as the node does."""
+        return self.verifier is not None and self.params.tracking
+
+    def request_global(self) -> None:
+        """The next scan with a tuple gets a global step, whatever the track says (``relocalize``)."""
+        self._force_global = True
 
     # ------------------------------------------------------------------ settings
     @staticmethod
@@ -202,11 +292,17 @@ class Localizer:
             self.buffer = self._make_buffer(params)
             self._rejected.clear()
         self._T_sensor_base = self._extrinsic(params)
+        self.tracker.check_period_ns = int(round(params.model_check_period * 1e9))
+        if not params.tracking:
+            self.tracker.reset()
+        if self.verifier is not None:
+            self.verifier.config = verifier_config(params, self.verifier.config)
 
     def reset(self) -> None:
-        """Forget every cached scan (a new recording starts)."""
+        """Forget every cached scan and the track (a new recording starts)."""
         self.buffer.reset()
         self._rejected.clear()
+        self.tracker.reset()
 
     def _key(self, frame) -> int:
         """The frame's position for the tuple buffer, ns: its stamp, or its index in seconds."""
@@ -231,8 +327,25 @@ class Localizer:
         return out
 
     def finish(self, out: Result) -> Result:
-        """Localise a READY result (any other is returned as it is); safe in another thread than prepare."""
+        """Localise a READY result (any other is returned as it is); safe in another thread than prepare.
+
+        With a map and ``tracking``: the track's prediction is registered first (fine stage); the model
+        runs only when there is no verified track, when the model check is due (``model_check_period``)
+        or when a global step was requested."""
         if out.kind != READY:
+            return out
+        tracked = None
+        if self.sequential and self.tracker.active and not self._force_global:
+            t0 = time.perf_counter()
+            out.scan = self.verifier.matcher.prepare(out.cloud)
+            tracked = self.verifier.track(out.scan, self.tracker.predict(out.stamp_ns))
+            out.timings["track"] = time.perf_counter() - t0
+            if tracked.verified and not self.tracker.check_due(out.stamp_ns):
+                return self.complete(out, None, tracked)
+        if out.features is None:  # tracking only (no tuple yet) and the track failed
+            out.kind, out.reason, out.detail = BUFFERING, NO_TUPLE_YET, "track lost and no full tuple yet"
+            out.cloud = out.scan = None
+            self.tracker.reset()
             return out
         t0 = time.perf_counter()
         try:
@@ -241,7 +354,7 @@ class Localizer:
         except ValueError as exc:  # e.g. every sample non-finite
             est = exc
         out.timings["localize"] = time.perf_counter() - t0
-        return self.complete(out, est)
+        return self.complete(out, est, tracked)
 
     @property
     def seed(self) -> int | None:
@@ -325,8 +438,12 @@ class Localizer:
         while self._rejected and self._rejected[0][0] < horizon:
             self._rejected.popleft()
         selected = self.buffer.select()
+        if self.verifier is not None and (selected is not None or (self.sequential and self.tracker.active)):
+            out.cloud = frame.points  # registered in finish(); a track needs no tuple
         if selected is None:
             out.reason, out.detail = self._why_no_tuple(key)
+            if out.cloud is not None:
+                out.kind = READY
             return out
         out.kind, out.exact_tuple = READY, self.buffer.last_exact
         out.tuple = tuple(e.feature[0] for e in selected)
@@ -342,11 +459,95 @@ class Localizer:
             return TUPLE_FRAME_INVALID, "; ".join(f"scan {i}: {r}" for i, r in bad)
         return NO_TUPLE_YET, "no full past tuple yet (buffer filling, or reset)"
 
-    def complete(self, out: Result, est) -> Result:
-        """A READY result with the estimator's ``PoseEstimate`` (or the ValueError it raised) -> POSE or
-        REJECTED (``estimator_error``, ``non_finite_pose``)."""
+    def complete(self, out: Result, est, tracked=None) -> Result:
+        """A READY result with the estimator's ``PoseEstimate`` (or the ValueError it raised, or None when
+        the model did not run) -> POSE or REJECTED (``estimator_error``, ``non_finite_pose``). With a
+        map, the pose is the verifier's (see :meth:`_map_pose`); ``tracked``: the tracking step's verdict."""
+        if self.verifier is None:
+            out = self._from_model(out, est)
+            if out.ok:
+                out.mode, out.model_pose = "model", out.pose.copy()
+            return out
+        t0 = time.perf_counter()
+        try:
+            return self._map_pose(out, est, tracked)
+        finally:
+            out.cloud = out.scan = None
+            out.timings["verify"] = time.perf_counter() - t0
+
+    def _map_pose(self, out: Result, est, tracked) -> Result:
+        """Global step on the model's hypotheses (when the model ran), then the choice between it and the
+        track: a verified track stays unless the global step verifies a pose elsewhere with a clearly
+        higher inlier ratio; else a verified global pose; else the model's pose, unverified."""
+        from bevdiffloc_core.mapping.verifier import hypotheses_of
+
+        v, cfg = self.verifier, self.verifier.config
+        feature = None if out.features is None else out.features[-1]
+        glob = None
+        if est is not None and not isinstance(est, ValueError):
+            scan = getattr(out, "scan", None) or v.matcher.prepare(out.cloud)
+            out.scan = scan
+            neighbours = None
+            if self._database is not None and cfg.neighbours and feature is not None:
+                neighbours = self._database.neighbours(feature, cfg.neighbours)[0]
+            glob = v.global_step(scan, hypotheses_of(est, neighbours, cfg))
+            self.tracker.checked(out.stamp_ns)
+            if glob is not None:
+                out.hypotheses = np.array([self._to_base(h)[0] for h in glob.hypotheses]).reshape(-1, 3)
+        forced, self._force_global = self._force_global, False
+        if tracked is not None and tracked.verified and not forced:
+            switch = (glob is not None and glob.verified
+                      and glob.inlier_ratio > tracked.inlier_ratio + cfg.switch_margin
+                      and np.hypot(*(glob.T[:2, 3] - tracked.T[:2, 3])) > cfg.dedup_distance)
+            chosen, mode = (glob, "global") if switch else (tracked, "tracking")
+        elif glob is not None and glob.verified:
+            chosen, mode = glob, "global"
+        else:
+            chosen, mode = None, "unverified"
+        if chosen is None:  # the model's pose and covariance, marked unverified
+            self.tracker.reset()
+            best = max((r for r in (glob, tracked) if r is not None), key=lambda r: r.inlier_ratio, default=None)
+            if est is None:  # only the track ran and the model is not available: no pose
+                out.kind, out.reason, out.detail = BUFFERING, NO_TUPLE_YET, "track lost and no full tuple yet"
+                return out
+            out = self._from_model(out, est)
+            if out.ok:
+                out.verified, out.mode = False, mode
+                out.inlier_ratio = math.nan if best is None else best.inlier_ratio
+                out.model_pose = out.pose.copy()
+            return out
+        if isinstance(est, ValueError) or est is None:
+            out.model_pose = None
+        else:
+            out.model_pose = self._to_base(est.pose)[0]
+        if self.params.tracking:
+            self.tracker.update(chosen.T, out.stamp_ns)
+        from bevdiffloc_core.estimator import PoseEstimate
+
+        x, y, yaw = (float(a) for a in chosen.pose)
+        in_bounds = bool(self.estimator.in_bounds(x, y)) if hasattr(self.estimator, "in_bounds") else True
+        reg_est = PoseEstimate(x=x, y=y, yaw=yaw, covariance=chosen.cov3, confidence=float(chosen.inlier_ratio),
+                               samples=np.zeros((0, 3)), in_bounds=in_bounds)
+        pose, cov_b = sensor_to_base(x, y, yaw, chosen.cov3, self._T_sensor_base)
+        flags = () if in_bounds else ("out_of_bounds",)
+        cov6 = covariance6(cov_b * self.params.flag_covariance_scale if flags else cov_b, self.params.unknown_variance)
+        out.features = None
+        out.kind, out.reason, out.estimate = POSE, None, reg_est
+        out.pose, out.cov3, out.covariance, out.flags = pose, cov_b, cov6, flags
+        out.verified, out.inlier_ratio, out.mode, out.source = True, float(chosen.inlier_ratio), mode, chosen.source
+        return out
+
+    def _to_base(self, pose3) -> tuple[np.ndarray, np.ndarray]:
+        x, y, yaw = (float(v) for v in pose3)
+        return sensor_to_base(x, y, yaw, np.zeros((3, 3)), self._T_sensor_base)
+
+    def _from_model(self, out: Result, est) -> Result:
+        """The model's estimate -> POSE (base frame, flags, covariance) or REJECTED."""
         p = self.params
         out.features = None
+        if est is None:
+            out.kind, out.reason, out.detail = REJECTED, ESTIMATOR_ERROR, "the model did not run"
+            return out
         if isinstance(est, ValueError):
             out.kind, out.reason, out.detail = REJECTED, ESTIMATOR_ERROR, str(est)
             return out

@@ -78,6 +78,19 @@ class LocalizerParams:
     encode + denoise).
     diagnostics_period / log_period: seconds between /diagnostics messages / status log lines.
     warn_period: a repeated warning of one kind is printed at most once per warn_period seconds.
+    map: the point map poses are verified and refined against: a ``.map.npz`` path; "" = the map
+    that belongs to the checkpoint (``model.map.npz`` beside ``model.pt``; the shipped map for the
+    shipped model; the model alone when the checkpoint has none); ``none`` = the model alone.
+    tracking: with a map, start each scan from the last verified pose moved by the last motion (fine
+    registration only); false = every tuple localised on its own (the paper's protocol).
+    model_check_period: while tracking, the model's global step also runs when this many seconds
+    passed since its last run (0 = every scan), so a wrong track cannot survive.
+    verify_ratio: a registered pose is verified when at least this share of the scan's points lie
+    within 1 m of the map. early_accept_ratio: the global step stops at the first hypothesis with
+    this ratio. max_hypotheses: most hypotheses registered per global step.
+    neighbour_hypotheses: nearest feature-database entries added as hypotheses (0 = none).
+    registration_covariance_scale: [xy, yaw] factors of the registration's covariance (the inverse
+    Hessian), fitted on validation drives.
     """
 
     checkpoint: str = ""
@@ -111,6 +124,14 @@ class LocalizerParams:
     diagnostics_period: float = 1.0
     log_period: float = 10.0
     warn_period: float = 5.0
+    map: str = ""
+    tracking: bool = True
+    model_check_period: float = 1.0
+    verify_ratio: float = 0.9
+    early_accept_ratio: float = 0.95
+    max_hypotheses: int = 8
+    neighbour_hypotheses: int = 24
+    registration_covariance_scale: list[float] = field(default_factory=lambda: [30.0, 3.3])
 
     @classmethod
     def names(cls) -> list[str]:
@@ -170,6 +191,19 @@ class LocalizerParams:
         need(isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")
                                                or self.device == "mps"),
              "device", "must be 'cpu', 'cuda', 'cuda:N' or 'mps'")
+        need(isinstance(self.map, str), "map", "must be a path string ('' = the checkpoint's map, none = no map)")
+        need(isinstance(self.tracking, bool), "tracking", "must be true or false")
+        need(_finite(self.model_check_period) and self.model_check_period >= 0, "model_check_period",
+             "must be a finite number >= 0 (seconds; 0 = every scan)")
+        for name in ("verify_ratio", "early_accept_ratio"):
+            need(_finite(getattr(self, name)) and 0 < getattr(self, name) <= 1, name, "must be in (0, 1]")
+        need(isinstance(self.max_hypotheses, int) and not isinstance(self.max_hypotheses, bool)
+             and self.max_hypotheses >= 1, "max_hypotheses", "must be an integer >= 1")
+        need(isinstance(self.neighbour_hypotheses, int) and not isinstance(self.neighbour_hypotheses, bool)
+             and self.neighbour_hypotheses >= 0, "neighbour_hypotheses", "must be an integer >= 0")
+        scale = list(self.registration_covariance_scale)
+        need(len(scale) == 2 and all(_finite(v) and v > 0 for v in scale), "registration_covariance_scale",
+             "must be 2 numbers > 0 [xy, yaw]")
         ext = list(self.base_to_sensor)
         need(len(ext) == 6 and all(_finite(v) for v in ext), "base_to_sensor",
              "must be 6 finite numbers [x, y, z, roll, pitch, yaw] (metres, radians)")
@@ -180,7 +214,7 @@ def _finite(v) -> bool:
 
 
 #: Parameters that cannot change while the node runs (the model, device, topics and QoS are set up once).
-READ_ONLY = frozenset({"checkpoint", "input_topic", "output_topic", "device", "threads", "precision", "qos",
+READ_ONLY = frozenset({"checkpoint", "map", "input_topic", "output_topic", "device", "threads", "precision", "qos",
                        "initialpose_topic", "warmup", "pipelined", "diagnostics_period", "log_period"})
 
 #: One-line descriptions (ROS parameter descriptors, `ros2 param describe`).
@@ -216,6 +250,14 @@ DESCRIPTIONS = {
     "diagnostics_period": "seconds between /diagnostics messages",
     "log_period": "seconds between status log lines",
     "warn_period": "a repeated warning is printed at most once per warn_period seconds",
+    "map": "point map (.map.npz) to verify poses against; empty = the checkpoint's map, none = no map",
+    "tracking": "with a map: track from the last verified pose (false = every tuple on its own)",
+    "model_check_period": "s between the model's global checks while tracking (0 = every scan)",
+    "verify_ratio": "least inlier ratio (points within 1 m of the map) of a verified pose",
+    "early_accept_ratio": "the global step stops at the first hypothesis with this inlier ratio",
+    "max_hypotheses": "most hypotheses registered per global step (>= 1)",
+    "neighbour_hypotheses": "feature-database neighbours tried as hypotheses (0 = none)",
+    "registration_covariance_scale": "[xy, yaw] factors of the registration covariance (fitted)",
 }
 
 
@@ -224,7 +266,9 @@ DESCRIPTIONS = {
 OFFLINE_PARAMS = ("checkpoint", "map_frame", "steps", "num_samples", "tuple_spacing", "tuple_spacing_frames",
                   "tuple_tolerance", "tuple_fallback_tolerance", "device", "threads", "precision", "seed",
                   "min_points", "max_points", "base_to_sensor", "confidence_threshold",
-                  "flag_covariance_scale", "unknown_variance")
+                  "flag_covariance_scale", "unknown_variance", "map", "tracking", "model_check_period",
+                  "verify_ratio", "early_accept_ratio", "max_hypotheses", "neighbour_hypotheses",
+                  "registration_covariance_scale")
 
 
 def checkpoint_path(checkpoint: str | Path | None) -> Path:

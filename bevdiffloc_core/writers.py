@@ -140,10 +140,21 @@ _COV_NAMES = ("x", "y", "yaw")
 CSV_COLUMNS = (
     ["index", "stamp_ns", "status", "reason", "detail", "x", "y", "yaw"]
     + [f"cov_{a}_{b}" for a in _COV_NAMES for b in _COV_NAMES]
-    + ["confidence", "in_bounds", "flags", "tuple"]
+    + ["confidence", "in_bounds", "flags", "tuple", "verified", "inlier_ratio", "mode", "model_x", "model_y",
+       "model_yaw"]
 )
 GT_COLUMNS = ["gt_x", "gt_y", "gt_yaw", "e_t_m", "e_yaw_deg"]
 _POSE_FIELDS = 3 + 9 + 3  # x y yaw, covariance, confidence in_bounds flags
+
+
+def map_columns(result: Result) -> list[str]:
+    """``verified`` (true / false, empty without a map), ``inlier_ratio``, ``mode`` and the model's own
+    pose ``model_x, model_y, model_yaw`` (empty when the model did not run for the scan)."""
+    verified = "" if result.verified is None or not result.ok else ("true" if result.verified else "false")
+    ratio = "" if not result.ok or result.verified is None or np.isnan(result.inlier_ratio) else \
+        repr(float(result.inlier_ratio))
+    model = [""] * 3 if result.model_pose is None else [repr(float(v)) for v in result.model_pose]
+    return [verified, ratio, result.mode if result.ok else ""] + model
 
 
 class CsvWriter:
@@ -151,7 +162,8 @@ class CsvWriter:
 
     Columns :data:`CSV_COLUMNS`: the base frame's pose in metres/radians in the map frame,
     ``cov_a_b`` the (a, b) term of the published (x, y, yaw) covariance, ``flags`` joined by ``;``,
-    ``tuple`` the frame indices joined by ``;``; plus :data:`GT_COLUMNS` when ``with_gt`` (ground
+    ``tuple`` the frame indices joined by ``;``, then the map's columns (:func:`map_columns`); plus
+    :data:`GT_COLUMNS` when ``with_gt`` (ground
     truth of the base frame and the errors of ``evaluate.pose_errors``; empty where the scan has no
     pose or no ground truth). Rows without a pose leave the pose columns empty.
     """
@@ -184,6 +196,7 @@ class CsvWriter:
         else:
             row += [""] * _POSE_FIELDS
         row.append("" if result.tuple is None else ";".join(str(j) for j in result.tuple))
+        row += map_columns(result)
         if self.with_gt:
             row += self._gt_columns(result)
         self._csv.writerow(row)

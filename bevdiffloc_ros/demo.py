@@ -50,6 +50,7 @@ class LiveRun:
     """
 
     poses: dict[int, tuple[float, float, float, np.ndarray]] = field(default_factory=dict)
+    verified: set[int] = field(default_factory=set)  # stamps of the poses also on /verified_pose
     diagnostics: dict[str, str] = field(default_factory=dict)
     scans: list[int] = field(default_factory=list)
     localizer: str = ""
@@ -110,12 +111,17 @@ def record_live(bag: str | Path, *, checkpoint: str | Path | None, domain_id: in
                             np.array(msg.pose.covariance, dtype=np.float64).reshape(6, 6))
         last_pose[0] = time.monotonic()
 
+    def on_verified(msg) -> None:
+        run.verified.add(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+
     def on_diag(msg) -> None:
         for status in msg.status:
             if "localizer" in status.name:
                 run.diagnostics = {kv.key: kv.value for kv in status.values}
 
     node.create_subscription(PoseWithCovarianceStamped, "/pose", on_pose,
+                             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    node.create_subscription(PoseWithCovarianceStamped, "/verified_pose", on_verified,
                              QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, QoSProfile(depth=10))
 
@@ -200,18 +206,19 @@ def offline_poses(bag: str | Path, checkpoint: str | Path | None, *, threads: in
 
     from bevdiffloc_core.bags import BagReader
     from bevdiffloc_core.batch import BatchOptions, localize_frames
-    from bevdiffloc_core.localizer import Localizer, load_estimator
+    from bevdiffloc_core.localizer import load_localizer
     from bevdiffloc_core.params import OFFLINE_PARAMS, LocalizerParams
 
     given = {k: v for k, v in (extra_params or {}).items() if k in OFFLINE_PARAMS}
     params = LocalizerParams(**{**given, "checkpoint": str(checkpoint or ""), "threads": int(threads)})
-    localizer = Localizer(load_estimator(params), params)
+    localizer = load_localizer(params)
     out = {}
     with BagReader(bag) as reader:
         frames = tqdm(reader, total=len(reader), desc="offline", unit="scan", disable=not progress)
         for r in localize_frames(localizer, frames, BatchOptions(batch_size=1)):
             if r.ok:
-                out[r.stamp_ns] = (float(r.pose[0]), float(r.pose[1]), float(r.pose[2]), r.covariance)
+                out[r.stamp_ns] = (float(r.pose[0]), float(r.pose[1]), float(r.pose[2]), r.covariance,
+                                   bool(r.verified))
     return out
 
 
@@ -309,14 +316,18 @@ def main(argv: list[str] | None = None) -> int:
               "localizer": run.localizer}
     if len(pred):
         e_t, e_y = evaluate.pose_errors(pred, gt)
+        verified = np.array([s in run.verified for s in stamps])
+        ok = evaluate.success_mask(e_t, e_y)
+        live.update(verified=float(100 * verified.mean()),
+                    right_when_verified=float(100 * ok[verified].mean()) if verified.any() else float("nan"))
         png = evaluate.plot_trajectory(out / "trajectory.png", gt, pred, e_t, e_y, mode="success",
-                                       title=f"live: {bag.name}")
+                                       title=f"live: {bag.name}", verified=verified if run.verified else None)
         result["trajectory_png"] = str(png)
         with open(out / "poses.csv", "w", encoding="utf-8") as f:
-            f.write("stamp_ns,x,y,yaw,gt_x,gt_y,gt_yaw,e_t,e_y_deg\n")
+            f.write("stamp_ns,x,y,yaw,gt_x,gt_y,gt_yaw,e_t,e_y_deg,verified\n")
             for k, s in enumerate(stamps):
                 row = [*pred[k], *gt[k], e_t[k], e_y[k]]
-                f.write(f"{s}," + ",".join(f"{v:.5f}" for v in row) + "\n")
+                f.write(f"{s}," + ",".join(f"{v:.5f}" for v in row) + f",{str(bool(verified[k])).lower()}\n")
     if not args.no_offline:
         off = offline_poses(bag, ckpt, threads=args.threads)
         offline, _, _, _ = score(bag, off)
@@ -327,6 +338,10 @@ def main(argv: list[str] | None = None) -> int:
         result.update(offline=offline, common=len(common), max_pose_difference_m=diff)
         lines.append(f"live vs offline: {len(common)} scans localised by both, largest position difference "
                      f"{diff:.4f} m")
+        if "verified" in live:
+            off_ver = sum(1 for v in off.values() if v[4])
+            lines.append(f"verified by the map: live {live['verified']:.1f} % of the posed scans "
+                         f"({live['right_when_verified']:.1f} % of them right), offline {100 * off_ver / max(1, len(off)):.1f} %")
     print("\n".join(lines))
     if "trajectory_png" in result:
         print(f"trajectory: {result['trajectory_png']}")

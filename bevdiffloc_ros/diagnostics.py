@@ -62,7 +62,7 @@ class Counters:
     timers update and read them)."""
 
     NAMES = ("frames_in", "frames_out", "processed", "skipped", "buffering", "flagged", "resets",
-             "substituted", "tuples_ready", "tuples_done")
+             "substituted", "tuples_ready", "tuples_done", "verified", "unverified", "tracking", "global_steps")
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
@@ -72,6 +72,8 @@ class Counters:
         self.latency = LatencyStats()
         self.last_confidence = float("nan")
         self.last_input: float | None = None  # time.monotonic() of the last scan that arrived
+        self.last_mode = ""
+        self.last_inlier_ratio = float("nan")
 
     def add(self, name: str, n: int = 1) -> None:
         with self.lock:
@@ -81,13 +83,22 @@ class Counters:
         with self.lock:
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
-    def published(self, latency_s: float, confidence: float, flagged: bool, substituted: bool) -> None:
+    def published(self, latency_s: float, confidence: float, flagged: bool, substituted: bool,
+                  result=None) -> None:
+        """One published pose; ``result`` (a localizer Result) adds the map's counters: verified,
+        unverified, tracking, global steps (a scan with hypotheses), the mode and inlier ratio."""
         with self.lock:
             self.frames_out += 1
             self.latency.add(latency_s)
             self.last_confidence = float(confidence)
             self.flagged += int(flagged)
             self.substituted += int(substituted)
+            if result is not None and result.verified is not None:
+                self.verified += int(bool(result.verified))
+                self.unverified += int(not result.verified)
+                self.tracking += int(result.mode == "tracking")
+                self.global_steps += int(result.hypotheses is not None)
+                self.last_mode, self.last_inlier_ratio = result.mode, float(result.inlier_ratio)
 
     def stats(self) -> dict:
         """Counters, rejections by reason and latency percentiles (ms) as a dict."""
@@ -97,6 +108,8 @@ class Counters:
             out["latency_p50_ms"] = 1e3 * self.latency.percentile(50)
             out["latency_p95_ms"] = 1e3 * self.latency.percentile(95)
             out["last_confidence"] = self.last_confidence
+            out["last_mode"] = self.last_mode
+            out["last_inlier_ratio"] = self.last_inlier_ratio
         return out
 
     def status_line(self) -> str:
@@ -107,7 +120,10 @@ class Counters:
                 f"buffering {s['buffering']}, rejected {rej}{detail}, flagged {s['flagged']}, "
                 f"substituted {s['substituted']}, "
                 f"latency p50 {s['latency_p50_ms']:.0f} ms p95 {s['latency_p95_ms']:.0f} ms, "
-                f"last confidence {s['last_confidence']:.2f}")
+                f"last confidence {s['last_confidence']:.2f}"
+                + (f", verified {s['verified']}, unverified {s['unverified']}, tracking {s['tracking']}, "
+                   f"global steps {s['global_steps']}, last {s['last_mode']} (inlier ratio "
+                   f"{s['last_inlier_ratio']:.2f})" if s["last_mode"] else ""))
 
 
 def diagnostic_status(counters: Counters, last, topic: str, idle_s: float = 5.0) -> tuple[str, str, dict]:
@@ -123,6 +139,11 @@ def diagnostic_status(counters: Counters, last, topic: str, idle_s: float = 5.0)
         level, message = "warn", f"last scan skipped: {last.reason}"
     elif last is not None and last.kind == POSE and last.flags:
         level, message = "warn", f"last pose flagged: {', '.join(last.flags)}"
+    elif last is not None and last.kind == POSE and last.verified is False:
+        level, message = "warn", (f"last pose unverified (inlier ratio {last.inlier_ratio:.2f}): the model's "
+                                  "pose, not confirmed by the map")
+    elif last is not None and last.kind == POSE and last.verified:
+        level, message = "ok", f"{last.mode}: verified (inlier ratio {last.inlier_ratio:.2f})"
     elif last is not None and last.kind == BUFFERING:
         level, message = "ok", "filling the tuple buffer"
     else:

@@ -77,6 +77,7 @@ from bevdiffloc_core.localizer import (
     Localizer,
     Result,
     load_estimator,
+    load_verifier,
     stamp_ns_of,
     yaw_quaternion,
 )
@@ -120,7 +121,14 @@ class LocalizerNode(Node):
         else:
             self.checkpoint_path = self.params.checkpoint or "(estimator given in-process)"
         self.estimator = estimator
-        self.localizer = Localizer(estimator, self.params)
+        self.verifier = load_verifier(self.params, estimator, f"checkpoint {self.checkpoint_path}")
+        self.localizer = Localizer(estimator, self.params, self.verifier)
+        if self.verifier is None:
+            self.get_logger().info("map: none; publishing the model's poses, unverified")
+        else:
+            m = self.verifier.matcher
+            self.get_logger().info(f"map: {m.map.path} ({len(m.map):,} points, prepared in {m.build_seconds:.1f} s); "
+                                   f"tracking {'on' if self.params.tracking else 'off'}")
         self._log_parameters()
         if self.params.warmup:
             secs = self.localizer.warmup()
@@ -145,7 +153,7 @@ class LocalizerNode(Node):
         self._warn = RateLimiter(self.params.warn_period)
 
         from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import PoseWithCovarianceStamped
+        from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
         from sensor_msgs.msg import PointCloud2
         from std_srvs.srv import Trigger
 
@@ -159,6 +167,10 @@ class LocalizerNode(Node):
             PoseWithCovarianceStamped, self.params.initialpose_topic,
             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
+        self._pose_array_type = PoseArray
+        self.hypotheses_pub = self.create_publisher(PoseArray, "hypotheses", QoSProfile(depth=5))
+        self.verified_pub = self.create_publisher(PoseWithCovarianceStamped, "verified_pose",
+                                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         self._input_group = MutuallyExclusiveCallbackGroup()
         self.subscription = self.create_subscription(PointCloud2, self.params.input_topic, self._on_cloud,
                                                      qos_in, raw=True, callback_group=self._input_group)
@@ -335,13 +347,33 @@ class LocalizerNode(Node):
         msg.pose.covariance = [float(v) for v in outcome.covariance.reshape(-1)]
         return msg
 
+    def _hypotheses_message(self, outcome: Result):
+        """PoseArray of the hypotheses the global step registered (base frame, map frame, ranked)."""
+        from geometry_msgs.msg import Pose
+
+        msg = self._pose_array_type()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(outcome.stamp_ns, 1_000_000_000)
+        msg.header.frame_id = self.params.map_frame
+        poses = []
+        for x, y, yaw in outcome.hypotheses:
+            p = Pose()
+            p.position.x, p.position.y = float(x), float(y)
+            p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = yaw_quaternion(float(yaw))
+            poses.append(p)
+        msg.poses = poses
+        return msg
+
     def _publish(self, outcome: Result, arrival: float, request: _Request | None) -> None:
         msg = self._pose_message(outcome)
         self.pose_pub.publish(msg)
         if self.params.publish_initialpose or request is not None:
             self.initialpose_pub.publish(msg)
+        if outcome.verified:
+            self.verified_pub.publish(msg)
+        if outcome.hypotheses is not None:
+            self.hypotheses_pub.publish(self._hypotheses_message(outcome))
         self.counters.published(time.monotonic() - arrival, outcome.estimate.confidence, bool(outcome.flags),
-                                not outcome.exact_tuple)
+                                not outcome.exact_tuple, outcome)
         if request is not None:
             request.outcome = outcome
             self._request = None
@@ -354,13 +386,17 @@ class LocalizerNode(Node):
     def _on_relocalize(self, request, response):
         req = _Request(threading.Event())
         self._request = req
+        self.localizer.request_global()  # with a map: a global step, whatever the track says
         timeout = self.params.relocalize_timeout
         if req.done.wait(timeout):
             est = req.outcome.estimate
             response.success = True
             response.message = (f"relocalised with {req.outcome.num_samples} samples at stamp "
                                 f"{req.outcome.stamp_ns} ns: x={est.x:.2f} y={est.y:.2f} yaw={est.yaw:.3f} "
-                                f"confidence={est.confidence:.2f}; published on "
+                                f"confidence={est.confidence:.2f}"
+                                + ("" if req.outcome.verified is None else
+                                   f", {'verified' if req.outcome.verified else 'unverified'} by the map")
+                                + "; published on "
                                 f"{self.initialpose_pub.topic_name}")
         else:
             if self._request is req:

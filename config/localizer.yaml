@@ -37,3 +37,11 @@
     diagnostics_period: 1.0         # s between /diagnostics messages
     log_period: 10.0                # s between status log lines
     warn_period: 5.0                # s between repeated warnings of one kind
+    map: ""                         # point map (.map.npz) poses are verified against; "" = the checkpoint's map, none = model alone
+    tracking: true                  # track from the last verified pose; false = every tuple on its own
+    model_check_period: 1.0         # s between the model's global checks while tracking (0 = every scan)
+    verify_ratio: 0.9               # least share of scan points within 1 m of the map for a verified pose
+    early_accept_ratio: 0.95        # the global step stops at the first hypothesis this good
+    max_hypotheses: 8               # most hypotheses registered per global step
+    neighbour_hypotheses: 24        # feature-database neighbours tried as hypotheses
+    registration_covariance_scale: [30.0, 3.3]  # [xy, yaw] factors of the inverse-Hessian covariance, fitted on test_09..11

@@ -61,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     from bevdiffloc_core.bags import BagError
     from bevdiffloc_core.batch import BatchError, BatchOptions
     from bevdiffloc_core.checkpoint import CheckpointError
-    from bevdiffloc_core.localizer import Localizer, load_estimator
+    from bevdiffloc_core.localizer import load_localizer
+    from bevdiffloc_core.mapping import MapError
     from bevdiffloc_core.outputs import output_name, process_bag
     from bevdiffloc_core.params import ParamError, checkpoint_path, params_from_args
 
@@ -78,8 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     pose_topic = args.pose_topic or "/" + params.output_topic.lstrip("/")
     try:
         try:
-            localizer = Localizer(load_estimator(params), params)
-        except CheckpointError:
+            localizer = load_localizer(params)
+        except (CheckpointError, MapError):
             raise
         except (ValueError, RuntimeError) as exc:  # unknown or unavailable device
             raise BatchError(
@@ -92,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                 localizer, bag, args.out, options, points_topic=args.points_topic, pose_topic=pose_topic,
                 checkpoint=str(checkpoint), overwrite=args.overwrite, progress=not args.no_progress))
             print(summaries[-1].line())
-    except (BagError, BatchError, CheckpointError) as exc:
+    except (BagError, BatchError, CheckpointError, MapError) as exc:
         print(f"bag_to_poses: error: {exc}", file=sys.stderr)
         return 2
     scans = sum(s.scans for s in summaries)

@@ -114,6 +114,12 @@ def evaluate_bags(localizer, bags, *, options=None, every=1, progress=True, keep
             "index": np.array([r.index for r in rows]),
             "stamp": np.array([r.stamp_ns for r in rows], dtype=np.int64),
             "skipped": (len(reader) + every - 1) // every - len(rows),
+            # with a map: verified or not, the inlier ratio, the mode; the model's own pose (NaN where
+            # the model did not run for the scan, e.g. while tracking)
+            "verified": np.array([bool(r.verified) for r in rows]) if localizer.verifier is not None else None,
+            "ratio": np.array([r.inlier_ratio for r in rows]),
+            "mode": [r.mode for r in rows],
+            "model": np.stack([r.model_pose if r.model_pose is not None else np.full(3, np.nan) for r in rows]),
         }
         if keep_images:
             rec["images"] = [images[int(i)] for i in rec["index"]]
@@ -142,6 +148,47 @@ def retrieval_baseline(db_bags, queries: dict, bev, cache_dir, progress=True):
         q = np.stack([polar_descriptor(img, cfg) for img in rec["images"]])
         out[name] = index.query_batch(q)[0]
     return out
+
+
+def _map_stats(res: dict) -> dict:
+    """Per sequence and overall: share verified, share of verified poses that are right (SR's 2 m / 5 deg),
+    share tracked, and the share of frames inside their 95 % (x, y) ellipse and yaw interval."""
+    from .. import evaluate as ev
+
+    out, pooled = {}, {k: [] for k in ("ver", "ok", "track", "in_xy", "in_yaw")}
+    for name, rec in res.items():
+        e_t, e_y = ev.pose_errors(rec["pred"], rec["gt"])
+        ok = ev.success_mask(e_t, e_y)
+        in_xy = ev.inside_ellipse(rec["pred"], rec["gt"], rec["cov"])
+        in_yaw = np.radians(e_y) <= 1.959964 * np.sqrt(np.maximum(rec["cov"][:, 2, 2], 0.0))
+        parts = {"ver": rec["verified"], "ok": ok, "track": np.array([m == "tracking" for m in rec["mode"]]),
+                 "in_xy": in_xy, "in_yaw": in_yaw}
+        for k, v in parts.items():
+            pooled[k].append(v)
+        out[name] = _map_row(**parts)
+    out["overall"] = _map_row(**{k: np.concatenate(v) for k, v in pooled.items()})
+    return out
+
+
+def _map_row(ver, ok, track, in_xy, in_yaw) -> dict:
+    return {"frames": int(len(ok)), "verified": float(100 * ver.mean()),
+            "right_when_verified": float(100 * ok[ver].mean()) if ver.any() else float("nan"),
+            "wrong_verified": int((ver & ~ok).sum()), "tracking": float(100 * track.mean()),
+            "inside95_xy": float(100 * in_xy.mean()), "inside95_yaw": float(100 * in_yaw.mean())}
+
+
+def _map_section(res: dict, params) -> list[str]:
+    rows = _map_stats(res)
+    lines = ["## Verification against the map", "",
+             f"map {params.map or '(the checkpoint’s)'}, tracking {'on' if params.tracking else 'off'}, "
+             f"verified at inlier ratio >= {params.verify_ratio:g}", "",
+             "| sequence | frames | verified | right when verified | wrong verified | tracking | inside 95 % (x, y) "
+             "| inside 95 % (yaw) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, r in rows.items():
+        lines.append(f"| {name} | {r['frames']} | {r['verified']:.1f} % | {r['right_when_verified']:.2f} % | "
+                     f"{r['wrong_verified']} | {r['tracking']:.1f} % | {r['inside95_xy']:.1f} % | "
+                     f"{r['inside95_yaw']:.1f} % |")
+    return lines + [""]
 
 
 def _spacing_text(params) -> str:
@@ -201,7 +248,7 @@ def main(argv=None) -> int:
 def _run(args) -> int:
     from .. import evaluate as ev
     from ..batch import BatchOptions
-    from ..localizer import Localizer, load_estimator
+    from ..localizer import load_localizer
     from ..params import OFFLINE_PARAMS, checkpoint_path, params_from_args
 
     progress = not args.no_progress
@@ -210,13 +257,17 @@ def _run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    localizer = Localizer(load_estimator(params), params)
+    localizer = load_localizer(params)
     est = localizer.estimator
     res = evaluate_bags(localizer, args.bags, options=options, every=args.every, progress=progress,
                         keep_images=bool(args.retrieval_bags))
     t_model = time.perf_counter() - t0
     methods = {args.method_name: {}}
     preds = {args.method_name: {n: r["pred"] for n, r in res.items()}}
+    with_map = localizer.verifier is not None
+    model_name = "the model's pose alone (same run)"
+    if with_map and all(np.isfinite(r["model"]).all() for r in res.values()):
+        preds[model_name] = {n: r["model"] for n, r in res.items()}  # global mode: the model ran every scan
     if args.retrieval_bags:
         preds["Retrieval (nearest training frame)"] = retrieval_baseline(
             args.retrieval_bags, res, est.config.bev, args.cache_dir, progress
@@ -281,6 +332,9 @@ def _run(args) -> int:
     ]
     for method, per in methods.items():
         text += [f"## {method}: all metrics", "", ev.detail_table(per)]
+    if with_map:
+        text += _map_section(res, params)
+        summary["map"] = _map_stats(res)
     skipped = {n: int(r["skipped"]) for n, r in res.items()}
     text.append(
         f"Evaluated frames: {', '.join(f'{n} {methods[args.method_name][n].frames}' for n in seqs)}; "

@@ -56,13 +56,16 @@ def map_axes(ax, *positions, pad: float = 0.05, min_span_m: float = 20.0, nbins:
 
 
 def plot_trajectory(
-    path, gt, pred, e_t, e_y_deg, *, mode: str = "success", title: str = "", yaw_range_deg: float = 5.0
+    path, gt, pred, e_t, e_y_deg, *, mode: str = "success", title: str = "", yaw_range_deg: float = 5.0,
+    verified=None,
 ) -> Path:
     """Save a top-down trajectory figure as PNG.
 
     mode="success" (paper Fig. 3): predicted positions of successful frames red, failed ones black,
     ground truth as a grey line. mode="yaw" (Fig. 4): predicted positions coloured by e_y on a heat map
-    clipped to [0, yaw_range_deg]. The star marks the first frame. gt, pred: (N, 3) map-frame poses.
+    clipped to [0, yaw_range_deg]. ``verified`` (N,) bool (with mode="success"): poses the map verified
+    are drawn as filled dots (red right, black wrong), unverified ones as hollow orange circles, so the
+    two kinds stand apart at a glance. The star marks the first frame. gt, pred: (N, 3) map-frame poses.
     Axes framed by :func:`map_axes` around both; the legend sits below the axes, off the data, with
     every marker drawn at one size.
     """
@@ -75,7 +78,19 @@ def plot_trajectory(
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=110)
     ax.plot(gt[:, 0], gt[:, 1], color="0.75", lw=2.0, label="ground truth", zorder=1)
-    if mode == "success":
+    if mode == "success" and verified is not None:
+        ok = success_mask(e_t, e_y)
+        v = np.asarray(verified, dtype=bool)
+        if v.shape != ok.shape:
+            raise ValueError(f"plot_trajectory: verified must be ({len(ok)},), got {v.shape}")
+        ax.scatter(pred[v & ok, 0], pred[v & ok, 1], s=5, c="red", label=f"verified, success ({(v & ok).sum()})",
+                   zorder=3)
+        ax.scatter(pred[v & ~ok, 0], pred[v & ~ok, 1], s=12, c="black", marker="x",
+                   label=f"verified, failed ({(v & ~ok).sum()})", zorder=4)
+        ax.scatter(pred[~v, 0], pred[~v, 1], s=14, facecolors="none", edgecolors="darkorange", linewidths=0.8,
+                   label=f"unverified ({(~v).sum()}, {(~v & ok).sum()} of them right)", zorder=2)
+        caption = f"SR {100.0 * ok.mean():.1f} %, verified {100.0 * v.mean():.1f} %"
+    elif mode == "success":
         ok = success_mask(e_t, e_y)
         ax.scatter(pred[~ok, 0], pred[~ok, 1], s=5, c="black", label=f"failed ({(~ok).sum()})", zorder=2)
         ax.scatter(pred[ok, 0], pred[ok, 1], s=5, c="red", label=f"success ({ok.sum()})", zorder=3)
@@ -99,7 +114,8 @@ def plot_trajectory(
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(f"{title}  {caption}".strip())
-    legend = ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=4, fontsize=8, frameon=False)
+    legend = ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2 if verified is not None else 4,
+                       fontsize=8, frameon=False)
     for handle in legend.legend_handles:
         if hasattr(handle, "set_sizes"):  # scatter handles: one readable size, the star included
             handle.set_sizes([LEGEND_MARKER_SIZE])

@@ -47,8 +47,8 @@ class VerifierConfig:
 
     accept_ratio: float = 0.9
     early_accept_ratio: float = 0.95
-    max_hypotheses: int = 12
-    neighbours: int = 16
+    max_hypotheses: int = 8
+    neighbours: int = 24
     lateral_offsets: tuple[float, ...] = (3.0, -3.0, 6.0, -6.0)
     dedup_distance: float = 2.0
     dedup_yaw: float = math.radians(10.0)

@@ -1,0 +1,184 @@
+"""Map verification with the shipped model and its shipped map on real scans of a test drive
+(``bags/sample_test``: 150 scans of test_00, never part of the map): registration back from metres
+off, verified inside the map and not outside it, tracking through a kidnap, a wrong track caught,
+ground truth never read, and the measured success rates on the sample bag.
+
+Thresholds: the figures measured on the sample bag when the map was committed, minus 5 points.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
+from bevdiffloc_core.mapping import map_path_for
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "bags" / "sample_test"
+SHIPPED_MAP = map_path_for(DEFAULT_CHECKPOINT)
+# measured on the sample bag when the map was committed (docs/results/synth_small/map_report.md)
+TRACKING_SR_MEASURED = 100.0
+GLOBAL_SR_MEASURED = 93.3
+
+pytestmark = pytest.mark.skipif(not (DEFAULT_CHECKPOINT.is_file() and SHIPPED_MAP.is_file() and SAMPLE.is_dir()),
+                                reason="shipped model, map or sample bag missing")
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    """(estimator, verifier) of the shipped model and map, built once for the module."""
+    from bevdiffloc_core.localizer import load_estimator, load_verifier
+    from bevdiffloc_core.params import LocalizerParams
+
+    params = LocalizerParams(threads=1)
+    est = load_estimator(params)
+    return est, load_verifier(params, est)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    from bevdiffloc_core.bags import BagReader
+
+    with BagReader(SAMPLE) as reader:
+        return list(reader)
+
+
+def _localizer(shipped, **changes):
+    from bevdiffloc_core.localizer import Localizer
+    from bevdiffloc_core.params import LocalizerParams
+
+    est, ver = shipped
+    return Localizer(est, LocalizerParams(threads=1, **changes), ver)
+
+
+def _err(result) -> tuple[float, float]:
+    from bevdiffloc_core.geometry import angle_diff
+
+    return (float(np.hypot(*(result.pose[:2] - result.gt[:2]))),
+            abs(math.degrees(float(angle_diff(result.pose[2], result.gt[2])))))
+
+
+def test_a_real_scan_3m_off_registers_back_to_10cm(shipped, frames):
+    from bevdiffloc_core.geometry import se3_from_pose2d
+
+    _, ver = shipped
+    errors = []
+    for frame in frames[::25]:
+        T = np.asarray(frame.pose)
+        side = T[:3, :3] @ [0.0, 1.0, 0.0]  # the sensor's left
+        start = T.copy()
+        start[:3, 3] += 3.0 * side
+        start[:3, :3] = (se3_from_pose2d(0, 0, math.radians(3.0)) @ T)[:3, :3]
+        reg = ver.matcher.register(ver.matcher.prepare(frame.points), start)
+        errors.append(np.linalg.norm(reg.T[:2, 3] - T[:2, 3]))
+        assert reg.inlier_ratio >= ver.config.accept_ratio
+    # the scans are 0.4 m voxel centres and the map comes from other drives: a few cm of error remain
+    assert np.median(errors) < 0.1 and max(errors) < 0.25, errors
+
+
+def test_inside_the_map_verified_outside_not(shipped, frames):
+    from scenes import wall_scene
+
+    from bevdiffloc_core.geometry import pose2d_of
+
+    _, ver = shipped
+    frame = frames[20]
+    truth = pose2d_of(np.asarray(frame.pose))
+    inside = ver.global_step(ver.matcher.prepare(frame.points), [(truth, "model")])
+    assert inside.verified and inside.inlier_ratio > 0.95
+    # a scan of another place (random walls, never seen by the training drives) at the same pose
+    other = wall_scene(5, walls=40, extent=40, half_length=4, points=400, height=4).astype(np.float32)
+    outside = ver.global_step(ver.matcher.prepare(other), [(truth, "model")])
+    assert not outside.verified and outside.inlier_ratio < 0.6
+    # the real scan where the map has nothing (800 m off the town)
+    away = ver.global_step(ver.matcher.prepare(frame.points), [(truth + [800.0, 0.0, 0.0], "model")])
+    assert not away.verified
+
+
+def test_tracking_poses_the_sample_bag_verified(shipped, frames):
+    loc = _localizer(shipped, tracking=True)
+    rows = [r for r in (loc.feed(f) for f in frames) if r.ok]
+    assert len(rows) == 146
+    ok = [e_t < 2.0 and e_y < 5.0 for e_t, e_y in map(_err, rows)]
+    sr = 100.0 * np.mean(ok)
+    assert sr >= TRACKING_SR_MEASURED - 5.0, f"tracking SR {sr:.1f} %"
+    assert np.median([_err(r)[0] for r in rows]) < 0.15
+    modes = [r.mode for r in rows]
+    assert modes.count("tracking") > 100 and modes.count("global") >= 1  # the model ran to start the track
+    assert all(r.verified for r in rows if r.mode == "tracking")
+    assert all(ok_ for ok_, r in zip(ok, rows, strict=True) if r.verified)  # verified ones are right
+
+
+def test_global_mode_on_every_5th_tuple(shipped, frames):
+    from bevdiffloc_core.localizer import READY
+
+    loc = _localizer(shipped, tracking=False)
+    rows = []
+    for k, f in enumerate(frames):
+        out = loc.prepare(f)
+        if out.kind == READY and k % 5 == 0:
+            rows.append(loc.finish(out))
+    rows = [r for r in rows if r.ok]
+    assert len(rows) == 29  # scans 5, 10, ..., 145
+    ok = np.array([e_t < 2.0 and e_y < 5.0 for e_t, e_y in map(_err, rows)])
+    verified = np.array([r.verified for r in rows])
+    assert 100.0 * ok.mean() >= GLOBAL_SR_MEASURED - 5.0, f"global SR {100 * ok.mean():.1f} %"
+    assert ok[verified].all()  # nothing verified is wrong
+    assert all(r.hypotheses is not None and len(r.hypotheses) >= 1 for r in rows)
+    assert all(r.model_pose is not None for r in rows)
+    unverified = [r for r in rows if not r.verified]
+    assert all(np.allclose(r.pose, r.model_pose) for r in unverified)  # the model's pose, marked
+
+
+def test_tracking_recovers_after_a_kidnap(shipped, frames):
+    """The recording jumps 70 scans (about 60 m) ahead without a gap in the stamps."""
+    from dataclasses import replace
+
+    before, after = frames[:30], frames[100:]
+    stamps = [f.stamp_ns for f in frames]
+    spliced = before + [replace(f, stamp_ns=stamps[30 + k], index=30 + k) for k, f in enumerate(after)]
+    loc = _localizer(shipped, tracking=True)
+    rows = [loc.feed(f) for f in spliced]
+    assert rows[29].ok and rows[29].verified and _err(rows[29])[0] < 0.3
+    recovered = next(k for k, r in enumerate(rows[30:]) if r.ok and r.verified and _err(r)[0] < 0.3)
+    assert recovered <= 6, f"verified again only {recovered} scans after the kidnap"
+    assert not any(r.ok and r.verified and _err(r)[0] > 2.0 for r in rows)  # no wrong pose marked verified
+
+
+def test_a_wrong_track_one_lane_off_is_caught(shipped, frames):
+    loc = _localizer(shipped, tracking=True, model_check_period=1.0)
+    for f in frames[:20]:
+        r = loc.feed(f)
+    assert r.verified and r.mode == "tracking"
+    T = loc.tracker.T.copy()
+    T[:3, 3] += 3.5 * (T[:3, :3] @ [0.0, 1.0, 0.0])  # one lane to the left
+    loc.tracker.T = T
+    rows = [loc.feed(f) for f in frames[20:40]]
+    caught = next(k for k, r in enumerate(rows) if r.ok and r.verified and _err(r)[0] < 0.3)
+    assert caught <= 11, f"the wrong track survived {caught} scans"  # model check period 1 s = 10 scans
+    assert not any(r.ok and r.verified and _err(r)[0] > 2.0 for r in rows)
+
+
+def test_poses_do_not_read_the_ground_truth(shipped, frames, tmp_path):
+    """The same scans in a bag without the ground-truth topic give the same poses."""
+    from bevdiffloc_core.bags import BagReader, BagWriter, Frame
+
+    with BagWriter(tmp_path / "nogt", map_info={"map_frame": "map", "map_origin": [0.0, 0.0, 0.0]}) as w:
+        for f in frames[:40]:
+            w.write(Frame(stamp_ns=f.stamp_ns, points=f.points, pose=None, frame_id=f.frame_id))
+    with BagReader(tmp_path / "nogt") as reader:
+        assert len(reader.ground_truth_stamps) == 0
+        loc = _localizer(shipped)
+        blind = [loc.feed(f) for f in reader]
+    loc = _localizer(shipped)
+    seen = [loc.feed(f) for f in frames[:40]]
+    assert [r.kind for r in blind] == [r.kind for r in seen]
+    posed = [(a, b) for a, b in zip(blind, seen, strict=True) if a.ok]
+    assert len(posed) == 36
+    for a, b in posed:
+        np.testing.assert_array_equal(a.pose, b.pose)
+        assert a.verified == b.verified and a.inlier_ratio == b.inlier_ratio and a.gt is None
