@@ -248,14 +248,14 @@ def main(argv: list[str] | None = None) -> int:
                     domain = 1 + (os.getpid() + 7 * n + len(rows)) % 100
                     try:
                         rows.append(_run_case(preset, precision, threads, ckpt, clouds, args, domain,
-                                              tmp / f"{preset}_{precision}_{threads}_{pipe}_{len(rows)}.log", pipe,
-                                              map_, tracking))
+                                              tmp / f"{preset}_{precision}_{threads}_{pipe}_{len(rows)}.log",
+                                              pipe, map_, tracking))
                     except RuntimeError as exc:
                         print(f"{preset}/{precision}/{threads}: {exc}", file=sys.stderr)
                         return 1
                     print(rows[-1], flush=True)
-    keys = ["preset", "precision", "threads", "pipelined", "map", "tracking", "saturated_hz", "saturated_out", "closed_loop_hz",
-            "node_p50_ms", "node_p95_ms", "e2e_p50_ms"] + [
+    keys = ["preset", "precision", "threads", "pipelined", "map", "tracking", "saturated_hz", "saturated_out",
+            "closed_loop_hz", "node_p50_ms", "node_p95_ms", "e2e_p50_ms"] + [
         f"open_{r:g}hz" for r in args.rate]
     print("\n| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
     for r in rows:

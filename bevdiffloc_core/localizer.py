@@ -42,15 +42,16 @@ from typing import Any
 import numpy as np
 
 from bevdiffloc_core.geometry import euler_to_matrix, inv_se3, pose2d_of, se3, se3_from_pose2d, wrap_angle
-from bevdiffloc_core.params import LocalizerParams, checkpoint_path
 from bevdiffloc_core.mapping.verifier import Tracker, VerifierConfig
+from bevdiffloc_core.params import LocalizerParams, checkpoint_path
 from bevdiffloc_core.tuples import ADDED, TupleBuffer
 
 __all__ = [
     "POSE", "READY", "BUFFERING", "REJECTED", "REASONS", "INPUT_REASONS",
     "BAD_CLOUD", "TOO_MANY_POINTS", "EMPTY_CLOUD", "ALL_NON_FINITE", "TOO_FEW_POINTS", "NO_TUPLE_YET",
     "TUPLE_FRAME_INVALID", "ESTIMATOR_ERROR", "NON_FINITE_POSE", "INTERNAL_ERROR",
-    "Result", "Localizer", "load_estimator", "load_localizer", "load_verifier", "map_file", "verifier_config", "covariance6", "sensor_to_base", "yaw_quaternion", "stamp_ns_of",
+    "Result", "Localizer", "load_estimator", "load_localizer", "load_verifier", "map_file", "verifier_config",
+    "covariance6", "sensor_to_base", "yaw_quaternion", "stamp_ns_of",
 ]
 
 POSE, READY, BUFFERING, REJECTED = "pose", "ready", "buffering", "rejected"
@@ -143,8 +144,11 @@ def verifier_config(params: LocalizerParams, base: VerifierConfig | None = None)
     return replace(base or VerifierConfig(), accept_ratio=params.verify_ratio,
                    early_accept_ratio=max(params.early_accept_ratio, params.verify_ratio),
                    max_hypotheses=params.max_hypotheses, neighbours=params.neighbour_hypotheses,
+                   turn_neighbours=params.turn_hypotheses,
                    cov_scale_xy=params.registration_covariance_scale[0],
-                   cov_scale_yaw=params.registration_covariance_scale[1])
+                   cov_scale_yaw=params.registration_covariance_scale[1],
+                   cov_floor_xy=params.registration_covariance_floor[0],
+                   cov_floor_yaw=params.registration_covariance_floor[1])
 
 
 def load_verifier(params: LocalizerParams, estimator, checkpoint_name: str = "the checkpoint"):
@@ -169,10 +173,11 @@ def load_verifier(params: LocalizerParams, estimator, checkpoint_name: str = "th
 
 
 def load_localizer(params: LocalizerParams) -> Localizer:
-    """The Localizer of ``params``: its estimator (:func:`load_estimator`) and its map (:func:`load_verifier`).
-    Raises CheckpointError / MapError naming the file and the fix."""
+    """The Localizer of ``params``: its estimator (:func:`load_estimator`) and its map
+    (:func:`load_verifier`). Raises CheckpointError / MapError naming the file and the fix."""
     est = load_estimator(params)
-    return Localizer(est, params, load_verifier(params, est, f"checkpoint {checkpoint_path(params.checkpoint)}"))
+    name = f"checkpoint {checkpoint_path(params.checkpoint)}"
+    return Localizer(est, params, load_verifier(params, est, name))
 
 
 def map_file(params: LocalizerParams):
@@ -487,10 +492,13 @@ class Localizer:
         if est is not None and not isinstance(est, ValueError):
             scan = getattr(out, "scan", None) or v.matcher.prepare(out.cloud)
             out.scan = scan
-            neighbours = None
-            if self._database is not None and cfg.neighbours and feature is not None:
-                neighbours = self._database.neighbours(feature, cfg.neighbours)[0]
-            glob = v.global_step(scan, hypotheses_of(est, neighbours, cfg))
+            hyps = hypotheses_of(est, self._neighbours(feature, out.cloud, cfg), cfg)
+            limit = None
+            if tracked is not None and tracked.verified and not self._force_global:  # the model check
+                hyps = [(h, src) for h, src in hyps
+                        if np.hypot(*(h[:2] - tracked.T[:2, 3])) > cfg.dedup_distance]
+                limit = cfg.check_hypotheses
+            glob = v.global_step(scan, hyps, limit=limit)
             self.tracker.checked(out.stamp_ns)
             if glob is not None:
                 out.hypotheses = np.array([self._to_base(h)[0] for h in glob.hypotheses]).reshape(-1, 3)
@@ -506,7 +514,8 @@ class Localizer:
             chosen, mode = None, "unverified"
         if chosen is None:  # the model's pose and covariance, marked unverified
             self.tracker.reset()
-            best = max((r for r in (glob, tracked) if r is not None), key=lambda r: r.inlier_ratio, default=None)
+            best = max((r for r in (glob, tracked) if r is not None), key=lambda r: r.inlier_ratio,
+                       default=None)
             if est is None:  # only the track ran and the model is not available: no pose
                 out.kind, out.reason, out.detail = BUFFERING, NO_TUPLE_YET, "track lost and no full tuple yet"
                 return out
@@ -526,16 +535,38 @@ class Localizer:
 
         x, y, yaw = (float(a) for a in chosen.pose)
         in_bounds = bool(self.estimator.in_bounds(x, y)) if hasattr(self.estimator, "in_bounds") else True
-        reg_est = PoseEstimate(x=x, y=y, yaw=yaw, covariance=chosen.cov3, confidence=float(chosen.inlier_ratio),
-                               samples=np.zeros((0, 3)), in_bounds=in_bounds)
+        reg_est = PoseEstimate(x=x, y=y, yaw=yaw, covariance=chosen.cov3,
+                               confidence=float(chosen.inlier_ratio), samples=np.zeros((0, 3)),
+                               in_bounds=in_bounds)
         pose, cov_b = sensor_to_base(x, y, yaw, chosen.cov3, self._T_sensor_base)
         flags = () if in_bounds else ("out_of_bounds",)
-        cov6 = covariance6(cov_b * self.params.flag_covariance_scale if flags else cov_b, self.params.unknown_variance)
+        scale = self.params.flag_covariance_scale if flags else 1.0
+        cov6 = covariance6(cov_b * scale, self.params.unknown_variance)
         out.features = None
         out.kind, out.reason, out.estimate = POSE, None, reg_est
         out.pose, out.cov3, out.covariance, out.flags = pose, cov_b, cov6, flags
-        out.verified, out.inlier_ratio, out.mode, out.source = True, float(chosen.inlier_ratio), mode, chosen.source
+        out.verified, out.inlier_ratio = True, float(chosen.inlier_ratio)
+        out.mode, out.source = mode, chosen.source
         return out
+
+    def _neighbours(self, feature, points, cfg) -> np.ndarray | None:
+        """Database neighbours of the newest scan as sensor poses (K, 3): the ``cfg.neighbours`` nearest
+        to its feature, then, for each exact 90-degree turn k = 1..3 of its BEV image (``cfg.turn_neighbours``
+        > 0), the nearest entries of the turned image's feature with k * 90 degrees added to their yaw: a
+        heading that no training view had is then found from the views of the same place at another one."""
+        db = self._database
+        if db is None or feature is None or not cfg.neighbours:
+            return None
+        poses = [db.neighbours(feature, cfg.neighbours)[0]]
+        if cfg.turn_neighbours and points is not None and hasattr(self.estimator, "encode_images"):
+            image = self.estimator.bev(points)
+            turned = self.estimator.encode_images(np.stack([np.rot90(image, k).copy() for k in (1, 2, 3)]))
+            _, idx = db.query(turned, cfg.turn_neighbours)
+            for k in (1, 2, 3):
+                p = db.poses[idx[k - 1]].copy()
+                p[:, 2] = wrap_angle(p[:, 2] + k * math.pi / 2)
+                poses.append(p)
+        return np.concatenate(poses)
 
     def _to_base(self, pose3) -> tuple[np.ndarray, np.ndarray]:
         x, y, yaw = (float(v) for v in pose3)

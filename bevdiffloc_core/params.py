@@ -89,8 +89,12 @@ class LocalizerParams:
     within 1 m of the map. early_accept_ratio: the global step stops at the first hypothesis with
     this ratio. max_hypotheses: most hypotheses registered per global step.
     neighbour_hypotheses: nearest feature-database entries added as hypotheses (0 = none).
+    turn_hypotheses: nearest entries of each of the scan's three 90-degree turns, their yaw turned back
+    (0 = none; each turn costs one more encoder pass per global step).
     registration_covariance_scale: [xy, yaw] factors of the registration's covariance (the inverse
-    Hessian), fitted on validation drives.
+    Hessian); registration_covariance_floor: [xy (m), yaw (rad)] standard deviations added to it
+    (the error the map's voxels leave whatever the Hessian says). Both fitted on validation drives
+    (``python -m tools.map_eval BAGS --fit``) so that about 95 % of the errors lie in the 95 % region.
     """
 
     checkpoint: str = ""
@@ -131,7 +135,9 @@ class LocalizerParams:
     early_accept_ratio: float = 0.95
     max_hypotheses: int = 8
     neighbour_hypotheses: int = 24
+    turn_hypotheses: int = 24
     registration_covariance_scale: list[float] = field(default_factory=lambda: [30.0, 3.3])
+    registration_covariance_floor: list[float] = field(default_factory=lambda: [0.05, 0.0017])
 
     @classmethod
     def names(cls) -> list[str]:
@@ -191,7 +197,8 @@ class LocalizerParams:
         need(isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")
                                                or self.device == "mps"),
              "device", "must be 'cpu', 'cuda', 'cuda:N' or 'mps'")
-        need(isinstance(self.map, str), "map", "must be a path string ('' = the checkpoint's map, none = no map)")
+        need(isinstance(self.map, str), "map",
+             "must be a path string ('' = the checkpoint's map, none = no map)")
         need(isinstance(self.tracking, bool), "tracking", "must be true or false")
         need(_finite(self.model_check_period) and self.model_check_period >= 0, "model_check_period",
              "must be a finite number >= 0 (seconds; 0 = every scan)")
@@ -199,11 +206,14 @@ class LocalizerParams:
             need(_finite(getattr(self, name)) and 0 < getattr(self, name) <= 1, name, "must be in (0, 1]")
         need(isinstance(self.max_hypotheses, int) and not isinstance(self.max_hypotheses, bool)
              and self.max_hypotheses >= 1, "max_hypotheses", "must be an integer >= 1")
-        need(isinstance(self.neighbour_hypotheses, int) and not isinstance(self.neighbour_hypotheses, bool)
-             and self.neighbour_hypotheses >= 0, "neighbour_hypotheses", "must be an integer >= 0")
-        scale = list(self.registration_covariance_scale)
-        need(len(scale) == 2 and all(_finite(v) and v > 0 for v in scale), "registration_covariance_scale",
-             "must be 2 numbers > 0 [xy, yaw]")
+        for name in ("neighbour_hypotheses", "turn_hypotheses"):
+            value = getattr(self, name)
+            need(isinstance(value, int) and not isinstance(value, bool) and value >= 0, name,
+                 "must be an integer >= 0")
+        for name in ("registration_covariance_scale", "registration_covariance_floor"):
+            vals = list(getattr(self, name))
+            need(len(vals) == 2 and all(_finite(v) and v > 0 for v in vals), name,
+                 "must be 2 numbers > 0 [xy, yaw]")
         ext = list(self.base_to_sensor)
         need(len(ext) == 6 and all(_finite(v) for v in ext), "base_to_sensor",
              "must be 6 finite numbers [x, y, z, roll, pitch, yaw] (metres, radians)")
@@ -214,8 +224,8 @@ def _finite(v) -> bool:
 
 
 #: Parameters that cannot change while the node runs (the model, device, topics and QoS are set up once).
-READ_ONLY = frozenset({"checkpoint", "map", "input_topic", "output_topic", "device", "threads", "precision", "qos",
-                       "initialpose_topic", "warmup", "pipelined", "diagnostics_period", "log_period"})
+READ_ONLY = frozenset({"checkpoint", "map", "input_topic", "output_topic", "device", "threads", "precision",
+                       "qos", "initialpose_topic", "warmup", "pipelined", "diagnostics_period", "log_period"})
 
 #: One-line descriptions (ROS parameter descriptors, `ros2 param describe`).
 DESCRIPTIONS = {
@@ -257,7 +267,9 @@ DESCRIPTIONS = {
     "early_accept_ratio": "the global step stops at the first hypothesis with this inlier ratio",
     "max_hypotheses": "most hypotheses registered per global step (>= 1)",
     "neighbour_hypotheses": "feature-database neighbours tried as hypotheses (0 = none)",
+    "turn_hypotheses": "neighbours of each 90-degree turn of the scan tried as hypotheses (0 = none)",
     "registration_covariance_scale": "[xy, yaw] factors of the registration covariance (fitted)",
+    "registration_covariance_floor": "[xy m, yaw rad] standard deviations added to it (fitted)",
 }
 
 
@@ -268,7 +280,8 @@ OFFLINE_PARAMS = ("checkpoint", "map_frame", "steps", "num_samples", "tuple_spac
                   "min_points", "max_points", "base_to_sensor", "confidence_threshold",
                   "flag_covariance_scale", "unknown_variance", "map", "tracking", "model_check_period",
                   "verify_ratio", "early_accept_ratio", "max_hypotheses", "neighbour_hypotheses",
-                  "registration_covariance_scale")
+                  "turn_hypotheses",
+                  "registration_covariance_scale", "registration_covariance_floor")
 
 
 def checkpoint_path(checkpoint: str | Path | None) -> Path:

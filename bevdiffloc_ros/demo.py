@@ -341,7 +341,8 @@ def main(argv: list[str] | None = None) -> int:
         if "verified" in live:
             off_ver = sum(1 for v in off.values() if v[4])
             lines.append(f"verified by the map: live {live['verified']:.1f} % of the posed scans "
-                         f"({live['right_when_verified']:.1f} % of them right), offline {100 * off_ver / max(1, len(off)):.1f} %")
+                         f"({live['right_when_verified']:.1f} % of them right), "
+                         f"offline {100 * off_ver / max(1, len(off)):.1f} %")
     print("\n".join(lines))
     if "trajectory_png" in result:
         print(f"trajectory: {result['trajectory_png']}")

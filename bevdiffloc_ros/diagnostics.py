@@ -62,7 +62,8 @@ class Counters:
     timers update and read them)."""
 
     NAMES = ("frames_in", "frames_out", "processed", "skipped", "buffering", "flagged", "resets",
-             "substituted", "tuples_ready", "tuples_done", "verified", "unverified", "tracking", "global_steps")
+             "substituted", "tuples_ready", "tuples_done", "verified", "unverified", "tracking",
+             "global_steps")
 
     def __init__(self) -> None:
         self.lock = threading.Lock()

@@ -18,7 +18,8 @@ heap (torch, rclpy, the model: about 200,000 objects) is moved out of the garbag
 reach (``gc.freeze``); a full collection over it took 94-195 ms, long enough to stall a scan.
 
 Threads: the subscription only stores the message (raw bytes, not even deserialised) in a queue
-of at most ``MAX_PENDING`` (2) scans and wakes a worker thread; the worker decodes, encodes and
+of at most ``MAX_PENDING`` (2) scans (``MAX_PENDING_TRACKING``, 8, while tracking against a map, where a
+scan is cheap and only the model check is long) and wakes a worker thread; the worker decodes, encodes and
 localises them in stamp order. Two slots absorb delivery jitter (two scans arriving within one
 inference time) without losing either; when inference is slower than the input for longer, the
 oldest unprocessed scan is dropped (``skipped``, never decoded or encoded): the queue never grows.
@@ -90,6 +91,10 @@ __all__ = ["LocalizerNode", "main"]
 
 NODE_NAME = "localizer"
 MAX_PENDING = 2  # scans waiting for the worker; more: the oldest is skipped
+# While tracking against a map a scan takes a few tens of ms, and the model check (about once a second)
+# a few hundred: a deeper queue carries the scans that arrive during a check instead of skipping them,
+# and drains within a few scans after it (at 20 Hz, 8 scans are 0.4 s).
+MAX_PENDING_TRACKING = 8
 
 
 @dataclass
@@ -127,7 +132,8 @@ class LocalizerNode(Node):
             self.get_logger().info("map: none; publishing the model's poses, unverified")
         else:
             m = self.verifier.matcher
-            self.get_logger().info(f"map: {m.map.path} ({len(m.map):,} points, prepared in {m.build_seconds:.1f} s); "
+            self.get_logger().info(f"map: {m.map.path} ({len(m.map):,} points, prepared in "
+                                   f"{m.build_seconds:.1f} s); "
                                    f"tracking {'on' if self.params.tracking else 'off'}")
         self._log_parameters()
         if self.params.warmup:
@@ -169,8 +175,8 @@ class LocalizerNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
         self._pose_array_type = PoseArray
         self.hypotheses_pub = self.create_publisher(PoseArray, "hypotheses", QoSProfile(depth=5))
-        self.verified_pub = self.create_publisher(PoseWithCovarianceStamped, "verified_pose",
-                                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        reliable10 = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.verified_pub = self.create_publisher(PoseWithCovarianceStamped, "verified_pose", reliable10)
         self._input_group = MutuallyExclusiveCallbackGroup()
         self.subscription = self.create_subscription(PointCloud2, self.params.input_topic, self._on_cloud,
                                                      qos_in, raw=True, callback_group=self._input_group)
@@ -227,7 +233,7 @@ class LocalizerNode(Node):
             index = c.frames_in  # the scan's position in the stream (tuple_spacing_frames)
             c.frames_in += 1
             c.last_input = now
-            if len(self._pending) >= MAX_PENDING:
+            if len(self._pending) >= (MAX_PENDING_TRACKING if self.localizer.sequential else MAX_PENDING):
                 self._pending.popleft()
                 c.skipped += 1
             self._pending.append((raw, now, index))

@@ -44,4 +44,6 @@
     early_accept_ratio: 0.95        # the global step stops at the first hypothesis this good
     max_hypotheses: 8               # most hypotheses registered per global step
     neighbour_hypotheses: 24        # feature-database neighbours tried as hypotheses
+    turn_hypotheses: 24             # neighbours of each 90-degree turn of the scan, yaw turned back
     registration_covariance_scale: [30.0, 3.3]  # [xy, yaw] factors of the inverse-Hessian covariance, fitted on test_09..11
+    registration_covariance_floor: [0.05, 0.0017]  # [xy m, yaw rad] standard deviations added to it, fitted likewise

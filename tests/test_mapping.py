@@ -21,11 +21,13 @@ def _moving_car_bag(path, frames: int = 12):
     rng = np.random.default_rng(0)
     box = rng.uniform([-1, -0.8, 0], [1, 0.8, 1.5], (300, 3))
     T = se3_from_pose2d(0.0, 0.0, 0.0, 1.0)
-    with BagWriter(path, map_info={"map_frame": "map", "dataset": "unit", "map_origin": [5.0, 6.0, 0.0]}) as w:
+    with BagWriter(path, map_info={"map_frame": "map", "dataset": "unit",
+                                   "map_origin": [5.0, 6.0, 0.0]}) as w:
         for k in range(frames):
             car = box + [k * 2.5 - 15.0, 20.0, 0.0]  # the car's lane, far from the walls (|y| <= 15)
             pts = np.concatenate([world, car]) - T[:3, 3]
-            w.write(Frame(stamp_ns=10**9 + k * 10**8, points=pts.astype(np.float32), pose=T, frame_id="lidar"))
+            w.write(Frame(stamp_ns=10**9 + k * 10**8, points=pts.astype(np.float32), pose=T,
+                          frame_id="lidar"))
     return path
 
 
@@ -159,4 +161,51 @@ def test_load_verifier_default_named_and_none(tmp_path):
     v = load_verifier(LocalizerParams(checkpoint=str(ckpt)), est)
     assert v is not None and len(v.matcher.map) == 2000
     with pytest.raises(MapError, match="does not belong"):
-        load_verifier(LocalizerParams(checkpoint=str(ckpt)), SimpleNamespace(map_info={"map_origin": [900.0, 0, 0]}))
+        load_verifier(LocalizerParams(checkpoint=str(ckpt)),
+                      SimpleNamespace(map_info={"map_origin": [900.0, 0, 0]}))
+
+
+def _static_points_in_world(bag) -> np.ndarray:
+    from bevdiffloc_core.bags import BagReader
+
+    with BagReader(bag) as r:
+        return np.concatenate([f.points.astype(np.float64) @ f.pose[:3, :3].T + f.pose[:3, 3] for f in r])
+
+
+def test_maps_of_converted_oxford_and_nclt_bags(tmp_path):
+    """The converters' bags (their map frames, z-up sensor frames and ground truth) make maps whose
+    points are the world points the scans saw, with the converters' map origin."""
+    from scipy.spatial import cKDTree
+    from test_nclt import U0, _gt_line, _records, _session
+    from test_oxford import HEADER, ZERO, _ins_row, _write_bin
+
+    from bevdiffloc_core.cli import convert_nclt, convert_oxford
+
+    rng = np.random.default_rng(4)
+    wall = np.column_stack([np.full(300, 12.0), rng.uniform(-8, 8, 300), rng.uniform(-3, 1, 300)])  # FRD
+    # Oxford: 4 scans 0.2 m apart while driving north, the wall ahead
+    root = tmp_path / "2019-01-11-14-02-26-radar-oxford-10k"
+    (root / "velodyne_left").mkdir(parents=True)
+    (root / "gps").mkdir()
+    t0 = 1547215346000000
+    stamps = [t0 + 100_000 * k for k in range(1, 5)]
+    for k, t in enumerate(stamps):
+        _write_bin(root / "velodyne_left" / f"{t}.bin", wall - [0.2 * (k + 1), 0, 0], np.zeros(300))
+    (root / "velodyne_left.timestamps").write_text("".join(f"{t} 1\n" for t in stamps))
+    rows = [_ins_row(t0 + 20_000 * k, 0.04 * k, 0.0, 0.0, 0, 0, 0.0) for k in range(40)]
+    (root / "gps" / "ins.csv").write_text(HEADER + "".join(rows))
+    argv = [str(root), str(tmp_path / "oxford"), "--origin", "619990", "5735000", "0"]
+    for name in ("ins", "velodyne_left"):
+        argv += ["--extrinsic", name, *ZERO]
+    assert convert_oxford.main(argv) == 0
+    # NCLT: 3 scans of the same wall, standing still
+    gt = [_gt_line(U0, 5.0, 5.0, 0.0, 0, 0, 0), _gt_line(U0 + 400_000, 5.0, 5.0, 0.0, 0, 0, 0)]
+    records = _records([tuple(p) for p in wall])
+    session = _session(tmp_path, {U0 + 1000 * k: records for k in range(1, 4)}, gt)
+    assert convert_nclt.main([str(session), str(tmp_path / "nclt")]) == 0
+    cases = ((tmp_path / "oxford", [619990.0, 5735000.0, 0.0]), (tmp_path / "nclt", [0.0, 0.0, 0.0]))
+    for bag, origin in cases:
+        m = build_map([bag], voxel=0.4, min_hits=2, progress=False)
+        assert m.info["map_origin"] == origin and len(m) > 50
+        d, _ = cKDTree(_static_points_in_world(bag)).query(m.points.astype(np.float64))
+        assert d.max() < 0.4  # every map point is a mean of world points of its voxel

@@ -24,8 +24,9 @@ SHIPPED_MAP = map_path_for(DEFAULT_CHECKPOINT)
 TRACKING_SR_MEASURED = 100.0
 GLOBAL_SR_MEASURED = 93.3
 
-pytestmark = pytest.mark.skipif(not (DEFAULT_CHECKPOINT.is_file() and SHIPPED_MAP.is_file() and SAMPLE.is_dir()),
-                                reason="shipped model, map or sample bag missing")
+pytestmark = pytest.mark.skipif(
+    not (DEFAULT_CHECKPOINT.is_file() and SHIPPED_MAP.is_file() and SAMPLE.is_dir()),
+    reason="shipped model, map or sample bag missing")
 
 
 @pytest.fixture(scope="module")
@@ -182,3 +183,70 @@ def test_poses_do_not_read_the_ground_truth(shipped, frames, tmp_path):
     for a, b in posed:
         np.testing.assert_array_equal(a.pose, b.pose)
         assert a.verified == b.verified and a.inlier_ratio == b.inlier_ratio and a.gt is None
+
+
+def test_turned_neighbours_find_a_heading_no_training_view_had(shipped, frames):
+    """A real scan turned by 90 degrees (the vehicle facing a way no training drive faced there): the
+    neighbours of the scan's turned images, their yaw turned back, hold its pose."""
+    from bevdiffloc_core.geometry import angle_diff, pose2d_of
+    from bevdiffloc_core.localizer import Localizer
+    from bevdiffloc_core.mapping.verifier import VerifierConfig
+    from bevdiffloc_core.params import LocalizerParams
+
+    est, ver = shipped
+    loc = Localizer(est, LocalizerParams(threads=1), ver)
+
+    def near(poses, truth) -> bool:
+        return any(np.hypot(*(p[:2] - truth[:2])) < 4.0 and abs(angle_diff(p[2], truth[2])) < math.radians(10)
+                   for p in poses)
+
+    found_plain = found_turned = 0
+    for frame in frames[::30]:
+        c, s = math.cos(-math.pi / 2), math.sin(-math.pi / 2)
+        pts = frame.points @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float32).T
+        truth = pose2d_of(np.asarray(frame.pose))
+        truth[2] += math.pi / 2  # the sensor turned left by 90 degrees sees the world turned right
+        feature = est.encode(pts)
+        plain = loc._neighbours(feature, pts, VerifierConfig(neighbours=24, turn_neighbours=0))
+        turned = loc._neighbours(feature, pts, VerifierConfig(neighbours=24, turn_neighbours=24))
+        assert len(plain) == 24 and len(turned) == 96
+        np.testing.assert_array_equal(turned[:24], plain)  # the plain neighbours come first
+        found_plain += near(plain, truth)
+        found_turned += near(turned, truth)
+    assert found_turned >= 3 and found_turned > found_plain, (found_plain, found_turned)
+
+
+def test_tracker_predicts_with_the_last_motion_scaled_to_the_time_step():
+    from bevdiffloc_core.geometry import se3_from_pose2d
+    from bevdiffloc_core.mapping.verifier import Tracker
+
+    tr = Tracker(check_period_s=1.0)
+    assert tr.predict(0) is None and not tr.active and tr.check_due(0)
+    tr.update(se3_from_pose2d(0.0, 0.0, 0.0), 0)
+    np.testing.assert_allclose(tr.predict(100_000_000), se3_from_pose2d(0.0, 0.0, 0.0))  # no motion yet
+    tr.update(se3_from_pose2d(1.0, 0.0, 0.1), 100_000_000)
+    step = se3_from_pose2d(1.0, 0.0, 0.1)
+    np.testing.assert_allclose(tr.predict(200_000_000), step @ step, atol=1e-12)
+    half = tr.predict(150_000_000)  # half a step: half the translation, half the turn
+    np.testing.assert_allclose(half, step @ se3_from_pose2d(0.5, 0.0, 0.05), atol=1e-12)
+    tr.checked(100_000_000)
+    assert not tr.check_due(900_000_000) and tr.check_due(1_100_000_000)
+    tr.reset()
+    assert not tr.active
+
+
+def test_hypotheses_in_order_deduplicated():
+    from types import SimpleNamespace
+
+    from bevdiffloc_core.mapping.verifier import VerifierConfig, hypotheses_of
+
+    samples = np.array([[0.0, 0.0, 0.0]] * 6 + [[50.0, 0.0, 1.0]] * 2)
+    est = SimpleNamespace(pose=np.zeros(3), samples=samples)
+    neighbours = np.array([[0.5, 0.5, 0.05], [100.0, 0.0, 0.0], [0.0, 0.0, math.pi]])
+    hyps = hypotheses_of(est, neighbours, VerifierConfig(lateral_offsets=(3.0, -3.0)))
+    sources = [s for _, s in hyps]
+    assert sources == ["model", "lateral", "lateral", "cluster", "neighbour", "neighbour"]
+    np.testing.assert_allclose(hyps[1][0], [0.0, 3.0, 0.0], atol=1e-12)  # left of a pose facing +x
+    np.testing.assert_allclose(hyps[3][0], [50.0, 0.0, 1.0])  # the second cluster's centre
+    assert [tuple(h) for h, s in hyps if s == "neighbour"] == [(100.0, 0.0, 0.0), (0.0, 0.0, math.pi)]
+    assert hypotheses_of(None, None, VerifierConfig()) == []

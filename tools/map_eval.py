@@ -55,7 +55,8 @@ def run_bag(localizer, bag, global_every: int = 0, progress: bool = True) -> lis
             row = {"bag": Path(bag).name, "index": res.index, "e_x": e[0], "e_y": e[1], "e_yaw": e[2],
                    "cov_xx": res.cov3[0, 0], "cov_xy": res.cov3[0, 1], "cov_yy": res.cov3[1, 1],
                    "cov_yawyaw": res.cov3[2, 2], "verified": bool(res.verified), "ratio": res.inlier_ratio,
-                   "mode": res.mode, "model_e_t": np.nan if m is None else float(np.hypot(*(m[:2] - res.gt[:2]))),
+                   "mode": res.mode,
+                   "model_e_t": np.nan if m is None else float(np.hypot(*(m[:2] - res.gt[:2]))),
                    "model_e_yaw": np.nan if m is None else float(angle_diff(m[2], res.gt[2])),
                    "ms": 1e3 * sum(v for k2, v in res.timings.items() if k2 != "check")}
             rows.append(row)
@@ -67,7 +68,8 @@ def _cols(rows, *names):
 
 
 def _d2(rows) -> tuple[np.ndarray, np.ndarray]:
-    ex, ey, eyaw, a, b, d, vyaw = _cols(rows, "e_x", "e_y", "e_yaw", "cov_xx", "cov_xy", "cov_yy", "cov_yawyaw")
+    ex, ey, eyaw, a, b, d, vyaw = _cols(rows, "e_x", "e_y", "e_yaw", "cov_xx", "cov_xy", "cov_yy",
+                                        "cov_yawyaw")
     det = a * d - b * b
     return (d * ex ** 2 - 2 * b * ex * ey + a * ey ** 2) / det, eyaw ** 2 / vyaw
 
@@ -92,7 +94,8 @@ def summary(rows) -> dict:
             "median_y": float(np.median(e_y)), "verified": 100 * ver.mean(),
             "right_verified": 100 * ok[ver].mean() if ver.any() else float("nan"),
             "wrong_verified": int((ver & ~ok).sum()),
-            "inside_xy": 100 * float(np.mean(d2 <= CHI2_2D_95)), "inside_yaw": 100 * float(np.mean(y2 <= CHI2_1D_95)),
+            "inside_xy": 100 * float(np.mean(d2 <= CHI2_2D_95)),
+            "inside_yaw": 100 * float(np.mean(y2 <= CHI2_1D_95)),
             "model_sr": 100 * mok.mean() if model.any() else float("nan"),
             "tracking": 100 * float(np.mean([r["mode"] == "tracking" for r in rows])),
             "ms_p50": float(np.median(ms)), "ms_p95": float(np.percentile(ms, 95))}
@@ -106,7 +109,8 @@ HEADER = ("| bag | frames | SR | median e_t | median e_y | verified | right when
 def table_row(name: str, s: dict) -> str:
     return (f"| {name} | {s['frames']} | {s['sr']:.1f} % | {s['median_t']:.3f} m | {s['median_y']:.2f}° | "
             f"{s['verified']:.1f} % | {s['right_verified']:.2f} % | {s['wrong_verified']} | "
-            f"{s['inside_xy']:.1f} / {s['inside_yaw']:.1f} % | {s['tracking']:.1f} % | {s['model_sr']:.1f} % | "
+            f"{s['inside_xy']:.1f} / {s['inside_yaw']:.1f} % | {s['tracking']:.1f} % | "
+            f"{s['model_sr']:.1f} % | "
             f"{s['ms_p50']:.0f} / {s['ms_p95']:.0f} |")
 
 
@@ -139,7 +143,8 @@ def main(argv=None) -> int:
     every = args.global_every if args.mode == "global" else 0
     rows = []
     print(f"mode {args.mode}" + (f", every {every}-th tuple on its own" if every else "") + f"; map "
-          f"{loc.verifier.matcher.map.path}; {', '.join(f'{k}={v}' for k, v in changes.items()) or 'defaults'}")
+          f"{loc.verifier.matcher.map.path}; "
+          f"{', '.join(f'{k}={v}' for k, v in changes.items()) or 'defaults'}")
     print(HEADER)
     for bag in args.bags:
         part = run_bag(loc, bag, every, progress=not args.no_progress)
@@ -148,7 +153,8 @@ def main(argv=None) -> int:
     print(table_row("all", summary(rows)))
     if args.fit:
         s_xy, s_yaw = fit_scales(rows)
-        print(f"fitted registration_covariance_scale (with the current [{params.registration_covariance_scale[0]:g}, "
+        print(f"fitted registration_covariance_scale (with the current "
+              f"[{params.registration_covariance_scale[0]:g}, "
               f"{params.registration_covariance_scale[1]:g}]): multiply by [{s_xy:.4g}, {s_yaw:.4g}]")
     if args.csv:
         args.csv.parent.mkdir(parents=True, exist_ok=True)

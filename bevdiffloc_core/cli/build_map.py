@@ -9,7 +9,8 @@ that the map is in that model's map frame.
 
 Examples:
   build_map data/synth/train_00 data/synth/train_01 data/synth/train_02 data/synth/train_03 \\
-      --out bevdiffloc_core/models/bevdiffloc_small_synth --checkpoint bevdiffloc_core/models/bevdiffloc_small_synth.pt
+      --out bevdiffloc_core/models/bevdiffloc_small_synth \\
+      --checkpoint bevdiffloc_core/models/bevdiffloc_small_synth.pt
   build_map bags/oxford/2019-01-11-14-02-26 bags/oxford/2019-01-14-12-05-52 --out maps/oxford
 
 Exit codes: 0 done, 2 bad arguments, unreadable bags, a bag without ground truth, bags of different
@@ -34,9 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--every", type=int, default=1, help="use every N-th scan (default 1)")
     p.add_argument("--min-hits", type=int, default=3,
                    help="least number of scans that hit a voxel for it to stay (default 3; 1 keeps all)")
-    p.add_argument("--max-range", type=float, default=60.0, help="points farther from the sensor are left out (m)")
+    p.add_argument("--max-range", type=float, default=60.0,
+                   help="points farther from the sensor are left out (m)")
     p.add_argument("--points-topic", default=None, help="PointCloud2 topic (default: auto-detect)")
-    p.add_argument("--checkpoint", type=Path, default=None, help="check the map against this model's map frame")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="check the map against this model's map frame")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -67,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     info = point_map.info
     print(f"map {path}: {len(point_map):,} points at {point_map.voxel:g} m from {info['scans']} scans of "
           f"{', '.join(info['sources'])} ({info['voxels_seen']:,} voxels seen, those hit by fewer than "
-          f"{info['min_hits']} scans left out); {path.stat().st_size / 1e6:.1f} MB; built in {info['seconds']:.1f} s")
+          f"{info['min_hits']} scans left out); {path.stat().st_size / 1e6:.1f} MB; "
+          f"built in {info['seconds']:.1f} s")
     return 0
 
 

@@ -116,10 +116,12 @@ def evaluate_bags(localizer, bags, *, options=None, every=1, progress=True, keep
             "skipped": (len(reader) + every - 1) // every - len(rows),
             # with a map: verified or not, the inlier ratio, the mode; the model's own pose (NaN where
             # the model did not run for the scan, e.g. while tracking)
-            "verified": np.array([bool(r.verified) for r in rows]) if localizer.verifier is not None else None,
+            "verified": (np.array([bool(r.verified) for r in rows]) if localizer.verifier is not None
+                         else None),
             "ratio": np.array([r.inlier_ratio for r in rows]),
             "mode": [r.mode for r in rows],
-            "model": np.stack([r.model_pose if r.model_pose is not None else np.full(3, np.nan) for r in rows]),
+            "model": np.stack([r.model_pose if r.model_pose is not None else np.full(3, np.nan)
+                               for r in rows]),
         }
         if keep_images:
             rec["images"] = [images[int(i)] for i in rec["index"]]
@@ -182,8 +184,8 @@ def _map_section(res: dict, params) -> list[str]:
     lines = ["## Verification against the map", "",
              f"map {params.map or '(the checkpoint’s)'}, tracking {'on' if params.tracking else 'off'}, "
              f"verified at inlier ratio >= {params.verify_ratio:g}", "",
-             "| sequence | frames | verified | right when verified | wrong verified | tracking | inside 95 % (x, y) "
-             "| inside 95 % (yaw) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "| sequence | frames | verified | right when verified | wrong verified | tracking "
+             "| inside 95 % (x, y) | inside 95 % (yaw) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for name, r in rows.items():
         lines.append(f"| {name} | {r['frames']} | {r['verified']:.1f} % | {r['right_when_verified']:.2f} % | "
                      f"{r['wrong_verified']} | {r['tracking']:.1f} % | {r['inside95_xy']:.1f} % | "

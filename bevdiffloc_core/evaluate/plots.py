@@ -83,8 +83,8 @@ def plot_trajectory(
         v = np.asarray(verified, dtype=bool)
         if v.shape != ok.shape:
             raise ValueError(f"plot_trajectory: verified must be ({len(ok)},), got {v.shape}")
-        ax.scatter(pred[v & ok, 0], pred[v & ok, 1], s=5, c="red", label=f"verified, success ({(v & ok).sum()})",
-                   zorder=3)
+        ax.scatter(pred[v & ok, 0], pred[v & ok, 1], s=5, c="red",
+                   label=f"verified, success ({(v & ok).sum()})", zorder=3)
         ax.scatter(pred[v & ~ok, 0], pred[v & ~ok, 1], s=12, c="black", marker="x",
                    label=f"verified, failed ({(v & ~ok).sum()})", zorder=4)
         ax.scatter(pred[~v, 0], pred[~v, 1], s=14, facecolors="none", edgecolors="darkorange", linewidths=0.8,

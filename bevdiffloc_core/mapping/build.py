@@ -98,9 +98,11 @@ def build_map(bags: Sequence[str | Path], *, voxel: float = 0.4, every: int = 1,
             else:
                 info = bag_info
             sources.append(Path(bag).name)
-            bar = tqdm(reader, total=len(reader), desc=f"map {Path(bag).name}", unit="scan", disable=not progress)
+            bar = tqdm(reader, total=len(reader), desc=f"map {Path(bag).name}", unit="scan",
+                       disable=not progress)
             for frame in bar:
-                if frame.index % every or frame.pose is None or frame.error is not None or len(frame.points) == 0:
+                if (frame.index % every or frame.pose is None or frame.error is not None
+                        or len(frame.points) == 0):
                     continue
                 pts = np.asarray(frame.points, dtype=np.float64)
                 pts = pts[np.einsum("ij,ij->i", pts, pts) <= max_range ** 2]

@@ -97,7 +97,8 @@ class MapMatcher:
         """Scan points (N, 3) in the sensor frame -> a :class:`Scan` for :meth:`register`."""
         c = self.config
         pts = np.asarray(points, dtype=np.float64)[:, :3]
-        coarse, _ = self._sg.preprocess_points(pts, c.coarse_source, num_neighbors=c.neighbours, num_threads=1)
+        coarse, _ = self._sg.preprocess_points(pts, c.coarse_source, num_neighbors=c.neighbours,
+                                               num_threads=1)
         fine, _ = self._sg.preprocess_points(pts, c.fine_source, num_neighbors=c.neighbours, num_threads=1)
         return Scan(coarse=coarse, fine=fine, fine_points=np.asarray(fine.points())[:, :3].copy())
 
@@ -120,13 +121,14 @@ class MapMatcher:
         T = np.asarray(T_init, dtype=np.float64)
         iterations = 0
         if coarse:
-            r = self._sg.align(self.cloud, scan.coarse, self.tree, init_T_target_source=T, registration_type="GICP",
-                               max_correspondence_distance=c.coarse_distance, num_threads=threads,
-                               max_iterations=c.coarse_iterations)
+            r = self._sg.align(self.cloud, scan.coarse, self.tree, init_T_target_source=T,
+                               registration_type="GICP", max_correspondence_distance=c.coarse_distance,
+                               num_threads=threads, max_iterations=c.coarse_iterations)
             T, iterations = np.asarray(r.T_target_source), iterations + int(r.iterations)
-        r = self._sg.align(self.voxels, scan.fine, init_T_target_source=T, max_correspondence_distance=c.fine_distance,
-                           num_threads=threads, max_iterations=c.fine_iterations)
+        r = self._sg.align(self.voxels, scan.fine, init_T_target_source=T,
+                           max_correspondence_distance=c.fine_distance, num_threads=threads,
+                           max_iterations=c.fine_iterations)
         T = np.asarray(r.T_target_source)
         ratio = self.inlier_ratio(scan, T, threads)
-        return Registration(T=T, inlier_ratio=ratio, hessian=np.asarray(r.H), iterations=iterations + int(r.iterations),
-                            seconds=time.perf_counter() - t0)
+        return Registration(T=T, inlier_ratio=ratio, hessian=np.asarray(r.H),
+                            iterations=iterations + int(r.iterations), seconds=time.perf_counter() - t0)

@@ -15,7 +15,9 @@ otherwise the best of at most ``max_hypotheses``. The winner is **verified** whe
 result does not depend on the host's speed.
 
 **Tracking** (:meth:`MapVerifier.track`, :class:`Tracker`): the last verified pose moved by the last
-motion, fine stage only, held to the same inlier test.
+motion, fine stage only, held to the same inlier test. The **model check** while a track holds is a
+global step over the hypotheses away from the track (a hypothesis near it would only converge to it),
+of at most ``check_hypotheses`` registrations, so that it stays short.
 
 **Covariance** (:meth:`MapVerifier.covariance`): the inverse of the fine stage's Hessian (the Gauss-
 Newton information small_gicp returns), marginalised to (x, y, yaw), turned into the map frame and
@@ -49,15 +51,17 @@ class VerifierConfig:
     early_accept_ratio: float = 0.95
     max_hypotheses: int = 8
     neighbours: int = 24
+    turn_neighbours: int = 24
     lateral_offsets: tuple[float, ...] = (3.0, -3.0, 6.0, -6.0)
     dedup_distance: float = 2.0
     dedup_yaw: float = math.radians(10.0)
     switch_margin: float = 0.02
+    check_hypotheses: int = 2
     score_points: int = 256
-    cov_scale_xy: float = 1.0
-    cov_scale_yaw: float = 1.0
-    cov_floor_xy: float = 0.01
-    cov_floor_yaw: float = math.radians(0.05)
+    cov_scale_xy: float = 30.0
+    cov_scale_yaw: float = 3.3
+    cov_floor_xy: float = 0.05
+    cov_floor_yaw: float = 0.0017
 
 
 @dataclass
@@ -141,7 +145,8 @@ class MapVerifier:
         return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
 
     def covariance(self, reg: Registration) -> np.ndarray:
-        """3 x 3 covariance of (x, y, yaw) in the map frame from the fine stage's Hessian (module docstring)."""
+        """3 x 3 covariance of (x, y, yaw) in the map frame from the fine stage's Hessian
+        (module docstring)."""
         c = self.config
         H = np.asarray(reg.hessian, dtype=np.float64)
         try:
@@ -151,7 +156,8 @@ class MapVerifier:
         idx = [3, 4, 2]  # tx, ty, rz in small_gicp's (rx ry rz tx ty tz) order, sensor frame
         local = full[np.ix_(idx, idx)]
         yaw = math.atan2(reg.T[1, 0], reg.T[0, 0])
-        J = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        J = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0],
+                      [0.0, 0.0, 1.0]])
         cov = J @ local @ J.T
         if not np.all(np.isfinite(cov)):
             cov = np.diag([1.0, 1.0, math.radians(5.0) ** 2])
@@ -159,9 +165,11 @@ class MapVerifier:
         cov = cov * np.outer(s, s)
         return 0.5 * (cov + cov.T) + np.diag([c.cov_floor_xy ** 2, c.cov_floor_xy ** 2, c.cov_floor_yaw ** 2])
 
-    def _verdict(self, reg: Registration, source: str, hyps: np.ndarray, tried: int, seconds: float) -> Verdict:
-        return Verdict(T=reg.T, inlier_ratio=reg.inlier_ratio, verified=reg.inlier_ratio >= self.config.accept_ratio,
-                       source=source, cov3=self.covariance(reg), hypotheses=hyps, tried=tried, seconds=seconds)
+    def _verdict(self, reg: Registration, source: str, hyps: np.ndarray, tried: int,
+                 seconds: float) -> Verdict:
+        return Verdict(T=reg.T, inlier_ratio=reg.inlier_ratio,
+                       verified=reg.inlier_ratio >= self.config.accept_ratio, source=source,
+                       cov3=self.covariance(reg), hypotheses=hyps, tried=tried, seconds=seconds)
 
     def ranked(self, scan: Scan, hypotheses: list[tuple[np.ndarray, str]]) -> list[tuple[np.ndarray, str]]:
         """Hypotheses sorted by their inlier ratio before registration (on ``score_points`` scan points;
@@ -171,14 +179,16 @@ class MapVerifier:
         order = sorted(range(len(hypotheses)), key=lambda i: -scores[i])
         return [hypotheses[i] for i in order]
 
-    def global_step(self, scan: Scan, hypotheses: list[tuple[np.ndarray, str]], threads: int = 1) -> Verdict | None:
+    def global_step(self, scan: Scan, hypotheses: list[tuple[np.ndarray, str]], threads: int = 1,
+                    limit: int | None = None) -> Verdict | None:
         """Rank the hypotheses (:meth:`ranked`), register them in that order (early accept, at most
-        ``max_hypotheses``); None when there are none. ``hypotheses`` of the verdict: all, ranked."""
+        ``limit``, default ``max_hypotheses``); None when there are none. ``hypotheses`` of the
+        verdict: all, ranked."""
         c = self.config
         best: tuple[Registration, str] | None = None
         tried, seconds = 0, 0.0
         hypotheses = self.ranked(scan, hypotheses)
-        for pose, source in hypotheses[: c.max_hypotheses]:
+        for pose, source in hypotheses[: c.max_hypotheses if limit is None else limit]:
             reg = self.matcher.register(scan, self.initial_T(pose), coarse=True, threads=threads)
             tried += 1
             seconds += reg.seconds
