@@ -88,6 +88,8 @@ class _Scheduler:
         self.rows: deque[_Slot] = deque()  # every slot not yet yielded, in input order
         self.pool = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="denoiser") if options.pipelined
                      else None)
+        if self.pool is not None and callable(getattr(est, "share", None)):
+            est.share()  # two threads use the estimator: one torch thread each, never changed again
         self.jobs: deque[tuple[list[_Slot], Future]] = deque()  # submitted batches, oldest first
 
     def read(self, frame: Frame) -> None:
@@ -140,7 +142,7 @@ class _Scheduler:
     def denoise(self, feats, samples: int) -> list:
         """Estimates of a stacked batch (B, T, D); a ValueError (e.g. all samples non-finite) is
         narrowed down to its tuple(s) and returned in their place, the others keep their poses."""
-        est, steps, seed = self.loc.estimator, self.loc.params.steps, self.loc.seed
+        est, steps, seed = self.loc.estimator, self.loc.steps, self.loc.seed
         try:
             return est.localize_batch(feats, num_samples=samples, steps=steps, seed=seed)
         except ValueError:

@@ -103,7 +103,13 @@ def _mean_pose(s: np.ndarray) -> np.ndarray:
 
 
 class Estimator:
-    """Points -> per-frame features -> pose with covariance. Not thread-safe (one per thread).
+    """Points -> per-frame features -> pose with covariance.
+
+    Threads: inference only reads the model, so two threads may share one estimator (the pipelined
+    node: encode in one, denoise in the other) under the "fixed" thread policy, where torch's
+    process-wide thread count is set once and never changed afterwards (:meth:`share`). Under "auto"
+    each stage sets the count it wants, which another thread's stage would then run with: use it from
+    one thread only.
 
     Args:
         model: a trained :class:`BEVDiffLoc`; meta: the checkpoint meta (``codec``, ``map_info``).
@@ -153,6 +159,12 @@ class Estimator:
         self.cov_floor = np.diag([cov_floor_xy ** 2, cov_floor_xy ** 2, cov_floor_yaw ** 2])
         self._generator = torch.Generator(device=self.device).manual_seed(seed)
         self.clip_range = self._clip_range()
+
+    def share(self) -> None:
+        """Make the estimator safe to use from two threads at once: every stage on one torch thread,
+        set now and never changed again (each thread then computes on a core of its own)."""
+        self.thread_policy, self.threads = "fixed", 1
+        torch.set_num_threads(1)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: str | torch.device = "cpu",

@@ -122,7 +122,7 @@ def load_estimator(params: LocalizerParams):
 
     Threads: with ``pipelined`` (the node's encoder and denoiser threads, or the batch tools' two
     stages, share one Estimator) every stage runs on one torch thread, set once here and never changed
-    afterwards (``thread_policy="fixed"``): each pipeline thread then has a core of its own, and no
+    afterwards (``Estimator.share``): each pipeline thread then has a core of its own, and no
     thread changes the process-wide count while the other computes. Without ``pipelined`` the
     "auto" policy gives heavy stages up to ``threads``. This function is the one owner of the count.
 
@@ -130,11 +130,11 @@ def load_estimator(params: LocalizerParams):
     """
     from bevdiffloc_core.estimator import Estimator
 
+    est = Estimator.from_checkpoint(checkpoint_path(params.checkpoint), device=params.device,
+                                    threads=params.threads or None, precision=params.precision)
     if params.pipelined:
-        return Estimator.from_checkpoint(checkpoint_path(params.checkpoint), device=params.device, threads=1,
-                                         precision=params.precision, thread_policy="fixed")
-    return Estimator.from_checkpoint(checkpoint_path(params.checkpoint), device=params.device,
-                                     threads=params.threads or None, precision=params.precision)
+        est.share()
+    return est
 
 
 def verifier_config(params: LocalizerParams, base: VerifierConfig | None = None) -> VerifierConfig:
@@ -231,6 +231,8 @@ class Result:
     model_pose: np.ndarray | None = None  # base-frame (x, y, yaw) of the model's own pose when it ran
     cloud: Any = None  # READY with a map: the newest scan's points (N, 3), until finished
     scan: Any = None  # READY with a map: the scan prepared for registration, until finished
+    model_estimate: Any = None  # READY in global mode: the model's estimate, run by prepare()
+    neighbours: Any = None  # READY in global mode: the database neighbours (K, 3), found by prepare()
 
     @property
     def ok(self) -> bool:
@@ -329,7 +331,27 @@ class Localizer:
         feature = self.estimator.encode(np.asarray(frame.points, dtype=np.float32))
         out = self.add(frame, feature, num_samples)
         out.timings.update(check=t1 - t0, encode=time.perf_counter() - t1)
+        if out.kind == READY and self.verifier is not None and not self.sequential:
+            self._run_model(out)  # global mode: the model's half of the global step, in this thread
         return out
+
+    def _run_model(self, out: Result) -> None:
+        """The model's pose and the database neighbours of a READY result (``model_estimate``,
+        ``neighbours``). In global mode :meth:`prepare` does this, so the node's first thread carries
+        the model while the second registers the previous scan's hypotheses."""
+        t0 = time.perf_counter()
+        out.model_estimate = self._localize(out)
+        t1 = time.perf_counter()
+        out.neighbours = self._neighbours(out.features[-1], out.cloud, self.verifier.config)
+        out.timings.update(localize=t1 - t0, neighbours=time.perf_counter() - t1)
+
+    def _localize(self, out: Result):
+        """The estimator's PoseEstimate of a READY tuple, or the ValueError it raised."""
+        try:
+            return self.estimator.localize(out.features, num_samples=out.num_samples, steps=self.steps,
+                                           seed=self.seed)
+        except ValueError as exc:  # e.g. every sample non-finite
+            return exc
 
     def finish(self, out: Result) -> Result:
         """Localise a READY result (any other is returned as it is); safe in another thread than prepare.
@@ -339,6 +361,8 @@ class Localizer:
         or when a global step was requested."""
         if out.kind != READY:
             return out
+        if out.model_estimate is not None:  # global mode: prepare() ran the model
+            return self.complete(out, out.model_estimate)
         tracked = None
         if self.sequential and self.tracker.active and not self._force_global:
             t0 = time.perf_counter()
@@ -353,13 +377,15 @@ class Localizer:
             self.tracker.reset()
             return out
         t0 = time.perf_counter()
-        try:
-            est = self.estimator.localize(out.features, num_samples=out.num_samples, steps=self.params.steps,
-                                          seed=self.seed)
-        except ValueError as exc:  # e.g. every sample non-finite
-            est = exc
+        est = self._localize(out)
         out.timings["localize"] = time.perf_counter() - t0
         return self.complete(out, est, tracked)
+
+    @property
+    def steps(self) -> int:
+        """DDIM steps per sample: ``hypothesis_steps`` with a map (the model's samples are hypotheses the
+        map checks), else ``steps``."""
+        return self.params.hypothesis_steps if self.verifier is not None else self.params.steps
 
     @property
     def seed(self) -> int | None:
@@ -477,7 +503,7 @@ class Localizer:
         try:
             return self._map_pose(out, est, tracked)
         finally:
-            out.cloud = out.scan = None
+            out.cloud = out.scan = out.model_estimate = out.neighbours = None
             out.timings["verify"] = time.perf_counter() - t0
 
     def _map_pose(self, out: Result, est, tracked) -> Result:
@@ -492,7 +518,10 @@ class Localizer:
         if est is not None and not isinstance(est, ValueError):
             scan = getattr(out, "scan", None) or v.matcher.prepare(out.cloud)
             out.scan = scan
-            hyps = hypotheses_of(est, self._neighbours(feature, out.cloud, cfg), cfg)
+            neighbours = out.neighbours
+            if neighbours is None:
+                neighbours = self._neighbours(feature, out.cloud, cfg)
+            hyps = hypotheses_of(est, neighbours, cfg)
             limit = None
             if tracked is not None and tracked.verified and not self._force_global:  # the model check
                 hyps = [(h, src) for h, src in hyps
@@ -621,5 +650,5 @@ class Localizer:
         for _ in range(repeats):
             f = self.estimator.encode(pts.astype(np.float32))
             self.estimator.localize(torch.stack([f] * self.tuple_size), num_samples=self.params.num_samples,
-                                    steps=self.params.steps, seed=0)
+                                    steps=self.steps, seed=0)
         return time.perf_counter() - t0

@@ -81,6 +81,8 @@ class LocalizerParams:
     map: the point map poses are verified and refined against: a ``.map.npz`` path; "" = the map
     that belongs to the checkpoint (``model.map.npz`` beside ``model.pt``; the shipped map for the
     shipped model; the model alone when the checkpoint has none); ``none`` = the model alone.
+    hypothesis_steps: DDIM steps per sample when a map checks the model's poses (``steps`` is for the
+    model alone): with the map, 4 steps gave the global step the SR of 10 on the validation drives.
     tracking: with a map, start each scan from the last verified pose moved by the last motion (fine
     registration only); false = every tuple localised on its own (the paper's protocol).
     model_check_period: while tracking, the model's global step also runs when this many seconds
@@ -129,6 +131,7 @@ class LocalizerParams:
     log_period: float = 10.0
     warn_period: float = 5.0
     map: str = ""
+    hypothesis_steps: int = 4
     tracking: bool = True
     model_check_period: float = 1.0
     verify_ratio: float = 0.9
@@ -167,7 +170,8 @@ class LocalizerParams:
             need(isinstance(value, str) and value.strip() != "" and " " not in value, name,
                  "must be a non-empty name without spaces")
         need(isinstance(self.checkpoint, str), "checkpoint", "must be a path string ('' = shipped model)")
-        for name, low in (("steps", 1), ("num_samples", 1), ("min_points", 1), ("relocalize_samples", 1),
+        for name, low in (("steps", 1), ("hypothesis_steps", 1), ("num_samples", 1), ("min_points", 1),
+                          ("relocalize_samples", 1),
                           ("threads", 0), ("tuple_spacing_frames", 0)):
             value = getattr(self, name)
             need(isinstance(value, int) and not isinstance(value, bool) and value >= low, name,
@@ -261,6 +265,7 @@ DESCRIPTIONS = {
     "log_period": "seconds between status log lines",
     "warn_period": "a repeated warning is printed at most once per warn_period seconds",
     "map": "point map (.map.npz) to verify poses against; empty = the checkpoint's map, none = no map",
+    "hypothesis_steps": "DDIM steps per sample when the map checks the model's poses (steps: model alone)",
     "tracking": "with a map: track from the last verified pose (false = every tuple on its own)",
     "model_check_period": "s between the model's global checks while tracking (0 = every scan)",
     "verify_ratio": "least inlier ratio (points within 1 m of the map) of a verified pose",
@@ -278,7 +283,8 @@ DESCRIPTIONS = {
 OFFLINE_PARAMS = ("checkpoint", "map_frame", "steps", "num_samples", "tuple_spacing", "tuple_spacing_frames",
                   "tuple_tolerance", "tuple_fallback_tolerance", "device", "threads", "precision", "seed",
                   "min_points", "max_points", "base_to_sensor", "confidence_threshold",
-                  "flag_covariance_scale", "unknown_variance", "map", "tracking", "model_check_period",
+                  "flag_covariance_scale", "unknown_variance", "map", "hypothesis_steps", "tracking",
+                  "model_check_period",
                   "verify_ratio", "early_accept_ratio", "max_hypotheses", "neighbour_hypotheses",
                   "turn_hypotheses",
                   "registration_covariance_scale", "registration_covariance_floor")

@@ -126,6 +126,8 @@ class LocalizerNode(Node):
         else:
             self.checkpoint_path = self.params.checkpoint or "(estimator given in-process)"
         self.estimator = estimator
+        if self.params.pipelined and callable(getattr(estimator, "share", None)):
+            estimator.share()  # the encoder and the denoiser threads share it: one torch thread each
         self.verifier = load_verifier(self.params, estimator, f"checkpoint {self.checkpoint_path}")
         self.localizer = Localizer(estimator, self.params, self.verifier)
         if self.verifier is None:

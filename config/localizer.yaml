@@ -38,6 +38,7 @@
     log_period: 10.0                # s between status log lines
     warn_period: 5.0                # s between repeated warnings of one kind
     map: ""                         # point map (.map.npz) poses are verified against; "" = the checkpoint's map, none = model alone
+    hypothesis_steps: 4             # DDIM steps when the map checks the model's poses (steps: the model alone)
     tracking: true                  # track from the last verified pose; false = every tuple on its own
     model_check_period: 1.0         # s between the model's global checks while tracking (0 = every scan)
     verify_ratio: 0.9               # least share of scan points within 1 m of the map for a verified pose

@@ -228,3 +228,33 @@ def test_thread_policies_give_the_same_poses_and_fixed_leaves_the_thread_count(t
             Estimator.from_checkpoint(path, thread_policy="fast")
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_shared_estimator_gives_two_threads_the_results_of_one(est):
+    """After ``share()`` the encoder in one thread and the sampler in another (the pipelined node)
+    compute exactly what one thread computes, and nothing changes torch's thread count any more."""
+    import threading
+
+    clouds = [scan(40 + i) for i in range(6)]
+    feats = [est.encode(c) for c in clouds]
+    ref = [est.localize(torch.stack(feats[i:i + 3]), num_samples=4, steps=3, seed=0).pose for i in range(4)]
+    est.share()
+    assert torch.get_num_threads() == 1 and est.stage_threads("cnn", 64) is None
+    got_feats, got_poses = [], []
+
+    def encoder():
+        got_feats.extend(est.encode(c) for c in clouds)
+
+    def sampler():
+        got_poses.extend(est.localize(torch.stack(feats[i:i + 3]), num_samples=4, steps=3, seed=0).pose
+                         for i in range(4))
+
+    threads = [threading.Thread(target=encoder), threading.Thread(target=sampler)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for a, b in zip(got_feats, feats, strict=True):
+        torch.testing.assert_close(a, b)
+    np.testing.assert_allclose(np.array(got_poses), np.array(ref), atol=1e-6)
+    assert torch.get_num_threads() == 1

@@ -22,7 +22,7 @@ SAMPLE = REPO / "bags" / "sample_test"
 SHIPPED_MAP = map_path_for(DEFAULT_CHECKPOINT)
 # measured on the sample bag when the map was committed (docs/results/synth_small/map_report.md)
 TRACKING_SR_MEASURED = 100.0
-GLOBAL_SR_MEASURED = 93.3
+GLOBAL_SR_MEASURED = 100.0
 
 pytestmark = pytest.mark.skipif(
     not (DEFAULT_CHECKPOINT.is_file() and SHIPPED_MAP.is_file() and SAMPLE.is_dir()),
@@ -120,8 +120,12 @@ def test_global_mode_on_every_5th_tuple(shipped, frames):
     loc = _localizer(shipped, tracking=False)
     rows = []
     for k, f in enumerate(frames):
-        out = loc.prepare(f)
-        if out.kind == READY and k % 5 == 0:
+        if k % 5:  # into the tuple buffer only
+            loc.add(f, shipped[0].encode(f.points))
+            continue
+        out = loc.prepare(f)  # in global mode prepare() runs the model too
+        if out.kind == READY:
+            assert out.model_estimate is not None and out.neighbours is not None
             rows.append(loc.finish(out))
     rows = [r for r in rows if r.ok]
     assert len(rows) == 29  # scans 5, 10, ..., 145
@@ -250,3 +254,22 @@ def test_hypotheses_in_order_deduplicated():
     np.testing.assert_allclose(hyps[3][0], [50.0, 0.0, 1.0])  # the second cluster's centre
     assert [tuple(h) for h, s in hyps if s == "neighbour"] == [(100.0, 0.0, 0.0), (0.0, 0.0, math.pi)]
     assert hypotheses_of(None, None, VerifierConfig()) == []
+
+
+def test_map_eval_tool_reports_fits_and_plots(tmp_path, capsys):
+    import csv
+
+    from tools import map_eval
+
+    out = tmp_path / "eval"
+    argv = [str(SAMPLE), "--mode", "tracking", "--fit", "--csv", str(out / "rows.csv"), "--plot", str(out),
+            "--no-progress"]
+    assert map_eval.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "| sample_test | 146 |" in text and "| all | 146 |" in text
+    assert "fitted registration_covariance_scale" in text
+    assert (out / "trajectory_tracking_sample_test.png").stat().st_size > 10_000
+    rows = list(csv.DictReader(open(out / "rows.csv")))
+    assert len(rows) == 146 and {"verified", "ratio", "mode", "e_x", "gt_x"} <= set(rows[0])
+    s = map_eval.summary([{**r, "verified": r["verified"] == "True"} for r in rows])
+    assert s["verified"] > 90 and s["wrong_verified"] == 0

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "run_bag", "summary", "fit_scales"]
+__all__ = ["main", "run_bag", "summary", "fit_scales", "plot_bag"]
 
 CHI2_2D_95, CHI2_1D_95 = 5.991464547, 3.841458821
 
@@ -40,9 +40,13 @@ def run_bag(localizer, bag, global_every: int = 0, progress: bool = True) -> lis
     localizer.reset()
     with BagReader(bag) as reader:
         for k, frame in enumerate(tqdm(reader, total=len(reader), desc=Path(bag).name, disable=not progress)):
+            if global_every and k % global_every:  # only into the tuple buffer
+                if localizer.check(frame) is None:
+                    localizer.add(frame, localizer.estimator.encode(frame.points))
+                continue
             if global_every:
                 out = localizer.prepare(frame)
-                if out.kind != READY or k % global_every:
+                if out.kind != READY:
                     continue
                 res = localizer.finish(out)
             else:
@@ -52,7 +56,9 @@ def run_bag(localizer, bag, global_every: int = 0, progress: bool = True) -> lis
             e = res.pose - res.gt
             e[2] = float(angle_diff(res.pose[2], res.gt[2]))
             m = res.model_pose
-            row = {"bag": Path(bag).name, "index": res.index, "e_x": e[0], "e_y": e[1], "e_yaw": e[2],
+            row = {"bag": Path(bag).name, "index": res.index, "x": res.pose[0], "y": res.pose[1],
+                   "yaw": res.pose[2], "gt_x": res.gt[0], "gt_y": res.gt[1], "gt_yaw": res.gt[2],
+                   "e_x": e[0], "e_y": e[1], "e_yaw": e[2],
                    "cov_xx": res.cov3[0, 0], "cov_xy": res.cov3[0, 1], "cov_yy": res.cov3[1, 1],
                    "cov_yawyaw": res.cov3[2, 2], "verified": bool(res.verified), "ratio": res.inlier_ratio,
                    "mode": res.mode,
@@ -72,6 +78,18 @@ def _d2(rows) -> tuple[np.ndarray, np.ndarray]:
                                         "cov_yawyaw")
     det = a * d - b * b
     return (d * ex ** 2 - 2 * b * ex * ey + a * ey ** 2) / det, eyaw ** 2 / vyaw
+
+
+def plot_bag(rows, path: Path, title: str) -> Path:
+    """Trajectory figure of one bag's rows (``evaluate.plot_trajectory`` with the verified marking)."""
+    from bevdiffloc_core.evaluate import plot_trajectory, pose_errors
+
+    pred = np.stack(_cols(rows, "x", "y", "yaw"), 1)
+    gt = np.stack(_cols(rows, "gt_x", "gt_y", "gt_yaw"), 1)
+    e_t, e_y = pose_errors(pred, gt)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return plot_trajectory(path, gt, pred, e_t, e_y, mode="success", title=title,
+                           verified=np.array([r["verified"] for r in rows]))
 
 
 def fit_scales(rows) -> tuple[float, float]:
@@ -125,6 +143,8 @@ def main(argv=None) -> int:
                    help="a localizer parameter, e.g. --set max_hypotheses=12 (repeatable)")
     p.add_argument("--fit", action="store_true", help="fit registration_covariance_scale on these bags")
     p.add_argument("--csv", type=Path, default=None, help="per-frame rows")
+    p.add_argument("--plot", type=Path, default=None,
+                   help="folder for one trajectory figure per bag (verified poses filled, unverified hollow)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     import yaml
@@ -150,6 +170,9 @@ def main(argv=None) -> int:
         part = run_bag(loc, bag, every, progress=not args.no_progress)
         rows += part
         print(table_row(Path(bag).name, summary(part)), flush=True)
+        if args.plot:
+            plot_bag(part, args.plot / f"trajectory_{args.mode}_{Path(bag).name}.png",
+                     f"{Path(bag).name}, {args.mode}")
     print(table_row("all", summary(rows)))
     if args.fit:
         s_xy, s_yaw = fit_scales(rows)

@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from bevdiffloc_core.mapping.pointmap import MapError, PointMap
 
@@ -91,6 +92,9 @@ class MapMatcher:
                                         num_threads=self.threads)
         self.voxels = small_gicp.GaussianVoxelMap(self.config.fine_voxel)
         self.voxels.insert(self.cloud)
+        # the inlier test's nearest neighbours: scipy's KdTree releases the GIL while it searches, so the
+        # other pipeline thread (the model) runs meanwhile; small_gicp's search holds it (measured)
+        self._inlier_tree = cKDTree(pts, leafsize=16, balanced_tree=False, compact_nodes=False)
         self.build_seconds = time.perf_counter() - t0
 
     def prepare(self, points: np.ndarray) -> Scan:
@@ -111,8 +115,9 @@ class MapMatcher:
         if max_points and len(pts) > max_points:
             pts = pts[:: -(-len(pts) // max_points)]
         p = pts @ T[:3, :3].T + T[:3, 3]
-        _, sq = self.tree.batch_nearest_neighbor_search(p, num_threads=threads)
-        return float(np.count_nonzero(np.asarray(sq) <= self.config.inlier_distance ** 2)) / len(p)
+        d, _ = self._inlier_tree.query(p, distance_upper_bound=self.config.inlier_distance * (1 + 1e-9),
+                                       workers=threads)
+        return float(np.count_nonzero(np.isfinite(d))) / len(p)
 
     def register(self, scan: Scan, T_init: np.ndarray, coarse: bool = True, threads: int = 1) -> Registration:
         """Refine ``T_init`` (T_map_sensor): the coarse stage (when ``coarse``), then the fine stage."""
