@@ -10,7 +10,9 @@ buffer in input order, and the ready tuples are denoised ``batch_size`` at a tim
 its batch), which is where batching pays (at batch 1 the denoiser is bound by weight traffic).
 With ``pipelined`` the denoiser runs in a second thread while the next scans are read and encoded.
 A batch whose ``localize_batch`` raises ValueError is retried tuple by tuple, so only the tuple at
-fault gets ``estimator_error``.
+fault gets ``estimator_error``. While tracking against a map (``Localizer.sequential``) a scan's pose
+depends on the previous scan's: every scan is then encoded alone and finished in order, the node's
+computation exactly (a tracking scan needs no denoiser, so there is little to batch).
 """
 
 from __future__ import annotations
@@ -82,6 +84,8 @@ class _Scheduler:
         est = localizer.estimator
         hint = getattr(est, "encode_batch_hint", None)
         self.encode_size = options.encode_batch_size or (int(hint()) if callable(hint) else 16)
+        if localizer.sequential:  # tracking: one scan at a time, exactly the node's computation
+            self.encode_size = 1
         self.pending: list[tuple[_Slot, Frame, Result | None]] = []  # read, not yet in the buffer
         self.accepted = 0  # pending frames that passed the checks (to encode)
         self.waiting: list[_Slot] = []  # READY, not yet denoised

@@ -156,6 +156,14 @@ def test_tum_file_with_extrinsic_from_a_ros1_bag(tmp_path, capsys):
         np.testing.assert_allclose(world, [[x, -9.0, 0.5], [x - 2.0, 1.0, 1.5]], atol=1e-4)
         assert f.frame_id == "/velodyne"
         np.testing.assert_array_equal(f.intensity, [5.0, 6.0])
+    # the recording makes a map in its own map frame (build_map): the scans' world points
+    from bevdiffloc_core.mapping.build import build_map
+
+    m = build_map([out], voxel=0.4, min_hits=1, progress=False)
+    xs = np.array([(ns - T0) / S for ns in CLOUD_NS])  # 0.1 .. 0.35 m: each point stays in one voxel
+    means = np.array([[xs.mean() - 2.0, 1.0, 1.5], [xs.mean(), -9.0, 0.5]])
+    assert m.info["dataset"] == "robot" and m.info["scans"] == 3
+    np.testing.assert_allclose(m.points[np.argsort(m.points[:, 1])[::-1]], means, atol=1e-4)
 
 
 def test_odometry_topic_interpolated(tmp_path):
