@@ -112,10 +112,13 @@ def test_full_size_clouds_through_the_transport_to_the_node(model, tmp_path_fact
             pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), z], 1).astype(np.float32)
             w.write(Frame(10**18 + i * 10**8, pts, se3_from_pose2d(i * 1.0, 0.0, 0.0), "velodyne"))
     # 5 Hz: the transport of full-size clouds is what is tested here (test_replay pushes them at 10 Hz
-    # to a plain subscriber); the node's 10 Hz budget is the sample bag's test above.
+    # to a plain subscriber); the node's 10 Hz budget is the sample bag's test above. The model alone:
+    # random clouds fit the map nowhere, so every scan would try all max_hypotheses registrations
+    # (about 1.3 s a scan here), which is the map's test (tests/test_verifier.py), not the transport's.
+    model_alone = {"map": "none"}
     run = record_live(path, checkpoint=checkpoint, domain_id=module_domain_id(__name__ + ".big"),
-                      log_dir=tmp_path, rate=0.5, threads=THREADS)
+                      log_dir=tmp_path, rate=0.5, threads=THREADS, extra_params=model_alone)
     assert int(run.diagnostics["frames_in"]) >= 19  # 1.9 MB best-effort clouds arrive (UDP: ~5 % do)
-    offline = offline_poses(path, checkpoint, threads=THREADS, progress=False)
+    offline = offline_poses(path, checkpoint, threads=THREADS, progress=False, extra_params=model_alone)
     assert len(offline) == 16
     _check_run(path, run, offline)

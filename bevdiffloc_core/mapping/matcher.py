@@ -41,6 +41,9 @@ class MatcherConfig:
     fine_iterations: int = 10
     inlier_distance: float = 1.0
     neighbours: int = 10
+    max_range: float = 100.0
+    coarse_points: int = 2500
+    fine_points: int = 4000
 
 
 @dataclass
@@ -98,13 +101,27 @@ class MapMatcher:
         self.build_seconds = time.perf_counter() - t0
 
     def prepare(self, points: np.ndarray) -> Scan:
-        """Scan points (N, 3) in the sensor frame -> a :class:`Scan` for :meth:`register`."""
+        """Scan points (N, 3) in the sensor frame -> a :class:`Scan` for :meth:`register`: points beyond
+        ``max_range`` dropped, each stage's voxel cloud with covariances, thinned evenly to at most
+        ``coarse_points`` / ``fine_points`` points (a 32-beam scan has about 1,600 / 2,600; a denser
+        or noisier cloud is thinned, so its registration costs no more than a bounded one)."""
         c = self.config
         pts = np.asarray(points, dtype=np.float64)[:, :3]
-        coarse, _ = self._sg.preprocess_points(pts, c.coarse_source, num_neighbors=c.neighbours,
-                                               num_threads=1)
-        fine, _ = self._sg.preprocess_points(pts, c.fine_source, num_neighbors=c.neighbours, num_threads=1)
+        pts = pts[np.einsum("ij,ij->i", pts, pts) <= c.max_range ** 2]
+        coarse = self._voxel_cloud(pts, c.coarse_source, c.coarse_points)
+        fine = self._voxel_cloud(pts, c.fine_source, c.fine_points)
         return Scan(coarse=coarse, fine=fine, fine_points=np.asarray(fine.points())[:, :3].copy())
+
+    def _voxel_cloud(self, pts: np.ndarray, voxel: float, cap: int):
+        """small_gicp cloud of ``pts`` at ``voxel`` with covariances, at most ``cap`` points."""
+        n = self.config.neighbours
+        cloud = self._sg.voxelgrid_sampling(pts, voxel, num_threads=1)  # cheap: only to count
+        if cloud.size() <= cap:
+            return self._sg.preprocess_points(pts, voxel, num_neighbors=n, num_threads=1)[0]
+        kept = np.asarray(cloud.points())[:: -(-cloud.size() // cap), :3]
+        cloud = self._sg.PointCloud(np.ascontiguousarray(kept))
+        self._sg.estimate_covariances(cloud, num_neighbors=n, num_threads=1)
+        return cloud
 
     def inlier_ratio(self, scan: Scan, T: np.ndarray, threads: int = 1, max_points: int = 0) -> float:
         """Share of the scan's fine points within ``inlier_distance`` of a map point at pose ``T``

@@ -8,8 +8,11 @@
 3. the centres of the samples' other clusters;
 4. the ``neighbours`` nearest entries of the model's feature database (:class:`FeatureDatabase`);
 
-deduplicated (``dedup_distance``, ``dedup_yaw``), are registered one after another (coarse + fine
-stage, :class:`MapMatcher`). The first whose inlier ratio reaches ``early_accept_ratio`` wins;
+deduplicated (``dedup_distance``, ``dedup_yaw``), are ranked by their inlier ratio at the start pose
+and registered in that order (coarse + fine stage, :class:`MapMatcher`); those whose ratio at the start
+is below ``min_score`` are not registered (the best one always is): on the validation drives every
+hypothesis that converged right started at 0.34 or more. The first whose inlier ratio reaches
+``early_accept_ratio`` wins;
 otherwise the best of at most ``max_hypotheses``. The winner is **verified** when its ratio reaches
 ``accept_ratio``. The search is bounded by counts (hypotheses, iterations), never by time, so its
 result does not depend on the host's speed.
@@ -58,6 +61,7 @@ class VerifierConfig:
     switch_margin: float = 0.02
     check_hypotheses: int = 2
     score_points: int = 256
+    min_score: float = 0.3
     cov_scale_xy: float = 30.0
     cov_scale_yaw: float = 3.3
     cov_floor_xy: float = 0.05
@@ -171,13 +175,14 @@ class MapVerifier:
                        verified=reg.inlier_ratio >= self.config.accept_ratio, source=source,
                        cov3=self.covariance(reg), hypotheses=hyps, tried=tried, seconds=seconds)
 
-    def ranked(self, scan: Scan, hypotheses: list[tuple[np.ndarray, str]]) -> list[tuple[np.ndarray, str]]:
+    def ranked(self, scan: Scan, hypotheses: list[tuple[np.ndarray, str]]
+               ) -> tuple[list[tuple[np.ndarray, str]], list[float]]:
         """Hypotheses sorted by their inlier ratio before registration (on ``score_points`` scan points;
-        ties keep the given order): the right one is then usually registered first."""
+        ties keep the given order), and those ratios: the right one is then usually registered first."""
         scores = [self.matcher.inlier_ratio(scan, self.initial_T(p), max_points=self.config.score_points)
                   for p, _ in hypotheses]
         order = sorted(range(len(hypotheses)), key=lambda i: -scores[i])
-        return [hypotheses[i] for i in order]
+        return [hypotheses[i] for i in order], [scores[i] for i in order]
 
     def global_step(self, scan: Scan, hypotheses: list[tuple[np.ndarray, str]], threads: int = 1,
                     limit: int | None = None) -> Verdict | None:
@@ -187,8 +192,10 @@ class MapVerifier:
         c = self.config
         best: tuple[Registration, str] | None = None
         tried, seconds = 0, 0.0
-        hypotheses = self.ranked(scan, hypotheses)
-        for pose, source in hypotheses[: c.max_hypotheses if limit is None else limit]:
+        hypotheses, scores = self.ranked(scan, hypotheses)
+        for (pose, source), score in zip(hypotheses[: c.max_hypotheses if limit is None else limit], scores):
+            if score < c.min_score and best is not None:  # fits the map nowhere near: not worth registering
+                break
             reg = self.matcher.register(scan, self.initial_T(pose), coarse=True, threads=threads)
             tried += 1
             seconds += reg.seconds
