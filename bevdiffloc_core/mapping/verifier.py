@@ -193,7 +193,8 @@ class MapVerifier:
         best: tuple[Registration, str] | None = None
         tried, seconds = 0, 0.0
         hypotheses, scores = self.ranked(scan, hypotheses)
-        for (pose, source), score in zip(hypotheses[: c.max_hypotheses if limit is None else limit], scores):
+        n = c.max_hypotheses if limit is None else limit
+        for (pose, source), score in zip(hypotheses[:n], scores[:n], strict=True):
             if score < c.min_score and best is not None:  # fits the map nowhere near: not worth registering
                 break
             reg = self.matcher.register(scan, self.initial_T(pose), coarse=True, threads=threads)
