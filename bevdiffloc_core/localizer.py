@@ -42,7 +42,8 @@ from typing import Any
 import numpy as np
 
 from bevdiffloc_core.geometry import euler_to_matrix, inv_se3, pose2d_of, se3, se3_from_pose2d, wrap_angle
-from bevdiffloc_core.mapping.verifier import Tracker, VerifierConfig
+from bevdiffloc_core.mapping.loader import load_verifier, verifier_config
+from bevdiffloc_core.mapping.verifier import Tracker
 from bevdiffloc_core.params import LocalizerParams, checkpoint_path
 from bevdiffloc_core.tuples import ADDED, TupleBuffer
 
@@ -50,7 +51,7 @@ __all__ = [
     "POSE", "READY", "BUFFERING", "REJECTED", "REASONS", "INPUT_REASONS",
     "BAD_CLOUD", "TOO_MANY_POINTS", "EMPTY_CLOUD", "ALL_NON_FINITE", "TOO_FEW_POINTS", "NO_TUPLE_YET",
     "TUPLE_FRAME_INVALID", "ESTIMATOR_ERROR", "NON_FINITE_POSE", "INTERNAL_ERROR",
-    "Result", "Localizer", "load_estimator", "load_localizer", "load_verifier", "map_file", "verifier_config",
+    "Result", "Localizer", "load_estimator", "load_localizer",
     "covariance6", "sensor_to_base", "yaw_quaternion", "stamp_ns_of",
 ]
 
@@ -137,60 +138,12 @@ def load_estimator(params: LocalizerParams):
     return est
 
 
-def verifier_config(params: LocalizerParams, base: VerifierConfig | None = None) -> VerifierConfig:
-    """The verifier's settings from the localizer parameters (the rest from ``base``)."""
-    from dataclasses import replace
-
-    return replace(base or VerifierConfig(), accept_ratio=params.verify_ratio,
-                   early_accept_ratio=max(params.early_accept_ratio, params.verify_ratio),
-                   max_hypotheses=params.max_hypotheses, neighbours=params.neighbour_hypotheses,
-                   turn_neighbours=params.turn_hypotheses,
-                   cov_scale_xy=params.registration_covariance_scale[0],
-                   cov_scale_yaw=params.registration_covariance_scale[1],
-                   cov_floor_xy=params.registration_covariance_floor[0],
-                   cov_floor_yaw=params.registration_covariance_floor[1])
-
-
-def load_verifier(params: LocalizerParams, estimator, checkpoint_name: str = "the checkpoint"):
-    """The map verifier for ``params.map`` ("" = the checkpoint's own map, ``none`` = no map) or None.
-
-    The map is checked against the estimator's ``map_info`` (MapError when it belongs to another
-    map frame). A missing checkpoint map with ``map: ""`` gives None (the model alone) for models
-    shipped without one; a named map that is missing raises MapError.
-    """
-    from bevdiffloc_core.mapping import PointMap
-    from bevdiffloc_core.mapping.matcher import MapMatcher
-    from bevdiffloc_core.mapping.verifier import MapVerifier
-
-    path = map_file(params)
-    if path is None:
-        return None
-    if not path.is_file() and params.map == "":
-        return None
-    point_map = PointMap.load(path)
-    point_map.check_against(getattr(estimator, "map_info", None), checkpoint_name)
-    return MapVerifier(MapMatcher(point_map), verifier_config(params))
-
-
 def load_localizer(params: LocalizerParams) -> Localizer:
     """The Localizer of ``params``: its estimator (:func:`load_estimator`) and its map
     (:func:`load_verifier`). Raises CheckpointError / MapError naming the file and the fix."""
     est = load_estimator(params)
     name = f"checkpoint {checkpoint_path(params.checkpoint)}"
     return Localizer(est, params, load_verifier(params, est, name))
-
-
-def map_file(params: LocalizerParams):
-    """The map file ``params.map`` names: "" = beside the checkpoint (``model.map.npz``), ``none`` = None."""
-    from pathlib import Path
-
-    from bevdiffloc_core.mapping import map_path_for
-
-    if params.map.lower() == "none":
-        return None
-    if params.map == "":
-        return map_path_for(checkpoint_path(params.checkpoint))
-    return Path(params.map)
 
 
 @dataclass

@@ -78,10 +78,10 @@ from bevdiffloc_core.localizer import (
     Localizer,
     Result,
     load_estimator,
-    load_verifier,
     stamp_ns_of,
     yaw_quaternion,
 )
+from bevdiffloc_core.mapping.loader import load_verifier
 from bevdiffloc_core.params import LocalizerParams, ParamError, checkpoint_path
 from bevdiffloc_ros.diagnostics import Counters, RateLimiter, buffer_warning, diagnostic_status, flag_warning
 from bevdiffloc_ros.executor import make_executor

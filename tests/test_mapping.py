@@ -128,7 +128,7 @@ def test_build_map_tool_writes_the_map_and_reports_it(tmp_path, capsys):
 
 
 def test_the_map_parameter_names_a_file():
-    from bevdiffloc_core.localizer import map_file
+    from bevdiffloc_core.mapping.loader import map_file
     from bevdiffloc_core.params import LocalizerParams, ParamError
 
     assert map_file(LocalizerParams(map="none")) is None
@@ -145,7 +145,7 @@ def test_the_map_parameter_names_a_file():
 def test_load_verifier_default_named_and_none(tmp_path):
     from types import SimpleNamespace
 
-    from bevdiffloc_core.localizer import load_verifier
+    from bevdiffloc_core.mapping.loader import load_verifier
     from bevdiffloc_core.params import LocalizerParams
 
     est = SimpleNamespace(map_info={"map_origin": [0.0, 0.0, 0.0]})

@@ -32,7 +32,8 @@ pytestmark = pytest.mark.skipif(
 @pytest.fixture(scope="module")
 def shipped():
     """(estimator, verifier) of the shipped model and map, built once for the module."""
-    from bevdiffloc_core.localizer import load_estimator, load_verifier
+    from bevdiffloc_core.localizer import load_estimator
+    from bevdiffloc_core.mapping.loader import load_verifier
     from bevdiffloc_core.params import LocalizerParams
 
     params = LocalizerParams(threads=1)

@@ -1,0 +1,58 @@
+"""The map a :class:`~bevdiffloc_core.params.LocalizerParams` names, loaded, checked and ready to verify.
+
+``map_file(params)``: the file (``map: ""`` = ``model.map.npz`` beside the checkpoint, ``none`` = no
+map); ``load_verifier(params, estimator)``: the :class:`MapVerifier` of that map, checked against the
+model's map frame (None for the model alone); ``verifier_config(params)``: the verifier's settings
+from the parameters (the node's names, one parameter file).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+from bevdiffloc_core.mapping.matcher import MapMatcher
+from bevdiffloc_core.mapping.pointmap import PointMap, map_path_for
+from bevdiffloc_core.mapping.verifier import MapVerifier, VerifierConfig
+from bevdiffloc_core.params import LocalizerParams, checkpoint_path
+
+__all__ = ["map_file", "load_verifier", "verifier_config"]
+
+
+def verifier_config(params: LocalizerParams, base: VerifierConfig | None = None) -> VerifierConfig:
+    """The verifier's settings from the localizer parameters (the rest from ``base``)."""
+    return replace(base or VerifierConfig(), accept_ratio=params.verify_ratio,
+                   early_accept_ratio=max(params.early_accept_ratio, params.verify_ratio),
+                   max_hypotheses=params.max_hypotheses, neighbours=params.neighbour_hypotheses,
+                   turn_neighbours=params.turn_hypotheses,
+                   cov_scale_xy=params.registration_covariance_scale[0],
+                   cov_scale_yaw=params.registration_covariance_scale[1],
+                   cov_floor_xy=params.registration_covariance_floor[0],
+                   cov_floor_yaw=params.registration_covariance_floor[1])
+
+
+def load_verifier(params: LocalizerParams, estimator,
+                  checkpoint_name: str = "the checkpoint") -> MapVerifier | None:
+    """The map verifier for ``params.map`` ("" = the checkpoint's own map, ``none`` = no map) or None.
+
+    The map is checked against the estimator's ``map_info`` (MapError when it belongs to another
+    map frame). A missing checkpoint map with ``map: ""`` gives None (the model alone) for models
+    shipped without one; a named map that is missing raises MapError.
+    """
+    path = map_file(params)
+    if path is None:
+        return None
+    if not path.is_file() and params.map == "":
+        return None
+    point_map = PointMap.load(path)
+    point_map.check_against(getattr(estimator, "map_info", None), checkpoint_name)
+    return MapVerifier(MapMatcher(point_map), verifier_config(params))
+
+
+def map_file(params: LocalizerParams) -> Path | None:
+    """The map file ``params.map`` names: "" = beside the checkpoint (``model.map.npz``), ``none`` = None."""
+    if params.map.lower() == "none":
+        return None
+    if params.map == "":
+        return map_path_for(checkpoint_path(params.checkpoint))
+    return Path(params.map)
