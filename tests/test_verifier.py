@@ -279,12 +279,15 @@ def test_map_eval_tool_reports_fits_and_plots(tmp_path, capsys):
 def test_lookup_ablation_tool_scores_every_variant(capsys):
     from tools import lookup_ablation
 
-    assert lookup_ablation.main([str(SAMPLE), "--every", "15"]) == 0
+    assert lookup_ablation.main([str(SAMPLE), "--every", "15", "--train-bags", str(SAMPLE)]) == 0
     text = capsys.readouterr().out
-    assert "10 scans of sample_test" in text
+    assert "10 scans of sample_test" in text and "real frames only: 150 entries" in text
     rows = [line for line in text.splitlines() if line.startswith("| ") and line.endswith("% |")]
-    assert len(rows) == len(lookup_ablation.VARIANTS)
+    assert len(rows) == len(lookup_ablation.VARIANTS) + 6
     assert all(name in text for name, *_ in lookup_ablation.VARIANTS)
+    # each scan is its own nearest real frame: the top-1 lookups of both feature layers are exact
+    for layer in ("F_P (after the ViT)", "pooled CNN"):
+        assert f"| {layer} | top-1, 1 turn (the model's own lookup) | 100.0 % | 0.00 m |" in text
 
 
 def test_consensus_keeps_the_neighbours_near_the_first_and_averages_yaw_on_the_circle():

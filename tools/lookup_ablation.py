@@ -16,8 +16,9 @@ benchmark's manifest. From the repository root::
 
     python -m tools.lookup_ablation data/synth/test_0? --every 5 --benchmark data/synth/benchmark.json
 
-The feature layer (the pooled CNN against F_P) and the augmented database need the database views
-encoded again, which this tool does not do.
+``--train-bags`` adds the feature-layer ablation: the same lookups against a database of those bags'
+real frames only (one entry a frame), once with F_P and once with the CNN's pooled feature (the layer
+before the ViT). The augmented database (16 encodings a frame) is not built here.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["main", "encode_frames", "lookup", "consensus", "VARIANTS"]
+__all__ = ["main", "encode_frames", "encode_layers", "lookup", "consensus", "VARIANTS"]
 
 #: (name, turns, consensus of 8, standardised)
 VARIANTS = (
@@ -42,21 +43,33 @@ VARIANTS = (
 )
 
 
-def encode_frames(estimator, bag, every: int):
-    """(features (F, 4, D) of each kept scan's 4 turns, ground truth (F, 3), frame indices (F,))."""
+def encode_layers(estimator, images: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """BEV images (B, H, W) -> (F_P (B, D) after the ViT, the CNN's pooled feature (B, C): the mean over
+    locations of the MFA map, the layer before the ViT)."""
+    x = torch.as_tensor(np.asarray(images, dtype=np.float32)).unsqueeze(1)
+    with torch.inference_mode():
+        m = estimator.net.mfa(x)
+        return estimator.net.vit(m).float(), m.float().mean((2, 3))
+
+
+def encode_frames(estimator, bag, every: int, turns: int = 4):
+    """(F_P (F, turns, D), pooled CNN features (F, turns, C) of each kept scan's turns, ground truth
+    (F, 3), frame indices (F,))."""
     from bevdiffloc_core.bags import BagReader
     from bevdiffloc_core.geometry import pose2d_of
 
-    feats, gts, idx = [], [], []
+    fp, pooled, gts, idx = [], [], [], []
     with BagReader(bag) as reader:
         for k, frame in enumerate(reader):
             if k % every or frame.pose is None or len(frame.points) == 0:
                 continue
             img = estimator.bev(frame.points)
-            feats.append(estimator.encode_images(np.stack([np.rot90(img, t).copy() for t in range(4)])))
+            f, c = encode_layers(estimator, np.stack([np.rot90(img, t).copy() for t in range(turns)]))
+            fp.append(f)
+            pooled.append(c)
             gts.append(pose2d_of(np.asarray(frame.pose)))
             idx.append(k)
-    return torch.stack(feats), np.array(gts), np.array(idx)
+    return torch.stack(fp), torch.stack(pooled), np.array(gts), np.array(idx)
 
 
 def consensus(poses: np.ndarray, radius: float = 4.0) -> np.ndarray:
@@ -100,6 +113,8 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", default="", help="model ('' = the shipped one)")
     p.add_argument("--every", type=int, default=5, help="every N-th scan (default 5)")
     p.add_argument("--benchmark", type=Path, default=None, help="benchmark.json: split same / opposite")
+    p.add_argument("--train-bags", nargs="*", type=Path, default=[],
+                   help="also a database of these bags' real frames only, for F_P and the pooled CNN feature")
     args = p.parse_args(argv)
     from bevdiffloc_core.database import FeatureDatabase
     from bevdiffloc_core.localizer import load_estimator
@@ -116,14 +131,15 @@ def main(argv=None) -> int:
         from tools.direction_split import protocol_flags
 
         flags = protocol_flags(args.benchmark)
-    feats, gts, opposite = [], [], []
+    feats, pooled, gts, opposite = [], [], [], []
     for bag in args.bags:
-        f, g, idx = encode_frames(est, bag, args.every)
+        f, c, g, idx = encode_frames(est, bag, args.every)
         feats.append(f)
+        pooled.append(c)
         gts.append(g)
         if flags is not None:
             opposite.append(flags[Path(bag).name][idx])
-    feats, gts = torch.cat(feats), np.concatenate(gts)
+    feats, pooled, gts = torch.cat(feats), torch.cat(pooled), np.concatenate(gts)
     print(f"{len(gts)} scans of {', '.join(b.name for b in args.bags)}; database {len(db)} entries")
     split = np.concatenate(opposite) if opposite else None
     head = "| lookup | SR | median e_t | within 5 m | within 10° |"
@@ -140,7 +156,39 @@ def main(argv=None) -> int:
             opp = _row(name, pred, gts, split).split(" | ")[0]
             line += f" {same} / {opp} |"
         print(line, flush=True)
+    if args.train_bags:
+        _real_only(est, args.train_bags, feats, pooled, gts, split)
     return 0
+
+
+def _real_only(est, train_bags, feats, pooled, gts, split) -> None:
+    """The same lookups against a database of the training bags' real frames only (one entry each),
+    for F_P and for the pooled CNN feature."""
+    normalize = torch.nn.functional.normalize
+    db_fp, db_cnn, db_pose = [], [], []
+    for bag in train_bags:
+        f, c, g, _ = encode_frames(est, bag, 1, turns=1)
+        db_fp.append(f[:, 0])
+        db_cnn.append(c[:, 0])
+        db_pose.append(g)
+    poses = np.concatenate(db_pose)
+    print(f"\nreal frames only: {len(poses)} entries of {', '.join(b.name for b in train_bags)}")
+    extra = split is not None
+    head = "| feature | lookup | SR | median e_t | within 5 m | within 10° |"
+    print(head + (" SR same / opposite |" * extra))
+    print("|---|---|---|---|---|---|" + ("---|" * extra))
+    layers = (("F_P (after the ViT)", torch.cat(db_fp), feats), ("pooled CNN", torch.cat(db_cnn), pooled))
+    for layer, db, q in layers:
+        unit_db, unit_q = normalize(db, dim=1), normalize(q, dim=-1)
+        mean, std = unit_db.mean(0), unit_db.std(0).clamp_min(1e-6)
+        for name, turns, cons, stdz in (VARIANTS[0], VARIANTS[3], VARIANTS[4]):
+            keys = normalize((unit_db - mean) / std, dim=1) if stdz else unit_db
+            pred = lookup(keys, poses, (unit_q - mean) / std if stdz else unit_q, turns, cons)
+            line = f"| {layer} | {name} | {_row(name, pred, gts)} |"
+            if extra:
+                same, opp = (_row(name, pred, gts, m).split(" | ")[0] for m in (~split, split))
+                line += f" {same} / {opp} |"
+            print(line, flush=True)
 
 
 if __name__ == "__main__":
