@@ -125,7 +125,8 @@ def load_estimator(params: LocalizerParams):
     stages, share one Estimator) every stage runs on one torch thread, set once here and never changed
     afterwards (``Estimator.share``): each pipeline thread then has a core of its own, and no
     thread changes the process-wide count while the other computes. Without ``pipelined`` the
-    "auto" policy gives heavy stages up to ``threads``. This function is the one owner of the count.
+    "auto" policy gives heavy stages up to ``threads``. ``Estimator.share`` is the one switch (the node
+    and the batch scheduler call it too whenever two threads use the estimator).
 
     Raises CheckpointError (missing or unreadable checkpoint), ValueError/RuntimeError (bad device).
     """
@@ -469,8 +470,9 @@ class Localizer:
         feature = None if out.features is None else out.features[-1]
         glob = None
         if est is not None and not isinstance(est, ValueError):
-            scan = getattr(out, "scan", None) or v.matcher.prepare(out.cloud)
-            out.scan = scan
+            if out.scan is None:
+                out.scan = v.matcher.prepare(out.cloud)
+            scan = out.scan
             neighbours = out.neighbours
             if neighbours is None:
                 neighbours = self._neighbours(feature, out.cloud, cfg)
@@ -498,10 +500,7 @@ class Localizer:
             self.tracker.reset()
             best = max((r for r in (glob, tracked) if r is not None), key=lambda r: r.inlier_ratio,
                        default=None)
-            if est is None:  # only the track ran and the model is not available: no pose
-                out.kind, out.reason, out.detail = BUFFERING, NO_TUPLE_YET, "track lost and no full tuple yet"
-                return out
-            out = self._from_model(out, est)
+            out = self._from_model(out, est)  # est is never None here: the model runs when a track fails
             if out.ok:
                 out.verified, out.mode = False, mode
                 out.inlier_ratio = math.nan if best is None else best.inlier_ratio

@@ -197,9 +197,9 @@ def _ros_value(v) -> str:
 
 def offline_poses(bag: str | Path, checkpoint: str | Path | None, *, threads: int = 0,
                   extra_params: dict | None = None, progress: bool = True,
-                  ) -> dict[int, tuple[float, float, float, np.ndarray]]:
-    """What ``bag_to_poses`` gives for ``bag``: stamp_ns -> (x, y, yaw, covariance (6, 6)) as the node
-    publishes them (base frame in the map frame), with the node's parameters (``extra_params`` as
+                  ) -> dict[int, tuple[float, float, float, np.ndarray, bool]]:
+    """What ``bag_to_poses`` gives for ``bag``: stamp_ns -> (x, y, yaw, covariance (6, 6), verified) as
+    the node publishes them (base frame in the map frame), with the node's parameters (``extra_params`` as
     given to :func:`record_live`). The same ``Localizer`` as the node, batch size 1.
     """
     from tqdm import tqdm
