@@ -379,3 +379,15 @@ def test_evaluate_cli(tmp_path):
     assert (used["precision"], used["num_samples"], used["steps"]) == ("bfloat16", 2, 2)
     assert "bfloat16" in (out16 / "evaluation.md").read_text()
     assert cli.main(["--checkpoint", str(tmp_path / "missing.pt"), "--bags", bags[1], "--out", str(out)]) == 2
+
+
+def test_inside_yaw_interval_on_the_circle():
+    from bevdiffloc_core.evaluate import inside_yaw_interval
+
+    gt = np.array([[0.0, 0.0, math.pi - 0.01]] * 3)
+    pred = np.array([[0.0, 0.0, -math.pi + 0.01], [0.0, 0.0, math.pi - 0.05], [0.0, 0.0, math.pi - 0.1]])
+    cov = np.zeros((3, 3, 3))
+    cov[:, 2, 2] = 0.02 ** 2  # 95 %: |e| <= 1.96 * 0.02 = 0.039 rad
+    assert inside_yaw_interval(pred, gt, cov).tolist() == [True, False, False]  # 0.02 across the wrap
+    with pytest.raises(ValueError, match="cov must be"):
+        inside_yaw_interval(pred, gt, cov[:, :2, :2])

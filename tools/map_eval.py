@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bevdiffloc_core.evaluate import inside_ellipse, inside_yaw_interval
+
 __all__ = ["main", "run_bag", "summary", "fit_scales", "plot_bag"]
 
 CHI2_2D_95, CHI2_1D_95 = 5.991464547, 3.841458821
@@ -105,15 +107,19 @@ def summary(rows) -> dict:
     e_t, e_y = np.hypot(ex, ey), np.degrees(np.abs(eyaw))
     ok = (e_t < 2.0) & (e_y < 5.0)
     ver = np.array([r["verified"] for r in rows])
-    d2, y2 = _d2(rows)
+    pred = np.stack(_cols(rows, "x", "y", "yaw"), 1)
+    gt = np.stack(_cols(rows, "gt_x", "gt_y", "gt_yaw"), 1)
+    cov = np.zeros((len(rows), 3, 3))
+    a, b, d, vyaw = _cols(rows, "cov_xx", "cov_xy", "cov_yy", "cov_yawyaw")
+    cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1], cov[:, 2, 2] = a, b, b, d, vyaw
     model = np.isfinite(mt)
     mok = (mt[model] < 2.0) & (np.degrees(np.abs(my[model])) < 5.0)
     return {"frames": len(rows), "sr": 100 * ok.mean(), "median_t": float(np.median(e_t)),
             "median_y": float(np.median(e_y)), "verified": 100 * ver.mean(),
             "right_verified": 100 * ok[ver].mean() if ver.any() else float("nan"),
             "wrong_verified": int((ver & ~ok).sum()),
-            "inside_xy": 100 * float(np.mean(d2 <= CHI2_2D_95)),
-            "inside_yaw": 100 * float(np.mean(y2 <= CHI2_1D_95)),
+            "inside_xy": 100 * float(np.mean(inside_ellipse(pred, gt, cov))),
+            "inside_yaw": 100 * float(np.mean(inside_yaw_interval(pred, gt, cov))),
             "model_sr": 100 * mok.mean() if model.any() else float("nan"),
             "tracking": 100 * float(np.mean([r["mode"] == "tracking" for r in rows])),
             "ms_p50": float(np.median(ms)), "ms_p95": float(np.percentile(ms, 95))}

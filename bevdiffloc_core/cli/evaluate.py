@@ -162,7 +162,7 @@ def _map_stats(res: dict) -> dict:
         e_t, e_y = ev.pose_errors(rec["pred"], rec["gt"])
         ok = ev.success_mask(e_t, e_y)
         in_xy = ev.inside_ellipse(rec["pred"], rec["gt"], rec["cov"])
-        in_yaw = np.radians(e_y) <= 1.959964 * np.sqrt(np.maximum(rec["cov"][:, 2, 2], 0.0))
+        in_yaw = ev.inside_yaw_interval(rec["pred"], rec["gt"], rec["cov"])
         parts = {"ver": rec["verified"], "ok": ok, "track": np.array([m == "tracking" for m in rec["mode"]]),
                  "in_xy": in_xy, "in_yaw": in_yaw}
         for k, v in parts.items():

@@ -26,6 +26,7 @@ __all__ = [
     "pose_errors",
     "success_mask",
     "inside_ellipse",
+    "inside_yaw_interval",
     "calibration_curve",
     "summarise",
 ]
@@ -96,6 +97,22 @@ def inside_ellipse(pred, gt, cov, level: float = 0.95) -> np.ndarray:
     if not 0.0 < level < 1.0:
         raise ValueError(f"inside_ellipse: level must be in (0, 1), got {level}")
     return _mahalanobis2(pred, gt, cov) <= -2.0 * math.log(1.0 - level)
+
+
+def inside_yaw_interval(pred, gt, cov, level: float = 0.95) -> np.ndarray:
+    """Whether each frame's yaw error lies inside the predicted ``level`` interval of the yaw variance
+    ``cov[:, 2, 2]`` (rad², (N, 3, 3) covariance of (x, y, yaw)): e² / var <= the chi-square quantile
+    with 1 d.o.f. (1.96² at 95 %), the error measured on the circle."""
+    from scipy.stats import chi2
+
+    pred = _as_poses(pred, "inside_yaw_interval(pred)")
+    gt = _as_poses(gt, "inside_yaw_interval(gt)")
+    cov = np.asarray(cov, dtype=np.float64)
+    if cov.ndim != 3 or cov.shape != (len(pred), 3, 3):
+        raise ValueError(f"inside_yaw_interval: cov must be (N, 3, 3) with N={len(pred)}, got {cov.shape}")
+    e = np.asarray(angle_diff(pred[:, 2], gt[:, 2]), dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return e ** 2 / cov[:, 2, 2] <= chi2.ppf(level, 1)
 
 
 def _mahalanobis2(pred: np.ndarray, gt: np.ndarray, cov: np.ndarray) -> np.ndarray:
