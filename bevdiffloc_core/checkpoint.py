@@ -5,7 +5,10 @@ File layout (a ``torch.save`` dict readable with ``torch.load(weights_only=True)
   pose_stats: {"mean_xy": [mx, my], "std_xy": [sx, sy]} (metres, map frame),
   map_info: {"frame_id": str, "origin": [x, y, z] (map origin in the dataset's global frame),
              "bounds": [xmin, ymin, xmax, ymax] (trained area + margin, metres, map frame), ...},
-  train_info: free-form plain data (dataset, epochs, losses, ...), state_dict.
+  train_info: free-form plain data (dataset, epochs, losses, ...), state_dict,
+  database: the feature database of a retrieval-guided model (``FeatureDatabase.state()``: int8 unit
+  keys, poses, source ids, kinds, standardisation), or None.
+Version 1 files kept the database in the state dict (``db_keys`` / ``db_codes``); they still load.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bevdiffloc_core.database import FeatureDatabase
 from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.posecode import PoseCodec
 from bevdiffloc_core.model.presets import ConfigError, ModelConfig
@@ -26,7 +30,8 @@ from bevdiffloc_core.model.presets import ConfigError, ModelConfig
 __all__ = ["CheckpointError", "DEFAULT_CHECKPOINT", "FORMAT_VERSION", "save_checkpoint", "load_checkpoint",
            "plain"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "models" / "bevdiffloc_small_synth.pt"
 
 
@@ -90,6 +95,7 @@ def save_checkpoint(path, model: BEVDiffLoc, *, pose_stats, map_info: dict,
         "train_info": plain(train_info or {}, "train_info"),
         "state_dict": {k: v.detach().cpu().float() if v.is_floating_point() else v.detach().cpu()
                        for k, v in model.state_dict().items()},
+        "database": model.database.state() if model.database is not None else None,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -119,9 +125,10 @@ def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[BEVDiffLo
     if not isinstance(obj, dict) or obj.get("format") != "bevdiffloc":
         raise CheckpointError(f"checkpoint {path} is not a bevdiffloc checkpoint (no 'format': 'bevdiffloc')")
     version = obj.get("format_version")
-    if version != FORMAT_VERSION:
+    if version not in READABLE_VERSIONS:
         raise CheckpointError(f"checkpoint {path} has format_version {version!r}; this code reads "
-                              f"version {FORMAT_VERSION}: re-export or retrain it with this version")
+                              f"versions {list(READABLE_VERSIONS)}: re-export or retrain it with this "
+                              f"version")
     for key in ("config", "pose_stats", "map_info", "state_dict"):
         if key not in obj:
             raise CheckpointError(f"checkpoint {path} lacks the '{key}' entry")
@@ -134,11 +141,23 @@ def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[BEVDiffLo
     except ValueError as e:
         raise CheckpointError(f"checkpoint {path}: {e}") from e
     model = BEVDiffLoc(config)
+    state = dict(obj["state_dict"])
     try:
-        model.load_state_dict(obj["state_dict"], strict=True)
+        database = _database_of(obj, state, codec)
+    except ValueError as e:
+        raise CheckpointError(f"checkpoint {path}: {e}") from e
+    try:
+        model.load_state_dict(state, strict=True)
     except RuntimeError as e:
         raise CheckpointError(f"checkpoint {path}: weights do not match its config "
                               f"(preset {config.name!r}): {e}") from e
+    if config.guide_k and database is None:
+        raise CheckpointError(f"checkpoint {path}: the model is retrieval-guided (guide_k {config.guide_k}) "
+                              f"but holds no feature database; retrain it with the staged recipe")
+    try:
+        model.set_database(database, codec)
+    except ValueError as e:
+        raise CheckpointError(f"checkpoint {path}: {e}") from e
     model.to(device).eval()
     meta = {
         "path": str(path),
@@ -150,3 +169,15 @@ def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[BEVDiffLo
         "train_info": obj.get("train_info") or {},
     }
     return model, meta
+
+
+def _database_of(obj: dict, state: dict, codec: PoseCodec) -> FeatureDatabase | None:
+    """The checkpoint's feature database; a version-1 database (``db_keys`` / ``db_codes`` in the state
+    dict, which are removed from ``state``) becomes one of unknown sources and kinds."""
+    keys, codes = state.pop("db_keys", None), state.pop("db_codes", None)
+    if obj.get("database") is not None:
+        return FeatureDatabase.from_state(obj["database"], "its 'database' entry")
+    if keys is None or codes is None:
+        return None
+    unit = torch.nn.functional.normalize(keys.float(), dim=1)
+    return FeatureDatabase(unit, codec.decode(codes.double().numpy()), unit_keys=True)

@@ -229,7 +229,7 @@ class Estimator:
         side = c.bev.size / 4.0  # the first residual layer's resolution (stem conv /2, max-pool /2)
         return {
             "cnn": c.num_rotations * side * side * c.cnn_widths[0] ** 2 * 9,
-            "vit": c.vit_grid ** 2 * c.vit_dim * 3 * c.vit_dim,
+            "vit": c.vit_grid ** 2 * c.vit_dim * 3 * c.vit_dim if c.pooling == "vit" else 0.0,
             "denoiser": c.tuple_size * c.den_dim * 3 * c.den_dim,
         }
 

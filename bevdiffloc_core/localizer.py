@@ -213,14 +213,9 @@ class Localizer:
         self._rejected: deque[tuple[int, int, str]] = deque()  # (buffer key, index, reason), recent
         self.verifier = verifier  # mapping.MapVerifier, or None: the model alone
         self.tracker = Tracker(self.params.model_check_period)
-        self._database = None
         self._force_global = False
-        if verifier is not None:
-            from bevdiffloc_core.database import FeatureDatabase
-
-            net = getattr(estimator, "net", None)
-            if net is not None and int(getattr(net.config, "db_size", 0) or 0):
-                self._database = FeatureDatabase(net, estimator.codec)
+        # the model's FeatureDatabase: its neighbours are hypotheses for the map verifier
+        self._database = getattr(getattr(estimator, "net", None), "database", None) if verifier else None
 
     @property
     def sequential(self) -> bool:
@@ -542,7 +537,7 @@ class Localizer:
         if cfg.turn_neighbours and points is not None and hasattr(self.estimator, "encode_images"):
             image = self.estimator.bev(points)
             turned = self.estimator.encode_images(np.stack([np.rot90(image, k).copy() for k in (1, 2, 3)]))
-            _, idx = db.query(turned, cfg.turn_neighbours)
+            idx = db.query(turned, cfg.turn_neighbours)[1].numpy()
             for k in (1, 2, 3):
                 p = db.poses[idx[k - 1]].copy()
                 p[:, 2] = wrap_angle(p[:, 2] + k * math.pi / 2)

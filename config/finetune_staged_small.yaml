@@ -51,10 +51,13 @@ encoder:
   drop: 0.1
   checkpoint_every: 100
   seed: 0
+database:
+  copies: 0               # augmented encodings of each real frame
+  views: [0, 1, 2]        # every view of the encoder split's bank tuples
+  standardise: false
 denoiser:
   guide_k: 8
   class_guidance: false
-  database_views: [0, 1, 2]
   steps: 1000
   batch_size: 128
   draws: 4

@@ -1,4 +1,4 @@
-# The staged recipe for a CPU (bevdiffloc_core/train/staged.py), small preset, synthetic benchmark
+# The staged recipe for a CPU (bevdiffloc_core/train/staged/recipe.py), small preset, synthetic benchmark
 # (data/synth from `make_benchmark`). One command runs every stage; rerun it after a stop and each
 # stage resumes from its state in out_dir (the view bank is reused from cache_dir):
 #   train --config config/train_small.yaml
@@ -53,10 +53,13 @@ encoder:
   drop: 0.1
   checkpoint_every: 100
   seed: 0
+database:
+  copies: 0               # augmented encodings of each real frame
+  views: [0, 1, 2]        # every view of the encoder split's bank tuples
+  standardise: false
 denoiser:
   guide_k: 8
   class_guidance: false
-  database_views: [0, 1, 2]
   steps: 1500
   batch_size: 128
   draws: 4

@@ -182,6 +182,33 @@ def test_inference_copy_computes_the_same_function():
         model.inference_copy("int8")
 
 
+def test_mean_pooling_model_is_the_pooled_cnn_and_survives_a_checkpoint(tmp_path):
+    from bevdiffloc_core.checkpoint import load_checkpoint
+
+    base = tiny_model().config
+    cfg = base.replace(pooling="mean", cnn_widths=(4, 8, 12), cnn_blocks=(1, 1, 1))
+    assert cfg.feature_dim == 12
+    torch.manual_seed(0)
+    model = BEVDiffLoc(cfg).eval()
+    img = torch.rand(3, 1, 32, 32, generator=torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        f = model.encode(img)
+        torch.testing.assert_close(f, model.mfa(img).mean((2, 3)))
+        torch.testing.assert_close(model.inference_copy("float32").encode(img), f, atol=1e-5, rtol=0)
+    path = save_checkpoint(tmp_path / "mean.pt", model, pose_stats=PoseCodec([0.0, 0.0], [1.0, 1.0]),
+                           map_info={"frame_id": "map", "origin": [0, 0, 0], "bounds": [0, 0, 1, 1]})
+    loaded, _ = load_checkpoint(path)
+    assert loaded.config.pooling == "mean"
+    with torch.inference_mode():
+        torch.testing.assert_close(loaded.encode(img), f)
+    # a config written before the field existed is the paper's ViT pooling
+    d = base.to_dict()
+    del d["pooling"]
+    assert ModelConfig.from_dict(d).pooling == "vit"
+    with pytest.raises(ValueError, match="pooling"):
+        base.replace(pooling="max")
+
+
 def test_thread_policy_auto_picks_one_thread_for_light_stages_and_all_for_heavy_ones():
     from bevdiffloc_core.model import get_preset
 

@@ -15,8 +15,8 @@ from bevdiffloc_core.estimator import Estimator
 from bevdiffloc_core.geometry import pose2d_of, se3_from_pose2d
 from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.presets import get_preset
-from bevdiffloc_core.train.bank import SparseImages, tuple_poses, visible_mask
 from bevdiffloc_core.train.staged import load_staged_config, run_all
+from bevdiffloc_core.train.staged.bank import SparseImages, tuple_poses, visible_mask
 
 
 @pytest.fixture(scope="module")
@@ -67,26 +67,37 @@ def test_sparse_images_are_exact():
 
 
 def test_guided_denoiser_database_round_trips_and_retrieves_itself(tmp_path):
+    from bevdiffloc_core.checkpoint import save_checkpoint
+    from bevdiffloc_core.database import FeatureDatabase
+    from bevdiffloc_core.model.posecode import PoseCodec
+
     cfg = get_preset("small", **{k: v for k, v in TINY_MODEL.items() if k != "bev"}).replace(
-        bev=get_preset("small").bev.__class__(**TINY_MODEL["bev"]), guide_k=2, db_size=5)
+        bev=get_preset("small").bev.__class__(**TINY_MODEL["bev"]), guide_k=2)
     m = BEVDiffLoc(cfg)
     keys = torch.randn(5, cfg.feature_dim)
-    m.set_database(keys, torch.randn(5, 4))
+    poses = np.random.default_rng(0).uniform(-5, 5, (5, 3))
+    codec = PoseCodec([0, 0], [1, 1])
+    m.set_database(FeatureDatabase(keys, poses, kinds=[0, 0, 1, 1, 2]), codec)
     sims, idx = m.retrieve(keys)
     assert torch.equal(idx[:, 0], torch.arange(5)) and torch.all(sims[:, 0] > 0.99)
-    from bevdiffloc_core.checkpoint import save_checkpoint
-    from bevdiffloc_core.model.posecode import PoseCodec
-    path = save_checkpoint(tmp_path / "g.pt", m, pose_stats=PoseCodec([0, 0], [1, 1]), map_info={})
+    path = save_checkpoint(tmp_path / "g.pt", m, pose_stats=codec, map_info={})
     m2, _ = load_checkpoint(path)
-    assert torch.equal(m2.db_keys, m.db_keys) and m2.config.guide_k == 2
+    assert torch.allclose(m2.database.keys, m.database.keys, atol=0.01) and m2.config.guide_k == 2
+    np.testing.assert_allclose(m2.database.poses, poses)
+    assert m2.database.counts() == {"real": 2, "augmented": 2, "bank": 1}
     assert m2.sample(torch.randn(2, 3, cfg.feature_dim), 3, 4).shape == (2, 3, 3, 4)
+    # a database of another encoder's width is refused by name
+    with pytest.raises(ValueError, match="another encoder"):
+        m.set_database(FeatureDatabase(torch.randn(5, cfg.feature_dim + 1), poses), codec)
 
 
 def test_run_all_writes_a_checkpoint_the_estimator_uses_and_resumes(bags, tmp_path, capsys):
     cfg = load_staged_config(_config(bags, tmp_path))
     path = run_all(cfg, log=print)
     model, meta = load_checkpoint(path)
-    assert model.config.guide_k == 3 and model.config.db_size > 0 and model.config.guide_cells == 4
+    assert model.config.guide_k == 3 and model.config.guide_cells == 4
+    counts = model.database.counts()  # real frames, 15 augmented copies of each, the bank's views
+    assert counts["augmented"] == 15 * counts["real"] and counts["bank"] > 0
     assert meta["train_info"]["recipe"] == "staged" and meta["train_info"]["bank"]["views"] > 0
     est = Estimator(model, meta, threads=1)
     pts = np.random.default_rng(0).uniform(-10, 10, (500, 3)).astype(np.float32)

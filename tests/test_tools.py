@@ -17,9 +17,9 @@ from bevdiffloc_core.cli import make_benchmark
 from bevdiffloc_core.evaluate import write_frame_csv
 from bevdiffloc_core.sim.benchmark import SequenceSimulator, make_protocol, read_manifest
 from bevdiffloc_core.sim.town import build_town
-from bevdiffloc_core.train.log import LOG_FIELDS
-from bevdiffloc_core.train.state import STATE_FILE, load_with_aux_head
-from bevdiffloc_core.train.trainer import TrainConfig, Trainer, TrainError
+from bevdiffloc_core.train.e2e.log import LOG_FIELDS
+from bevdiffloc_core.train.e2e.state import STATE_FILE, load_with_aux_head
+from bevdiffloc_core.train.e2e.trainer import TrainConfig, Trainer, TrainError
 from tools import diagnose_features, direction_split, nuisance_probe, plot_chain
 
 FRAMES = 9  # per sequence: tuples (i-4, i-2, i) for i = 4..8

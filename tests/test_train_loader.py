@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from bevdiffloc_core.train.config import epoch_order
-from bevdiffloc_core.train.loader import collate, rank_items, rank_loader
+from bevdiffloc_core.train.e2e.loader import collate, rank_items, rank_loader
 
 
 class _Items(torch.utils.data.Dataset):

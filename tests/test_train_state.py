@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from bevdiffloc_core.train.config import TrainConfig, TrainError
-from bevdiffloc_core.train.state import (
+from bevdiffloc_core.train.e2e.state import (
     STATE_FORMAT,
     read_state,
     resume_key,

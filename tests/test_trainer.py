@@ -15,7 +15,7 @@ import torch
 import yaml
 from scenes import TINY_MODEL, line_bags
 
-from bevdiffloc_core.train.trainer import (
+from bevdiffloc_core.train.e2e.trainer import (
     STATE_FILE,
     TrainConfig,
     Trainer,

@@ -274,25 +274,3 @@ def test_map_eval_tool_reports_fits_and_plots(tmp_path, capsys):
     assert len(rows) == 146 and {"verified", "ratio", "mode", "e_x", "gt_x"} <= set(rows[0])
     s = map_eval.summary([{**r, "verified": r["verified"] == "True"} for r in rows])
     assert s["verified"] > 90 and s["wrong_verified"] == 0
-
-
-def test_lookup_ablation_tool_scores_every_variant(capsys):
-    from tools import lookup_ablation
-
-    assert lookup_ablation.main([str(SAMPLE), "--every", "15", "--train-bags", str(SAMPLE)]) == 0
-    text = capsys.readouterr().out
-    assert "10 scans of sample_test" in text and "real frames only: 150 entries" in text
-    rows = [line for line in text.splitlines() if line.startswith("| ") and line.endswith("% |")]
-    assert len(rows) == len(lookup_ablation.VARIANTS) + 6
-    assert all(name in text for name, *_ in lookup_ablation.VARIANTS)
-    # each scan is its own nearest real frame: the top-1 lookups of both feature layers are exact
-    for layer in ("F_P (after the ViT)", "pooled CNN"):
-        assert f"| {layer} | top-1, 1 turn (the model's own lookup) | 100.0 % | 0.00 m |" in text
-
-
-def test_consensus_keeps_the_neighbours_near_the_first_and_averages_yaw_on_the_circle():
-    from tools.lookup_ablation import consensus
-
-    poses = np.array([[0.0, 0.0, math.pi - 0.1], [2.0, 0.0, -math.pi + 0.1], [50.0, 0.0, 0.0]])
-    x, y, yaw = consensus(poses)
-    assert (x, y) == (1.0, 0.0) and abs(abs(yaw) - math.pi) < 1e-9  # the far one left out, yaw wraps

@@ -31,7 +31,7 @@ import torch
 from bevdiffloc_core.estimator import Estimator
 from bevdiffloc_core.evaluate import pose_errors
 from bevdiffloc_core.train.dataset import load_sequences, tuple_indices
-from bevdiffloc_core.train.state import load_with_aux_head
+from bevdiffloc_core.train.e2e.state import load_with_aux_head
 
 __all__ = ["encode_sequences", "aux_predict", "localise_errors", "tuples", "describe", "main"]
 

@@ -1,194 +1,169 @@
-"""Where the lookup's points go: the model's feature-database lookup, one choice changed at a time.
+"""Where the lookup's points go: a model's feature-database lookup, one choice changed at a time.
 
-On the same encoder (a checkpoint's) and the same frames, each scan's pose is looked up in the
-checkpoint's feature database (``FeatureDatabase``: the training frames and the bank views) with:
+On one encoder (a checkpoint's) and the same scans, each scan's pose is looked up in a
+:class:`~bevdiffloc_core.database.FeatureDatabase` built from the training drives of a staged config
+(its real frames, their augmented encodings, the bank views of the encoder split), with:
 
-* **turns**: the query at 1 turn (the scan as it is) or at its 4 exact 90° turns, the neighbours of
-  turn k with k·90° added to their yaw, all merged by similarity;
-* **pose**: the top-1 neighbour, or the consensus of the top 8 (those within 4 m of the top 1: mean
-  position, circular mean yaw);
+* **database**: which entries it holds (real frames, + 15 augmented encodings of each, + bank views);
+* **turns**: the query at 1 turn (the scan as it is) or at its 4 exact 90° turns, merged by
+  similarity (``FeatureDatabase.turned_neighbours``);
+* **pose**: the top-1 entry, or the consensus of the top 8 (those within 4 m of the top 1: mean
+  position, circular mean yaw; ``FeatureDatabase.lookup``);
 * **standardisation**: cosine of the raw features, or of features standardised per dimension over the
-  database (z-scores).
+  database.
 
-Prints a Markdown table (SR at 2 m / 5°, median e_t, within 5 m, within 10°), split into frames on
-stretches driven the same way as training and the opposite way when ``--benchmark`` gives the
-benchmark's manifest. From the repository root::
+Every feature comes from ``train.features`` (the function training and inference use). Prints a
+Markdown table (SR at 2 m / 5°, median e_t, within 5 m, within 10°), split into frames on stretches
+driven the same way as training and the opposite way when ``--benchmark`` gives the benchmark's
+manifest. From the repository root::
 
-    python -m tools.lookup_ablation data/synth/test_0? --every 5 --benchmark data/synth/benchmark.json
+    python -m tools.lookup_ablation data/synth/test_0? --config config/train_small_cnn.yaml \\
+        --checkpoint runs/small_cnn/model.pt --every 5 --benchmark data/synth/benchmark.json
 
-``--train-bags`` adds the feature-layer ablation: the same lookups against a database of those bags'
-real frames only (one entry a frame), once with F_P and once with the CNN's pooled feature (the layer
-before the ViT). The augmented database (16 encodings a frame) is not built here.
+The encodings of the training views are cached in ``--cache`` (one folder per checkpoint).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-__all__ = ["main", "encode_frames", "encode_layers", "lookup", "consensus", "VARIANTS"]
+__all__ = ["main", "VARIANTS", "encode_scans", "score"]
 
-#: (name, turns, consensus of 8, standardised)
+#: the database parts' letters in VARIANTS
+PARTS = {"r": "real", "a": "augmented", "b": "bank"}
+#: (name, database parts, turns, consensus of 8, standardised)
 VARIANTS = (
-    ("top-1, 1 turn (the model's own lookup)", 1, False, False),
-    ("top-1, 4 turns", 4, False, False),
-    ("consensus of 8, 1 turn", 1, True, False),
-    ("consensus of 8, 4 turns", 4, True, False),
-    ("consensus of 8, 4 turns, standardised", 4, True, True),
-    ("top-1, 1 turn, standardised", 1, False, True),
+    ("all: real + augmented + bank, 4 turns, consensus, standardised", "rab", 4, True, True),
+    ("- augmented entries", "rb", 4, True, True),
+    ("- bank entries", "ra", 4, True, True),
+    ("- augmented and bank (real frames only)", "r", 4, True, True),
+    ("- 4 turns (1 turn)", "rab", 1, True, True),
+    ("- consensus (top-1)", "rab", 4, False, True),
+    ("- standardisation", "rab", 4, True, False),
+    ("real + bank, 1 turn, top-1, raw (the lookup the model was shipped with)", "rb", 1, False, False),
 )
 
 
-def encode_layers(estimator, images: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-    """BEV images (B, H, W) -> (F_P (B, D) after the ViT, the CNN's pooled feature (B, C): the mean over
-    locations of the MFA map, the layer before the ViT)."""
-    x = torch.as_tensor(np.asarray(images, dtype=np.float32)).unsqueeze(1)
-    with torch.inference_mode():
-        m = estimator.net.mfa(x)
-        return estimator.net.vit(m).float(), m.float().mean((2, 3))
-
-
-def encode_frames(estimator, bag, every: int, turns: int = 4):
-    """(F_P (F, turns, D), pooled CNN features (F, turns, C) of each kept scan's turns, ground truth
-    (F, 3), frame indices (F,))."""
+def encode_scans(model, bags, every: int, turns: int = 4):
+    """Every ``every``-th scan with ground truth of each bag at its exact 90° turns -> (features
+    (F, turns, D), ground truth (F, 3), (bag index, frame index) (F, 2))."""
     from bevdiffloc_core.bags import BagReader
     from bevdiffloc_core.geometry import pose2d_of
+    from bevdiffloc_core.train.staged.features import encode_views
 
-    fp, pooled, gts, idx = [], [], [], []
-    with BagReader(bag) as reader:
-        for k, frame in enumerate(reader):
-            if k % every or frame.pose is None or len(frame.points) == 0:
-                continue
-            img = estimator.bev(frame.points)
-            f, c = encode_layers(estimator, np.stack([np.rot90(img, t).copy() for t in range(turns)]))
-            fp.append(f)
-            pooled.append(c)
-            gts.append(pose2d_of(np.asarray(frame.pose)))
-            idx.append(k)
-    return torch.stack(fp), torch.stack(pooled), np.array(gts), np.array(idx)
-
-
-def consensus(poses: np.ndarray, radius: float = 4.0) -> np.ndarray:
-    """Mean of the poses (K, 3) within ``radius`` of the first; circular mean yaw."""
-    near = np.hypot(*(poses[:, :2] - poses[0, :2]).T) <= radius
-    p = poses[near]
-    yaw = np.arctan2(np.sin(p[:, 2]).sum(), np.cos(p[:, 2]).sum())
-    return np.array([p[:, 0].mean(), p[:, 1].mean(), yaw])
+    bev = model.config.bev
+    imgs, gts, idx = [], [], []
+    for b, bag in enumerate(bags):
+        with BagReader(bag) as reader:
+            for k, frame in enumerate(reader):
+                if k % every or frame.pose is None or len(frame.points) == 0:
+                    continue
+                img = bev.image(frame.points[:, :3])
+                imgs.extend(np.rot90(img, t).copy() for t in range(turns))
+                gts.append(pose2d_of(np.asarray(frame.pose)))
+                idx.append((b, k))
+    stack = np.stack(imgs)
+    f = encode_views(model, lambda ks: stack[ks], len(stack), progress=False)
+    return f.reshape(len(gts), turns, -1), np.array(gts), np.array(idx)
 
 
-def lookup(keys: torch.Tensor, poses: np.ndarray, feats: torch.Tensor, turns: int, use_consensus: bool,
-           k: int = 8) -> np.ndarray:
-    """Poses (F, 3) of the frames' features (F, 4, D) against unit keys (N, D) (see the module docstring)."""
-    q = torch.nn.functional.normalize(feats[:, :turns].reshape(-1, feats.shape[-1]), dim=1)
-    sims, ids = (q @ keys.T).topk(k, dim=1)
-    sims, ids = sims.reshape(len(feats), turns * k), ids.reshape(len(feats), turns * k).numpy()
-    out = np.zeros((len(feats), 3))
-    turn_of = np.repeat(np.arange(turns), k)
-    for f in range(len(feats)):
-        order = np.argsort(-sims[f].numpy(), kind="stable")[:k]
-        cand = poses[ids[f, order]].copy()
-        cand[:, 2] += turn_of[order] * np.pi / 2
-        out[f] = consensus(cand) if use_consensus else cand[0]
-    out[:, 2] = np.arctan2(np.sin(out[:, 2]), np.cos(out[:, 2]))
-    return out
-
-
-def _row(name, pred, gt, mask=None) -> str:
+def score(pred: np.ndarray, gt: np.ndarray, mask=None) -> dict:
+    """SR (2 m / 5°), median e_t, share within 5 m and within 10° (percent / metres)."""
     from bevdiffloc_core.evaluate import pose_errors
 
-    e_t, e_y = pose_errors(pred, gt)
-    parts = [e_t, e_y] if mask is None else [e_t[mask], e_y[mask]]
-    t, y = parts
-    sr = 100 * np.mean((t < 2) & (y < 5))
-    return f"{sr:.1f} % | {np.median(t):.2f} m | {100 * np.mean(t < 5):.1f} % | {100 * np.mean(y < 10):.1f} %"
+    t, y = pose_errors(pred, gt)
+    if mask is not None:
+        t, y = t[mask], y[mask]
+    if len(t) == 0:
+        return {"sr": float("nan"), "median": float("nan"), "in5": float("nan"), "in10": float("nan")}
+    return {"sr": 100 * float(np.mean((t < 2) & (y < 5))), "median": float(np.median(t)),
+            "in5": 100 * float(np.mean(t < 5)), "in10": 100 * float(np.mean(y < 10))}
+
+
+def training_database(model, cfg, cache: Path, log=lambda *_: None):
+    """The full database of every part (real frames, 15 augmented encodings each, all bank views of
+    the encoder split; raw cosine), built by the staged recipe's own stages with ``cache`` as the run
+    folder (its encodings are kept there and reused)."""
+    import dataclasses
+
+    from bevdiffloc_core.train.staged import DatabaseConfig, database, prepare, run_cache
+
+    cfg = dataclasses.replace(cfg, out_dir=str(cache), database=DatabaseConfig(copies=15, views=(0, 1, 2)))
+    cache.mkdir(parents=True, exist_ok=True)
+    prep = prepare(cfg, log=log)
+    t0 = time.perf_counter()
+    feats = run_cache(cfg, prep, model, log=log)
+    return database(cfg, prep, model, feats, log=log), time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="lookup_ablation", description=__doc__.split("\n")[0])
-    p.add_argument("bags", nargs="+", type=Path)
+    p.add_argument("bags", nargs="+", type=Path, help="test bags (never training or validation drives)")
+    p.add_argument("--config", type=Path, required=True,
+                   help="the staged train config (training drives, bank)")
     p.add_argument("--checkpoint", default="", help="model ('' = the shipped one)")
     p.add_argument("--every", type=int, default=5, help="every N-th scan (default 5)")
     p.add_argument("--benchmark", type=Path, default=None, help="benchmark.json: split same / opposite")
-    p.add_argument("--train-bags", nargs="*", type=Path, default=[],
-                   help="also a database of these bags' real frames only, for F_P and the pooled CNN feature")
+    p.add_argument("--cache", type=Path, default=Path("out/lookup_ablation"), help="feature cache folder")
+    p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    from bevdiffloc_core.database import FeatureDatabase
-    from bevdiffloc_core.localizer import load_estimator
-    from bevdiffloc_core.params import LocalizerParams
+    import yaml
 
-    est = load_estimator(LocalizerParams(checkpoint=args.checkpoint, pipelined=False, threads=1))
-    db = FeatureDatabase(est.net, est.codec)
-    normalize = torch.nn.functional.normalize
-    unit_keys = normalize(est.net.db_keys.float(), dim=1)  # stored unit-norm x 127 as int8
-    mean, std = unit_keys.mean(0), unit_keys.std(0).clamp_min(1e-6)
-    keys = {False: unit_keys, True: normalize((unit_keys - mean) / std, dim=1)}
-    flags = None
+    from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
+    from bevdiffloc_core.database import KINDS, FeatureDatabase
+    from bevdiffloc_core.train.staged import load_staged_config
+
+    torch.set_num_threads(1)
+    ckpt = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
+    model, _ = load_checkpoint(ckpt)
+    cfg = load_staged_config(yaml.safe_load(args.config.read_text()))
+    cfg.progress = not args.no_progress
+    tag = hashlib.sha1(ckpt.read_bytes()).hexdigest()[:12]
+    full, build_s = training_database(model, cfg, args.cache / f"{ckpt.stem}-{tag}")
+    t0 = time.perf_counter()
+    feats, gts, idx = encode_scans(model, args.bags, args.every)
+    per_scan = (time.perf_counter() - t0) / max(1, len(gts))
+    opposite = None
     if args.benchmark:
         from tools.direction_split import protocol_flags
 
         flags = protocol_flags(args.benchmark)
-    feats, pooled, gts, opposite = [], [], [], []
-    for bag in args.bags:
-        f, c, g, idx = encode_frames(est, bag, args.every)
-        feats.append(f)
-        pooled.append(c)
-        gts.append(g)
-        if flags is not None:
-            opposite.append(flags[Path(bag).name][idx])
-    feats, pooled, gts = torch.cat(feats), torch.cat(pooled), np.concatenate(gts)
-    print(f"{len(gts)} scans of {', '.join(b.name for b in args.bags)}; database {len(db)} entries")
-    split = np.concatenate(opposite) if opposite else None
-    head = "| lookup | SR | median e_t | within 5 m | within 10° |"
-    if split is not None:
+        opposite = np.array([flags[Path(args.bags[b]).name][k] for b, k in idx], bool)
+    print(f"{len(gts)} scans of {', '.join(b.name for b in args.bags)} (every {args.every}th); "
+          f"checkpoint {ckpt}; "
+          f"{full}")
+    head = "| lookup | entries | SR (2 m / 5°) | median e_t | within 5 m | within 10° |"
+    if opposite is not None:
         head += " SR same / opposite |"
-    print(head + "\n|" + "---|" * (head.count("|") - 1))
-    unit = torch.nn.functional.normalize(feats, dim=-1)  # the keys were stored unit-norm
-    for name, turns, cons, stdz in VARIANTS:
-        f = (unit - mean) / std if stdz else unit
-        pred = lookup(keys[stdz], db.poses, f, turns, cons)
-        line = f"| {name} | {_row(name, pred, gts)} |"
-        if split is not None:
-            same = _row(name, pred, gts, ~split).split(" | ")[0]
-            opp = _row(name, pred, gts, split).split(" | ")[0]
-            line += f" {same} / {opp} |"
-        print(line, flush=True)
-    if args.train_bags:
-        _real_only(est, args.train_bags, feats, pooled, gts, split)
+    print(head + "\n|---|" + "---:|" * (head.count("|") - 2))
+    for name, which, turns, cons, stdz in VARIANTS:
+        keep = np.isin(full.kinds, [KINDS.index(PARTS[c]) for c in which])
+        m = torch.as_tensor(keep)
+        db = FeatureDatabase(full.keys[m], full.poses[keep], full.ids[keep], full.kinds[keep],
+                             standardise=stdz)
+        t1 = time.perf_counter()
+        if cons:
+            pred, _ = db.lookup(feats[:, :turns], k=8)
+        else:
+            pred = db.turned_neighbours(feats[:, :turns], 1)[0][:, 0]
+        ms = 1000 * (time.perf_counter() - t1) / len(gts)
+        s = score(pred, gts)
+        line = (f"| {name} | {len(db):,} | {s['sr']:.1f} % | {s['median']:.2f} m | {s['in5']:.1f} % | "
+                f"{s['in10']:.1f} % |")
+        if opposite is not None:
+            same, opp = score(pred, gts, ~opposite)["sr"], score(pred, gts, opposite)["sr"]
+            line += f" {same:.1f} / {opp:.1f} % |"
+        print(line + f" <!-- {ms:.1f} ms a scan -->", flush=True)
+    print(f"\nencoding: {1000 * per_scan:.1f} ms a scan (4 turns); the training views in {build_s:.0f} s "
+          f"(0 when cached in {args.cache})")
     return 0
-
-
-def _real_only(est, train_bags, feats, pooled, gts, split) -> None:
-    """The same lookups against a database of the training bags' real frames only (one entry each),
-    for F_P and for the pooled CNN feature."""
-    normalize = torch.nn.functional.normalize
-    db_fp, db_cnn, db_pose = [], [], []
-    for bag in train_bags:
-        f, c, g, _ = encode_frames(est, bag, 1, turns=1)
-        db_fp.append(f[:, 0])
-        db_cnn.append(c[:, 0])
-        db_pose.append(g)
-    poses = np.concatenate(db_pose)
-    print(f"\nreal frames only: {len(poses)} entries of {', '.join(b.name for b in train_bags)}")
-    extra = split is not None
-    head = "| feature | lookup | SR | median e_t | within 5 m | within 10° |"
-    print(head + (" SR same / opposite |" * extra))
-    print("|---|---|---|---|---|---|" + ("---|" * extra))
-    layers = (("F_P (after the ViT)", torch.cat(db_fp), feats), ("pooled CNN", torch.cat(db_cnn), pooled))
-    for layer, db, q in layers:
-        unit_db, unit_q = normalize(db, dim=1), normalize(q, dim=-1)
-        mean, std = unit_db.mean(0), unit_db.std(0).clamp_min(1e-6)
-        for name, turns, cons, stdz in (VARIANTS[0], VARIANTS[3], VARIANTS[4]):
-            keys = normalize((unit_db - mean) / std, dim=1) if stdz else unit_db
-            pred = lookup(keys, poses, (unit_q - mean) / std if stdz else unit_q, turns, cons)
-            line = f"| {layer} | {name} | {_row(name, pred, gts)} |"
-            if extra:
-                same, opp = (_row(name, pred, gts, m).split(" | ")[0] for m in (~split, split))
-                line += f" {same} / {opp} |"
-            print(line, flush=True)
 
 
 if __name__ == "__main__":

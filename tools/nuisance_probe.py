@@ -38,7 +38,7 @@ from bevdiffloc_core.geometry import pose2d_of
 from bevdiffloc_core.sim.benchmark import SequenceSimulator, make_protocol, read_manifest
 from bevdiffloc_core.sim.lidar import Obstacles
 from bevdiffloc_core.sim.town import build_town
-from bevdiffloc_core.train.state import load_with_aux_head
+from bevdiffloc_core.train.e2e.state import load_with_aux_head
 from tools.diagnose_features import aux_predict, localise_errors
 
 __all__ = ["shifted", "conditions", "main"]

@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     from ..checkpoint import CheckpointError
     from ..model.presets import ConfigError
     from ..train.config import read_config
-    from ..train.trainer import Trainer, TrainError, load_config
+    from ..train.e2e.trainer import Trainer, TrainError, load_config
 
     try:
         d = read_config(args.config, _overrides(args))

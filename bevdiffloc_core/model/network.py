@@ -13,7 +13,7 @@ from bevdiffloc_core.model.denoiser import Denoiser, Guidance
 from bevdiffloc_core.model.diffusion import DDIMScheduler
 from bevdiffloc_core.model.mfa import MFA, ResNetTrunk, trunk_output_size
 from bevdiffloc_core.model.presets import ModelConfig
-from bevdiffloc_core.model.vit import FastEncoder, ViTEncoder, init_weights
+from bevdiffloc_core.model.vit import FastEncoder, MeanPool, ViTEncoder, init_weights
 
 __all__ = ["BEVDiffLoc", "count_parameters", "fold_batchnorm"]
 
@@ -57,8 +57,10 @@ class BEVDiffLoc(nn.Module):
         fsize = trunk_output_size(size, len(config.cnn_widths))
         trunk = ResNetTrunk(1, config.cnn_stem, config.cnn_widths, config.cnn_blocks)
         self.mfa = MFA(trunk, config.num_rotations, size, fsize)
-        self.vit = ViTEncoder(trunk.out_channels, fsize, config.vit_dim, config.vit_depth, config.vit_heads,
-                              config.vit_mlp_ratio, config.vit_grid)
+        # the pooling stage MFA map -> F_P: the paper's ViT, or the plain mean (``config.pooling``)
+        self.vit = (ViTEncoder(trunk.out_channels, fsize, config.vit_dim, config.vit_depth, config.vit_heads,
+                               config.vit_mlp_ratio, config.vit_grid)
+                    if config.pooling == "vit" else MeanPool())
         self.denoiser = Denoiser(config.feature_dim, config.pose_dim, config.tuple_size, config.den_dim,
                                  config.den_layers, config.den_heads, config.den_ff, config.den_harmonics,
                                  config.den_time_dim, guide_k=config.guide_k,
@@ -67,17 +69,17 @@ class BEVDiffLoc(nn.Module):
             self.cell_head = nn.Linear(config.feature_dim, config.guide_cells)
         if config.guide_headings:
             self.heading_head = nn.Linear(config.feature_dim, config.guide_headings)
-        if config.db_size:
-            # feature database for retrieval guidance: unit-norm keys x 127 as int8, pose codes
-            self.register_buffer("db_keys", torch.zeros(config.db_size, config.feature_dim, dtype=torch.int8))
-            self.register_buffer("db_codes", torch.zeros(config.db_size, config.pose_dim))
-        self._db_float: tuple | None = None
-        self.register_load_state_dict_post_hook(BEVDiffLoc._reset_keys)
+        # the feature database of retrieval guidance (``set_database``): kept beside the weights, not in
+        # the state dict, so adding entries needs no new config
+        self.database = None
+        self.db_codes: torch.Tensor | None = None
         self.scheduler = DDIMScheduler(config.num_train_timesteps, config.beta_start, config.beta_end)
-        pos, fpos = self.vit.pos.detach().clone(), self.denoiser.frame_pos.detach().clone()
+        pos = self.vit.pos.detach().clone() if isinstance(self.vit, ViTEncoder) else None
+        fpos = self.denoiser.frame_pos.detach().clone()
         self.apply(init_weights)
         with torch.no_grad():  # keep the trunc-normal init of the position embeddings
-            self.vit.pos.copy_(pos)
+            if pos is not None:
+                self.vit.pos.copy_(pos)
             self.denoiser.frame_pos.copy_(fpos)
 
     def inference_copy(self, precision: str = "float32", denoiser_precision: str | None = None) -> BEVDiffLoc:
@@ -95,17 +97,26 @@ class BEVDiffLoc(nn.Module):
         for p in (precision, denoiser_precision):
             if p not in INFERENCE_PRECISIONS:
                 raise ValueError(f"precision must be one of {INFERENCE_PRECISIONS}, got {p!r}")
-        m = copy.deepcopy(self).eval()
+        db, codes = self.database, self.db_codes
+        self.database = self.db_codes = None  # shared with the copy (read-only), not copied
+        try:
+            m = copy.deepcopy(self).eval()
+        finally:
+            self.database, self.db_codes = db, codes
+        m.database, m.db_codes = db, codes
         for p in m.parameters():
             p.requires_grad_(False)
+        vit = isinstance(m.vit, ViTEncoder)
         fold_batchnorm(m.mfa.trunk)
-        fold_batchnorm(m.vit.stem)
         m.mfa.trunk.to(memory_format=torch.channels_last)
-        m.vit.stem.to(memory_format=torch.channels_last)
+        if vit:
+            fold_batchnorm(m.vit.stem)
+            m.vit.stem.to(memory_format=torch.channels_last)
         m.mfa.trunk.fuse()
         dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}
         m.mfa.trunk.to(dtype[precision])
-        m.vit.blocks = FastEncoder(m.vit.blocks, dtype[precision])
+        if vit:
+            m.vit.blocks = FastEncoder(m.vit.blocks, dtype[precision])
         m.denoiser.encoder = FastEncoder(m.denoiser.encoder, dtype[denoiser_precision])
         m.mfa.channels_last = True
         return m
@@ -129,38 +140,27 @@ class BEVDiffLoc(nn.Module):
         """Whether the denoiser takes guidance (retrieval and/or classification)."""
         return bool(self.config.guide_k or self.config.guide_cells or self.config.guide_headings)
 
-    def set_database(self, keys: torch.Tensor, codes: torch.Tensor) -> None:
-        """Store the retrieval database: features (N, D) (any norm; stored unit-norm as int8) and
-        their pose codes (N, P). N must equal ``config.db_size``."""
-        want_k, want_c = tuple(self.db_keys.shape), tuple(self.db_codes.shape)
-        if tuple(keys.shape) != want_k or tuple(codes.shape) != want_c:
-            raise ValueError(f"database must be keys {want_k} and codes {want_c}, "
-                             f"got {tuple(keys.shape)} and {tuple(codes.shape)}")
-        with torch.no_grad():
-            self.db_keys.copy_(torch.round(F.normalize(keys.float(), dim=1) * 127).to(torch.int8))
-            self.db_codes.copy_(codes.float())
-        self._db_float = None
-
-    def _keys(self) -> torch.Tensor:
-        """float32 unit-norm database keys (N, D), converted once (reset by ``set_database`` and by
-        loading a state dict; a copy of the model has its own storage and converts anew)."""
-        tag = (self.db_keys.data_ptr(), self.db_keys.device)
-        if self._db_float is None or self._db_float[0] != tag:
-            self._db_float = (tag, F.normalize(self.db_keys.float(), dim=1))
-        return self._db_float[1]
-
-    @staticmethod
-    def _reset_keys(module: BEVDiffLoc, _incompatible) -> None:
-        module._db_float = None
+    def set_database(self, database, codec) -> None:
+        """Attach the retrieval database (:class:`~bevdiffloc_core.database.FeatureDatabase`) and the
+        pose codec its guidance codes are computed with; ``None`` detaches it."""
+        if database is None:
+            self.database, self.db_codes = None, None
+            return
+        if database.dim != self.config.feature_dim:
+            raise ValueError(f"the feature database has features of width {database.dim}, this model's F_P "
+                             f"has {self.config.feature_dim}: it was built by another encoder")
+        if self.config.guide_k and len(database) < self.config.guide_k:
+            raise ValueError(f"retrieval guidance with guide_k {self.config.guide_k} needs a database of at "
+                             f"least that many entries, got {len(database)}")
+        self.database, self.db_codes = database, database.codes(codec)
 
     def retrieve(self, features: torch.Tensor, k: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Nearest database entries of features (..., D) by cosine similarity -> (similarities
-        (..., k), indices (..., k)), best first; k = ``config.guide_k`` by default."""
-        k = self.config.guide_k if k is None else int(k)
-        q = F.normalize(features.float().reshape(-1, features.shape[-1]), dim=1)
-        # (N, D) @ (D, B) reads the keys once, row-major: about 4x faster than q @ keys.T
-        sims, idx = (self._keys() @ q.T).topk(k, dim=0)
-        return sims.T.reshape(*features.shape[:-1], k), idx.T.reshape(*features.shape[:-1], k)
+        """Nearest database entries of features (..., D) -> (similarities (..., k), indices (..., k)),
+        best first; k = ``config.guide_k`` by default."""
+        if self.database is None:
+            raise ValueError("this model has no feature database attached: load it from a checkpoint "
+                             "that holds one (the staged recipe writes it) or call set_database")
+        return self.database.query(features, self.config.guide_k if k is None else int(k))
 
     def class_probs(self, features: torch.Tensor) -> torch.Tensor:
         """Cell and heading probabilities (..., C + H) of features (..., D) (classification guidance)."""
@@ -169,13 +169,18 @@ class BEVDiffLoc(nn.Module):
                  if head is not None]
         return torch.cat(parts, dim=-1)
 
-    def guidance(self, features: torch.Tensor) -> Guidance | None:
-        """The denoiser's guidance for a batch of tuples' features (B, T, D) (None when unguided)."""
+    def guidance(self, features: torch.Tensor, neighbours: tuple[torch.Tensor, torch.Tensor] | None = None
+                 ) -> Guidance | None:
+        """The denoiser's guidance for a batch of tuples' features (B, T, D) (None when unguided).
+        neighbours: the frames' (similarities, indices) (B, T, >= guide_k) when already looked up
+        (a frame in several tuples is looked up once); else :meth:`retrieve` finds them."""
         if not self.guided:
             return None
         g = Guidance()
         if self.config.guide_k:
-            g.sims, idx = self.retrieve(features)
+            k = self.config.guide_k
+            sims, idx = self.retrieve(features) if neighbours is None else neighbours
+            g.sims, idx = sims[..., :k], idx[..., :k]
             g.codes = self.db_codes[idx]
         if self.config.guide_cells or self.config.guide_headings:
             g.probs = self.class_probs(features)
@@ -217,7 +222,8 @@ class BEVDiffLoc(nn.Module):
     def sample(self, features: torch.Tensor, num_samples: int = 8, steps: int = 10,
                generator: torch.Generator | None = None,
                clip_range: tuple[torch.Tensor, torch.Tensor] | None = None,
-               noise: torch.Tensor | None = None) -> torch.Tensor:
+               noise: torch.Tensor | None = None,
+               neighbours: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """DDIM sampling (Eq. 6, eta = 0, trailing steps) of S pose-code tuples per feature tuple.
 
         features (B, T, D) -> x_0 (B, S, T, P), the x_0 estimate of the last network call. All B x S
@@ -225,6 +231,7 @@ class BEVDiffLoc(nn.Module):
         computed once. Noise t_K ~ N(0, I) from ``generator`` (float32, on the features' device).
         clip_range: (lo, hi) per pose-code dimension, see :meth:`DDIMScheduler.step`.
         noise: optional t_K (B, S, T, P) to start from instead of drawing it from ``generator``.
+        neighbours: the frames' database neighbours when already found (see :meth:`guidance`).
         """
         b, t, _ = features.shape
         s = int(num_samples)
@@ -232,7 +239,7 @@ class BEVDiffLoc(nn.Module):
             raise ValueError(f"num_samples must be >= 1, got {num_samples}")
         sched = self.scheduler
         sched.set_timesteps(steps)
-        guide = self.guidance(features)
+        guide = self.guidance(features, neighbours)
         cond = self.denoiser.condition(features, guide).repeat_interleave(s, dim=0)  # (B S, T, d)
         if guide is not None:
             guide = guide.repeat_interleave(s)  # with the per-neighbour inputs condition() computed

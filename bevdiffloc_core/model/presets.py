@@ -11,9 +11,15 @@ from dataclasses import dataclass, field, fields
 
 from bevdiffloc_core.bev import BEVConfig
 
-__all__ = ["ModelConfig", "get_preset", "PRESETS", "ConfigError", "GUIDANCE_FIELDS"]
+__all__ = ["ModelConfig", "get_preset", "PRESETS", "ConfigError", "GUIDANCE_FIELDS", "OPTIONAL_FIELDS",
+           "POOLINGS", "LEGACY_FIELDS"]
 
-GUIDANCE_FIELDS = frozenset({"guide_k", "db_size", "guide_cells", "guide_headings"})
+GUIDANCE_FIELDS = frozenset({"guide_k", "guide_cells", "guide_headings"})
+#: fields added after the first checkpoints: a config without them takes their defaults
+OPTIONAL_FIELDS = GUIDANCE_FIELDS | {"pooling"}
+POOLINGS = ("vit", "mean")
+#: keys of earlier configs that no longer configure anything (the database moved out of the model)
+LEGACY_FIELDS = frozenset({"db_size"})
 
 
 class ConfigError(ValueError):
@@ -28,12 +34,15 @@ class ModelConfig:
     num_rotations: N_R of MFA (Eq. 2); 1 = plain CNN (ablation).
     cnn_*: ResNet trunk (stem channels, per-layer widths and block counts; layer 1 stride 1, others 2).
     vit_*: token width d, depth, heads, MLP ratio, token grid side (grid^2 tokens).
+    pooling: how the MFA map becomes F_P: "vit" (the paper's ViT with gated pooling, D = vit_dim) or
+    "mean" (the mean of the MFA map over locations, D = cnn_widths[-1]; the plain CNN of REFERENCE
+    §12b, whose pooled feature measured the best lookup; the vit_* fields are then unused).
     den_*: denoiser width, layers, heads, feed-forward width, harmonic frequencies, step-embedding width.
     num_train_timesteps, beta_start, beta_end: diffusion schedule (K, linear beta range, Eq. 4).
     tuple_size: frames per tuple T (past only, oldest -> newest); pose_dim: P = 4 (PoseCodec).
     diff_loss_weight: weight of the L1 loss on consecutive-frame differences of eps (0 disables).
-    guide_k: retrieval guidance, the K nearest entries of the feature database per frame (0 = off).
-    db_size: entries of the feature database stored in the model (keys + pose codes; 0 = none).
+    guide_k: retrieval guidance, the K nearest entries of the feature database per frame (0 = off);
+    the database itself travels beside the weights (``BEVDiffLoc.set_database``).
     guide_cells, guide_headings: classification guidance, the probabilities of place cells and
     heading bins predicted from F_P by heads inside the model (0 = off).
     """
@@ -48,6 +57,7 @@ class ModelConfig:
     vit_heads: int = 6
     vit_mlp_ratio: float = 4.0
     vit_grid: int = 8
+    pooling: str = "vit"
     den_dim: int = 512
     den_layers: int = 8
     den_heads: int = 4
@@ -61,7 +71,6 @@ class ModelConfig:
     pose_dim: int = 4
     diff_loss_weight: float = 1.0
     guide_k: int = 0
-    db_size: int = 0
     guide_cells: int = 0
     guide_headings: int = 0
     name: str = "custom"
@@ -79,6 +88,8 @@ class ModelConfig:
                      "tuple_size"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.pooling not in POOLINGS:
+            raise ConfigError(f"ModelConfig.pooling must be one of {POOLINGS}, got {self.pooling!r}")
         if self.vit_dim % self.vit_heads:
             raise ConfigError(f"vit_dim {self.vit_dim} must be divisible by vit_heads {self.vit_heads}")
         if self.den_dim % self.den_heads:
@@ -87,19 +98,16 @@ class ModelConfig:
             raise ConfigError(f"pose_dim must be 4 ([x, y, cos yaw, sin yaw]), got {self.pose_dim}")
         if not 0.0 < self.beta_start <= self.beta_end < 1.0:
             raise ConfigError(f"need 0 < beta_start <= beta_end < 1, got {self.beta_start}, {self.beta_end}")
-        for name in ("guide_k", "db_size", "guide_cells", "guide_headings"):
+        for name in ("guide_k", "guide_cells", "guide_headings"):
             if int(getattr(self, name)) < 0:
                 raise ConfigError(f"ModelConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if self.guide_k and self.db_size < self.guide_k:
-            raise ConfigError(f"retrieval guidance with guide_k {self.guide_k} needs a feature database of "
-                              f"at least that many entries (db_size {self.db_size})")
         if self.diff_loss_weight < 0:
             raise ConfigError(f"diff_loss_weight must be >= 0, got {self.diff_loss_weight}")
 
     @property
     def feature_dim(self) -> int:
         """D, the width of the per-frame global feature F_P."""
-        return self.vit_dim
+        return self.vit_dim if self.pooling == "vit" else self.cnn_widths[-1]
 
     def to_dict(self) -> dict:
         """Plain dict (lists, numbers, strings; nested ``bev`` dict), safe for ``weights_only`` loading."""
@@ -115,8 +123,9 @@ class ModelConfig:
         if not isinstance(d, dict):
             raise ConfigError(f"model config must be a dict, got {type(d).__name__}")
         names = {f.name for f in fields(cls)}
-        # guidance fields came later: a config without them is an unguided model
-        unknown, missing = sorted(set(d) - names), sorted(names - set(d) - GUIDANCE_FIELDS)
+        d = {k: v for k, v in d.items() if k not in LEGACY_FIELDS}
+        # guidance fields and pooling came later: a config without them is an unguided ViT model
+        unknown, missing = sorted(set(d) - names), sorted(names - set(d) - OPTIONAL_FIELDS)
         if unknown or missing:
             raise ConfigError(f"model config keys do not match this version: unknown {unknown}, "
                               f"missing {missing}")

@@ -17,7 +17,7 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["ConvStem", "FastEncoder", "GatedPool", "PackedLinear", "ViTEncoder", "init_weights",
+__all__ = ["ConvStem", "FastEncoder", "GatedPool", "MeanPool", "PackedLinear", "ViTEncoder", "init_weights",
            "transformer"]
 
 
@@ -100,6 +100,13 @@ class ViTEncoder(nn.Module):
         tok = self.stem(fmap).flatten(2).transpose(1, 2)  # (B, M, d)
         tok = self.blocks(tok + self.pos)
         return self.pool(tok)
+
+
+class MeanPool(nn.Module):
+    """MFA map (B, C, h, w) -> F_P (B, C): the mean over locations (``pooling: mean``, no ViT)."""
+
+    def forward(self, fmap: torch.Tensor) -> torch.Tensor:
+        return fmap.mean(dim=(2, 3))
 
 
 class PackedLinear(nn.Module):

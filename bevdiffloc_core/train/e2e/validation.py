@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..estimator import Estimator
-from ..evaluate import pose_errors, summarise
-from ..model.posecode import PoseCodec
-from .config import TrainConfig
-from .dataset import TupleDataset, load_sequences
+from ...estimator import Estimator
+from ...evaluate import pose_errors, summarise
+from ...model.posecode import PoseCodec
+from ..config import TrainConfig
+from ..dataset import TupleDataset, load_sequences
 from .loader import collate
 
 __all__ = ["validation_dataset", "validate_tuples"]

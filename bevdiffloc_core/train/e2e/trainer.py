@@ -39,11 +39,11 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from ..checkpoint import load_checkpoint, plain, save_checkpoint
-from ..model.network import BEVDiffLoc
-from ..model.posecode import PoseCodec
-from .config import TrainConfig, TrainError, epoch_order, load_config, lr_factor
-from .dataset import TupleDataset, load_sequences, map_info_of, pose_stats
+from ...checkpoint import load_checkpoint, plain, save_checkpoint
+from ...model.network import BEVDiffLoc
+from ...model.posecode import PoseCodec
+from ..config import TrainConfig, TrainError, epoch_order, load_config, lr_factor
+from ..dataset import TupleDataset, load_sequences, map_info_of, pose_stats
 from .distributed import (
     DistSyncBatchNorm,
     barrier,
@@ -53,7 +53,7 @@ from .distributed import (
     pick_device,
     wrap_for_ranks,
 )
-from .loader import ListSampler, collate, rank_loader
+from .loader import rank_loader
 from .log import LOG_FIELDS, LOG_FILE, TrainLog, epoch_message
 from .objective import LossModule
 from .state import (
@@ -83,14 +83,6 @@ __all__ = [
     "LOG_FILE",
     "LOG_FIELDS",
 ]
-
-# Private names of the module before it was split, kept for code that imports them from here.
-_LossModule = LossModule
-_rng_states = rng_states
-_set_rng_states = set_rng_states
-_seed_everything = seed_everything
-_collate = collate
-_ListSampler = ListSampler
 
 
 class Trainer:

@@ -39,17 +39,19 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..bev import BEVConfig
-from ..geometry import pose2d_of
-from ..sim.lidar import HDL32E_ELEVATIONS_DEG
-from .augment import rot_z, stitch_map, window_indices
-from .config import strict_from_dict
-from .dataset import SequenceCache, tuple_indices
+from ...bev import BEVConfig
+from ...geometry import pose2d_of
+from ...sim.lidar import HDL32E_ELEVATIONS_DEG
+from ..augment import rot_z, stitch_map, window_indices
+from ..config import strict_from_dict
+from ..dataset import SequenceCache, tuple_indices
 
 __all__ = ["BankConfig", "ViewBank", "SparseImages", "visible_mask", "render_view", "build_bank",
-           "tuple_poses", "BANK_VERSION", "VALUE_SCALE"]
+           "tuple_poses", "BANK_VERSION", "VALUE_SCALE", "TUPLE"]
 
 BANK_VERSION = 1
+#: views per bank tuple (oldest -> newest): the small and paper models' tuple size T
+TUPLE = 3
 VALUE_SCALE = 60  # lcm(1..5): BEV values k / m (k, m <= 5) times 60 are integers
 
 
@@ -208,8 +210,8 @@ class SparseImages:
 
 @dataclass
 class ViewBank:
-    """Tuples of rendered views. images: V = 3 n views (tuple t = views 3t .. 3t + 2, oldest ->
-    newest); poses (n, 3, 3) (x, y, yaw) labels, map frame; seq, anchor (n,) training sequence and
+    """Tuples of rendered views. images: V = T n views (T = ``TUPLE``; tuple t = views T t .. T t + T - 1,
+    oldest -> newest); poses (n, T, 3) (x, y, yaw) labels, map frame; seq, anchor (n,) training sequence and
     anchor frame; reverse (n,) bool; holdout (n,) bool (kept out of the encoder stage)."""
 
     images: SparseImages
@@ -262,9 +264,10 @@ def _sequence_part(q: int, seq: SequenceCache, bev: BEVConfig, cfg: BankConfig, 
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, q]))
     n = len(seq)
     fwd_ok = np.zeros(n, bool)
-    fwd_ok[tuple_indices(seq.valid, spacing, 3)] = True
+    fwd_ok[tuple_indices(seq.valid, spacing, TUPLE)] = True
+    span = (TUPLE - 1) * spacing
     rev_ok = np.zeros(n, bool)
-    rev_ok[: n - 2 * spacing] = fwd_ok[2 * spacing:]  # frames i, i + s, i + 2s all valid
+    rev_ok[: n - span] = fwd_ok[span:]  # frames i, i + s, ..., i + (T - 1) s all valid
     anchors = np.flatnonzero(fwd_ok | rev_ok)[:: cfg.anchor_every]
     images, poses, seqs, anc, rev, hold = [], [], [], [], [], []
     for i in tqdm(anchors, desc=f"bank {seq.name}", unit="anchor", disable=not progress, leave=False):
@@ -272,7 +275,8 @@ def _sequence_part(q: int, seq: SequenceCache, bev: BEVConfig, cfg: BankConfig, 
         world = stitch_map([seq.points(j) for j in win], [seq.poses[j] for j in win], cfg.map_leaf)
         for t in range(cfg.tuples_per_anchor):
             reverse = bool(t % 2) if (fwd_ok[i] and rev_ok[i]) else bool(rev_ok[i])
-            frames = (i + spacing * np.arange(2, -1, -1)) if reverse else (i - spacing * np.arange(2, -1, -1))
+            back = spacing * np.arange(TUPLE - 1, -1, -1)
+            frames = (i + back) if reverse else (i - back)
             P = tuple_poses(seq.poses, frames, reverse, rng.uniform(cfg.lateral_min, cfg.lateral_max),
                             rng.uniform(-cfg.longitudinal, cfg.longitudinal),
                             math.radians(rng.uniform(-cfg.yaw_jitter, cfg.yaw_jitter)))
@@ -283,7 +287,7 @@ def _sequence_part(q: int, seq: SequenceCache, bev: BEVConfig, cfg: BankConfig, 
             rev.append(reverse)
             hold.append(bool(rng.random() < cfg.holdout))
     return ViewBank(SparseImages.from_images(images, bev.size),
-                    np.asarray(poses, np.float64).reshape(-1, 3, 3),
+                    np.asarray(poses, np.float64).reshape(-1, TUPLE, 3),
                     np.asarray(seqs, np.int64), np.asarray(anc, np.int64), np.asarray(rev, bool),
                     np.asarray(hold, bool), {})
 
@@ -310,12 +314,12 @@ def build_bank(sequences: list[SequenceCache], bev: BEVConfig, cfg: BankConfig, 
             vb = _sequence_part(q, seq, bev, cfg, spacing, progress)
             vb.info = {"seconds": time.perf_counter() - t0}
             vb.save(part)
-            log(f"bank: {seq.name}: {len(vb)} tuples ({3 * len(vb)} views) in {vb.info['seconds']:.0f} s")
+            log(f"bank: {seq.name}: {len(vb)} tuples ({TUPLE * len(vb)} views) in {vb.info['seconds']:.0f} s")
         seconds += float(vb.info.get("seconds", 0.0))
         parts.append(vb)
     real = sum(int(s.valid.sum()) for s in sequences)
     info = {"key": key, "config": asdict(cfg), "seconds": seconds, "tuples": sum(len(p) for p in parts),
-            "views": 3 * sum(len(p) for p in parts), "real_scans": real,
+            "views": TUPLE * sum(len(p) for p in parts), "real_scans": real,
             "sequences": [s.name for s in sequences]}
     bank = ViewBank.concat(parts, info)
     bank.save(final)

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..model.network import BEVDiffLoc
+from ...model.network import BEVDiffLoc
 
 __all__ = ["AUX_HIDDEN", "LossModule", "aux_pose_head"]
 

@@ -1,14 +1,17 @@
-"""The staged recipe a CPU can afford: view bank -> encoder stage -> feature cache -> denoiser stage.
+"""The staged recipe a CPU can afford: view bank -> encoder -> feature cache -> database -> denoiser.
 
 ``train --config config/train_small.yaml`` runs every stage in order; each stage keeps its state in
 the run folder (the bank in the cache folder, keyed by its config), so the same command resumes
 after a stop. See docs/results/synth_small/report.md for the measurements behind each choice.
 
 1. bank (``bank.py``): stitched-map view tuples with a first-surface visibility test, rendered once.
-2. encoder (``encoder_stage.py``): MFA + ViT trained on single views (real + encoder-split bank)
-   with cell / heading classification and pose regression, image-space augmentation.
+2. encoder (``encoder.py``): MFA + pooling (ViT or mean) trained on single views (real + encoder-split
+   bank) with cell / heading classification, offset and pose regression, image-space augmentation.
 3. cache (``features.py``): every real training frame and every bank view encoded once.
-4. denoiser (``denoiser_stage.py``): the paper's Eq. 7 on cached features of tuples the encoder never
+4. database (:func:`database`): the model's FeatureDatabase, every real training frame,
+   ``database.copies`` augmented encodings of each (exact turns and pixel shifts, labels moved) and the
+   encoder split's bank views; shipped in the checkpoint.
+5. denoiser (``denoiser.py``): the paper's Eq. 7 on cached features of tuples the encoder never
    fitted (the bank's held-out split), with retrieval guidance from the feature database.
 """
 
@@ -23,19 +26,43 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..bev import BEVConfig
-from ..checkpoint import save_checkpoint
-from ..model.network import BEVDiffLoc
-from ..model.presets import get_preset
-from .bank import BankConfig, SparseImages, ViewBank, build_bank
-from .dataset import SequenceCache, load_sequences, map_info_of, pose_stats
-from .denoiser_stage import DenoiserStageConfig, neighbour_table, train_denoiser
-from .encoder_stage import EncoderStageConfig, ViewSet, kmeans, train_encoder
-from .features import cached_features
+from ...bev import BEVConfig
+from ...checkpoint import save_checkpoint
+from ...database import FeatureDatabase
+from ...model.network import BEVDiffLoc
+from ...model.presets import get_preset
+from ..config import strict_from_dict
+from ..dataset import SequenceCache, load_sequences, map_info_of, pose_stats
+from .bank import TUPLE, BankConfig, SparseImages, ViewBank, build_bank
+from .denoiser import DenoiserStageConfig, neighbour_table, train_denoiser
+from .encoder import EncoderStageConfig, ViewSet, kmeans, train_encoder
+from .features import cached_features, encode_augmented
 
-__all__ = ["StagedConfig", "Prepared", "FeatureCache", "prepare", "real_views", "bank_views", "run_encoder",
-           "run_cache", "database", "guided_model", "denoiser_split", "run_denoiser", "map_info_of",
-           "run_all", "load_staged_config"]
+__all__ = ["StagedConfig", "DatabaseConfig", "Prepared", "FeatureCache", "prepare", "real_views",
+           "bank_views", "run_encoder", "run_cache", "database", "guided_model",
+           "run_denoiser", "map_info_of", "run_all", "load_staged_config"]
+
+
+@dataclass(frozen=True)
+class DatabaseConfig:
+    """What the model's feature database holds: every real training frame, ``copies`` augmented
+    encodings of each (exact 90° turns, shifts of up to ``max_shift`` px), the bank views ``views``
+    (0 oldest .. 2 newest) of the encoder split's tuples; ``standardise``: z-score each dimension
+    before the cosine."""
+
+    copies: int = 15
+    max_shift: int = 4
+    views: tuple[int, ...] = (0, 1, 2)
+    standardise: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "views", tuple(int(v) for v in self.views))
+        if self.copies < 0 or self.max_shift < 0 or any(v not in (0, 1, 2) for v in self.views):
+            raise ValueError("database: copies and max_shift must be >= 0 and views a subset of [0, 1, 2]")
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> DatabaseConfig:
+        return strict_from_dict(cls, d, "database")
 
 
 @dataclass
@@ -53,9 +80,12 @@ class StagedConfig:
     progress: bool = True
     bank: BankConfig = field(default_factory=BankConfig)
     encoder: EncoderStageConfig = field(default_factory=EncoderStageConfig)
+    database: DatabaseConfig = field(default_factory=DatabaseConfig)
     denoiser: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if isinstance(self.database, dict):
+            self.database = DatabaseConfig.from_dict(self.database)
         if isinstance(self.bank, dict):
             self.bank = BankConfig.from_dict(self.bank)
         if isinstance(self.encoder, dict):
@@ -88,7 +118,8 @@ class Prepared:
 
 
 def prepare(cfg: StagedConfig, log=print) -> Prepared:
-    """Load the training scans, pose statistics, k-means cells and the view bank (built if missing)."""
+    """Stage 1: load the training scans, pose statistics, k-means cells and the view bank (rendered if
+    missing, one resumable part per sequence)."""
     mc = cfg.model_config()
     seqs = load_sequences(cfg.train_bags, mc.bev, cfg.cache_dir, progress=cfg.progress)
     src = BEVConfig(half_size=mc.bev.half_size, resolution=cfg.bank.map_leaf, leaf=cfg.bank.map_leaf,
@@ -124,13 +155,13 @@ def bank_views(bank: ViewBank, holdout: bool | None) -> tuple[ViewSet, np.ndarra
     (None) as a ViewSet, and their view indices into ``bank.images``."""
     sel = np.ones(len(bank), bool) if holdout is None else (bank.holdout == holdout)
     tup = np.flatnonzero(sel)
-    views = (tup[:, None] * 3 + np.arange(3)).reshape(-1)
+    views = (tup[:, None] * TUPLE + np.arange(TUPLE)).reshape(-1)
     poses = bank.poses[tup].reshape(-1, 3)
     return ViewSet(lambda ks: bank.images.dense(views[np.asarray(ks)]), poses), views
 
 
 def run_encoder(cfg: StagedConfig, prep: Prepared, log=print) -> tuple[BEVDiffLoc, object]:
-    """Stage 2: the encoder, trained (or resumed) in ``out_dir``."""
+    """Stage 2: the encoder (bank and real views), trained (or resumed) in ``out_dir``."""
     torch.manual_seed(cfg.seed)
     model = BEVDiffLoc(cfg.model_config())
     real, _ = real_views(prep.sequences, model.config.bev)
@@ -156,7 +187,7 @@ class FeatureCache:
 
 
 def run_cache(cfg: StagedConfig, prep: Prepared, model: BEVDiffLoc, log=print) -> FeatureCache:
-    """Encode every real training frame and every bank view once with the frozen encoder."""
+    """Stage 3: every real training frame and every bank view encoded once by the frozen encoder."""
     out = Path(cfg.out_dir)
     real, ids = real_views(prep.sequences, model.config.bev)
     t0 = time.perf_counter()
@@ -169,26 +200,51 @@ def run_cache(cfg: StagedConfig, prep: Prepared, model: BEVDiffLoc, log=print) -
     return FeatureCache(f_real, real.poses, ids, f_bank)
 
 
-def database(prep: Prepared, cache: FeatureCache, views: tuple[int, ...]) -> tuple[torch.Tensor, np.ndarray,
-                                                                                   np.ndarray]:
-    """The retrieval database: every real training frame plus the chosen views (0 oldest .. 2
-    newest) of the bank's encoder-split tuples -> (features (N, D), poses (N, 3), ids (N, 2) =
-    (sequence, frame or anchor))."""
+def database(cfg: StagedConfig, prep: Prepared, model: BEVDiffLoc, cache: FeatureCache,
+             log=print) -> FeatureDatabase:
+    """Stage 4: the model's feature database (:class:`DatabaseConfig`), from the cached real and bank
+    features and the augmented encodings (cached in ``out_dir/features_augmented.pt``)."""
+    dc = cfg.database
+    t0 = time.perf_counter()
+    feats, poses, ids, kinds = [cache.real], [cache.real_poses], [cache.real_ids], [0]
+    if dc.copies:
+        path = Path(cfg.out_dir) / "features_augmented.pt"
+        saved = torch.load(path, map_location="cpu", weights_only=True) if path.is_file() else None
+        want = {"copies": dc.copies, "max_shift": dc.max_shift, "seed": cfg.seed}
+        stale = saved is None or saved.get("settings") != want
+        if stale or len(saved["features"]) != dc.copies * len(cache.real):
+            real, _ = real_views(prep.sequences, model.config.bev)
+            f, lab, src = encode_augmented(model, real.dense, real.poses, dc.copies, dc.max_shift, cfg.seed,
+                                           progress=cfg.progress)
+            saved = {"settings": want, "features": f, "poses": torch.as_tensor(lab),
+                     "source": torch.as_tensor(src)}
+            tmp = path.with_suffix(".tmp")
+            torch.save(saved, tmp)
+            tmp.replace(path)
+        feats.append(saved["features"])
+        poses.append(saved["poses"].numpy())
+        ids.append(cache.real_ids[saved["source"].numpy()])
+        kinds.append(1)
     tup = np.flatnonzero(~prep.bank.holdout)
-    vi = (tup[:, None] * 3 + np.asarray(views)[None]).reshape(-1)
-    keys = torch.cat([cache.real, cache.bank[vi]])
-    poses = np.concatenate([cache.real_poses, prep.bank.poses.reshape(-1, 3)[vi]])
-    bank_ids = np.stack([prep.bank.seq, prep.bank.anchor], 1)[vi // 3]
-    return keys, poses, np.concatenate([cache.real_ids, bank_ids])
+    vi = (tup[:, None] * TUPLE + np.asarray(dc.views, np.int64)[None]).reshape(-1)
+    if len(vi):
+        feats.append(cache.bank[vi])
+        poses.append(prep.bank.poses.reshape(-1, 3)[vi])
+        ids.append(np.stack([prep.bank.seq, prep.bank.anchor], 1)[vi // TUPLE])
+        kinds.append(2)
+    kind = np.concatenate([np.full(len(p), k, np.uint8) for p, k in zip(poses, kinds, strict=True)])
+    db = FeatureDatabase(torch.cat(feats), np.concatenate(poses), np.concatenate(ids), kind,
+                         standardise=dc.standardise)
+    log(f"database: {db} in {time.perf_counter() - t0:.0f} s")
+    return db
 
 
-def guided_model(encoder: BEVDiffLoc, heads, keys: torch.Tensor, codes: torch.Tensor, guide_k: int,
-                 probs: bool, seed: int = 0) -> BEVDiffLoc:
-    """A model with the trained encoder, a fresh guided denoiser, the retrieval database (when
-    guide_k > 0) and the encoder stage's classification heads (when ``probs``)."""
+def guided_model(encoder: BEVDiffLoc, heads, db: FeatureDatabase, codec, guide_k: int, probs: bool,
+                 seed: int = 0) -> BEVDiffLoc:
+    """A model with the trained encoder, a fresh guided denoiser, the feature database (retrieval
+    guidance when guide_k > 0) and the encoder stage's classification heads (when ``probs``)."""
     c = encoder.config
-    cfg = c.replace(guide_k=int(guide_k), db_size=len(keys) if guide_k else 0,
-                    guide_cells=heads.cell.out_features if probs else 0,
+    cfg = c.replace(guide_k=int(guide_k), guide_cells=heads.cell.out_features if probs else 0,
                     guide_headings=heads.heading.out_features if probs else 0)
     torch.manual_seed(seed)
     model = BEVDiffLoc(cfg)
@@ -196,47 +252,39 @@ def guided_model(encoder: BEVDiffLoc, heads, keys: torch.Tensor, codes: torch.Te
     missing = model.load_state_dict(enc, strict=False)
     if missing.unexpected_keys:
         raise ValueError(f"encoder weights do not fit the guided model: {missing.unexpected_keys}")
-    if guide_k:
-        model.set_database(keys, codes)
+    model.set_database(db, codec)
     if probs:
         model.cell_head.load_state_dict(heads.cell.state_dict())
         model.heading_head.load_state_dict(heads.heading.state_dict())
     return model.eval()
 
 
-def denoiser_split(bank: ViewBank, seed: int, val_share: float) -> tuple[np.ndarray, np.ndarray]:
-    """The bank's held-out tuples (indices) the denoiser trains on, and the ``val_share`` of them
-    kept for its validation score (a seeded permutation)."""
-    hold = np.flatnonzero(bank.holdout)
-    val = np.zeros(len(hold), bool)
-    val[np.random.default_rng(seed).permutation(len(hold))[: int(round(val_share * len(hold)))]] = True
-    return hold[~val], hold[val]
-
-
 def run_denoiser(cfg: StagedConfig, prep: Prepared, encoder: BEVDiffLoc, heads, cache: FeatureCache,
-                 log=print) -> BEVDiffLoc:
-    """Stage 4: the guided denoiser on cached features of the bank's held-out tuples."""
+                 db: FeatureDatabase, log=print) -> BEVDiffLoc:
+    """Stage 5: the guided denoiser on cached features of the bank's held-out tuples (every one of
+    them), guided by ``db``."""
     d = dict(cfg.denoiser)
     guide_k = int(d.pop("guide_k", 8))
     probs = bool(d.pop("class_guidance", False))
-    views = tuple(d.pop("database_views", (0, 1, 2)))
-    val_share = float(d.pop("val_share", 0.1))
+    for gone, why in (("database_views", "moved to database.views"),
+                      ("val_share", "is gone: the denoiser trains on every held-out tuple")):
+        if gone in d:
+            raise ValueError(f"denoiser.{gone} {why}; remove it from the config")
     dcfg = DenoiserStageConfig.from_dict(d)
-    keys, poses, ids = database(prep, cache, views)
-    codes_db = torch.as_tensor(prep.codec.encode(poses), dtype=torch.float32)
-    model = guided_model(encoder, heads, keys, codes_db, guide_k, probs, cfg.seed)
-    train_tuples, val_tuples = denoiser_split(prep.bank, cfg.seed, val_share)
-    train_t = train_tuples[:, None] * 3 + np.arange(3)
+    if encoder.config.tuple_size != TUPLE:
+        raise ValueError(f"the view bank holds tuples of {TUPLE} views; model.tuple_size is "
+                         f"{encoder.config.tuple_size}")
+    model = guided_model(encoder, heads, db, prep.codec, guide_k, probs, cfg.seed)
+    train_t = np.flatnonzero(prep.bank.holdout)[:, None] * TUPLE + np.arange(TUPLE)
     view_codes = torch.as_tensor(prep.codec.encode(prep.bank.poses.reshape(-1, 3)), dtype=torch.float32)
-    qids = np.repeat(np.stack([prep.bank.seq, prep.bank.anchor], 1), 3, axis=0)
-    table = neighbour_table(model, cache.bank, guide_k, qids, ids, dcfg.exclude_frames) if guide_k else None
+    qids = np.repeat(np.stack([prep.bank.seq, prep.bank.anchor], 1), TUPLE, axis=0)
+    table = neighbour_table(db, cache.bank, guide_k, qids, dcfg.exclude_frames) if guide_k else None
     p = model.class_probs(cache.bank).detach() if probs else None
-    log(f"denoiser stage: {len(train_t)} held-out bank tuples ({len(val_tuples)} more for validation), "
-        f"database {len(keys)} entries, guide_k {guide_k}, class guidance {probs}")
+    log(f"denoiser stage: {len(train_t)} held-out bank tuples, database {len(db)} entries, "
+        f"guide_k {guide_k}, class guidance {probs}")
     train_denoiser(model, cache.bank, train_t, view_codes, table, p, dcfg, Path(cfg.out_dir),
                    prep.codec.std_xy, progress=cfg.progress, log=log)
     return model
-
 
 
 def run_all(cfg: StagedConfig, log=print) -> Path:
@@ -247,7 +295,8 @@ def run_all(cfg: StagedConfig, log=print) -> Path:
     prep = prepare(cfg, log)
     encoder, heads = run_encoder(cfg, prep, log)
     cache = run_cache(cfg, prep, encoder, log)
-    model = run_denoiser(cfg, prep, encoder, heads, cache, log)
+    db = database(cfg, prep, encoder, cache, log)
+    model = run_denoiser(cfg, prep, encoder, heads, cache, db, log)
     info = {"recipe": "staged", "bank": {k: v for k, v in prep.bank.info.items() if k != "sequences"},
             "encoder": dataclasses.asdict(cfg.encoder), "denoiser": dict(cfg.denoiser),
             "train_bags": list(cfg.train_bags), "cells": prep.centres.tolist(),

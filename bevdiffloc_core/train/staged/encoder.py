@@ -1,4 +1,4 @@
-"""Stage 1 of the staged recipe: train the BEV encoder (MFA + ViT -> F_P) with objectives that
+"""Stage 2 of the staged recipe: train the BEV encoder (MFA + ViT -> F_P) with objectives that
 converge fast on a CPU (REFERENCE §11-12).
 
 Objectives on F_P of single views (real training scans and encoder-split bank views):
@@ -20,7 +20,6 @@ Every step's data comes from (seed, step), so a resumed run continues exactly.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -28,12 +27,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from tqdm import tqdm
 
-from ..model.network import BEVDiffLoc
-from ..model.posecode import PoseCodec
-from .config import lr_factor, strict_from_dict
-from .imageaug import augment_batch
+from ...model.network import BEVDiffLoc
+from ...model.posecode import PoseCodec
+from ..config import strict_from_dict
+from ..imageaug import augment_batch
+from ..loop import StepLoop, run_steps
+
+#: the encoder stage's CSV columns besides step, lr, loss and wall_s
+LOG_COLUMNS = ("cell_loss", "heading_loss", "pose_loss", "offset_loss", "cell_acc", "heading_acc")
 
 __all__ = ["EncoderStageConfig", "EncoderHeads", "kmeans", "ViewSet", "train_encoder", "heading_bin"]
 
@@ -150,19 +152,13 @@ def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real
     heads = EncoderHeads(model.config.feature_dim, len(centres), cfg.heading_bins)
     params = list(model.mfa.parameters()) + list(model.vit.parameters()) + list(heads.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    state_path, log_path = out / "encoder_state.pt", out / "encoder_log.csv"
-    start = 0
-    if state_path.is_file():
-        st = torch.load(state_path, map_location="cpu", weights_only=True)
-        if not _same_config(st.get("config") or {}, cfg):
-            raise ValueError(f"{state_path} was written by another encoder-stage config; delete it or "
-                             f"restore that config")
-        model.load_state_dict(st["model"])
-        heads.load_state_dict(st["heads"], strict=False)  # a state from before the offset head
-        opt.load_state_dict(st["optimizer"])
-        start = int(st["step"])
-        log(f"encoder stage: resumed at step {start} of {cfg.steps}")
-    elif cfg.init_state:
+    loop = StepLoop("encoder stage", out / "encoder_state.pt", out / "encoder_log.csv",
+                    {"model": model, "heads": heads}, params, opt, asdict(cfg), cfg.steps, cfg.lr,
+                    cfg.warmup_steps, cfg.grad_clip, cfg.checkpoint_every, columns=LOG_COLUMNS,
+                    same_config=lambda saved: _same_config(saved, cfg),
+                    partial=frozenset({"heads"}))  # a state from before the offset head
+    start = None
+    if not loop.state_path.is_file() and cfg.init_state:
         init = Path(cfg.init_state)
         if not init.is_file():
             raise ValueError(f"encoder.init_state {init} does not exist; give an encoder_state.pt of a "
@@ -171,50 +167,31 @@ def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real
         model.load_state_dict(st["model"])
         heads.load_state_dict(st["heads"], strict=False)  # heads added since then start afresh
         log(f"encoder stage: weights from {init} (step {st['step']}), fresh optimiser and schedule")
-    if start >= cfg.steps:
-        return heads
-    if start == 0:
-        log_path.write_text("step,lr,loss,cell_loss,heading_loss,pose_loss,cell_acc,heading_acc,wall_s,"
-                            "offset_loss\n")
+        start = 0
     cen = torch.as_tensor(centres, dtype=torch.float32)
+    res = model.config.bev.resolution
     model.train()
     heads.train()
-    res = model.config.bev.resolution
-    bar = tqdm(range(start, cfg.steps), desc="encoder stage", unit="step", disable=not progress,
-               initial=start, total=cfg.steps)
-    t0 = time.perf_counter()
-    acc = []
-    for step in bar:
+
+    def step_fn(step: int):
         imgs, labels = _draw(step, real, bank, cfg, res)
         lab = torch.as_tensor(labels, dtype=torch.float32)
         cell = torch.cdist(lab[:, :2], cen).argmin(1)
         head = torch.as_tensor(heading_bin(labels[:, 2], cfg.heading_bins))
         code = torch.as_tensor(codec.encode(labels), dtype=torch.float32)
-        for g in opt.param_groups:
-            g["lr"] = cfg.lr * lr_factor(step, cfg.warmup_steps, cfg.steps)
-        f = model.encode(torch.from_numpy(imgs).unsqueeze(1))
-        lc, lh, lp, lo = heads(f)
-        l_cell = F.cross_entropy(lc, cell, label_smoothing=cfg.label_smoothing)
-        l_head = F.cross_entropy(lh, head, label_smoothing=cfg.label_smoothing)
-        l_pose = F.l1_loss(lp, code)
-        l_off = F.l1_loss(lo, (lab[:, :2] - cen[cell]) / cfg.offset_scale)
-        loss = cfg.w_cell * l_cell + cfg.w_heading * l_head + cfg.w_pose * l_pose + cfg.w_offset * l_off
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        opt.step()
-        acc.append([(lc.argmax(1) == cell).float().mean().item(),
-                    (lh.argmax(1) == head).float().mean().item()])
-        bar.set_postfix(loss=f"{loss.item():.3f}", cell=f"{acc[-1][0]:.2f}")
-        with open(log_path, "a") as fh:
-            fh.write(f"{step + 1},{opt.param_groups[0]['lr']:.3e},{loss.item():.4f},{l_cell.item():.4f},"
-                     f"{l_head.item():.4f},{l_pose.item():.4f},{acc[-1][0]:.3f},{acc[-1][1]:.3f},"
-                     f"{time.perf_counter() - t0:.1f},{l_off.item():.4f}\n")
-        if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
-            tmp = state_path.with_suffix(".tmp")
-            torch.save({"config": asdict(cfg), "step": step + 1, "model": model.state_dict(),
-                        "heads": heads.state_dict(), "optimizer": opt.state_dict()}, tmp)
-            tmp.replace(state_path)
+        lc, lh, lp, lo = heads(model.encode(torch.from_numpy(imgs).unsqueeze(1)))
+        parts = {"cell_loss": F.cross_entropy(lc, cell, label_smoothing=cfg.label_smoothing),
+                 "heading_loss": F.cross_entropy(lh, head, label_smoothing=cfg.label_smoothing),
+                 "pose_loss": F.l1_loss(lp, code),
+                 "offset_loss": F.l1_loss(lo, (lab[:, :2] - cen[cell]) / cfg.offset_scale)}
+        loss = (cfg.w_cell * parts["cell_loss"] + cfg.w_heading * parts["heading_loss"]
+                + cfg.w_pose * parts["pose_loss"] + cfg.w_offset * parts["offset_loss"])
+        extra = {k: v.item() for k, v in parts.items()}
+        extra["cell_acc"] = (lc.argmax(1) == cell).float().mean().item()
+        extra["heading_acc"] = (lh.argmax(1) == head).float().mean().item()
+        return loss, extra
+
+    run_steps(loop, step_fn, start=start, progress=progress, log=log)
     model.eval()
     heads.eval()
     return heads

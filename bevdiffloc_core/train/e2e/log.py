@@ -94,7 +94,7 @@ class TrainLog:
                 if k not in ("epoch", "step") and isinstance(v, (int, float)) and math.isfinite(v):
                     self._tb.add_scalar(k, v, row["global_step"])
         try:
-            from ..evaluate import plot_learning_curve
+            from ...evaluate import plot_learning_curve
 
             plot_learning_curve(self.path, self.out / "learning_curve.png", title=f"{self.out.name}")
         except (OSError, ValueError) as exc:  # a figure must never stop training

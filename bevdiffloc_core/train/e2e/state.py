@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import TrainError
+from ..config import TrainError
 from .objective import aux_pose_head
 
 __all__ = [
@@ -141,7 +141,7 @@ def load_with_aux_head(checkpoint: str | os.PathLike, state_path: str | os.PathL
     state_path: its ``last_state.pt``. Both in eval mode. TrainError when the state holds no
     auxiliary head (a run with ``aux_pose_weight: 0``) or its weights do not fit the checkpoint's model.
     """
-    from ..checkpoint import load_checkpoint
+    from ...checkpoint import load_checkpoint
 
     model, meta = load_checkpoint(checkpoint)
     state = read_state(state_path)

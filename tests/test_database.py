@@ -1,0 +1,121 @@
+"""FeatureDatabase: the one lookup of the model's feature database (guidance, model-alone pose, map
+hypotheses), its exclusion of near-copies, its storage, and the augmented entries it is built from."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from bevdiffloc_core.database import FeatureDatabase, consensus
+
+
+def _db(n=40, d=8, standardise=False, seed=0):
+    rng = np.random.default_rng(seed)
+    f = torch.as_tensor(rng.normal(size=(n, d)), dtype=torch.float32)
+    poses = np.column_stack([np.arange(n) * 2.0, np.zeros(n), np.zeros(n)])
+    ids = np.column_stack([np.zeros(n, int), np.arange(n)])
+    return FeatureDatabase(f, poses, ids, standardise=standardise), f
+
+
+@pytest.mark.parametrize("standardise", [False, True])
+def test_query_finds_each_entry_itself_and_excludes_its_neighbouring_frames(standardise):
+    db, f = _db(standardise=standardise)
+    sims, idx = db.query(f, 3)
+    assert torch.equal(idx[:, 0], torch.arange(len(f))) and torch.all(sims[:, 0] > 0.999)
+    sims, idx = db.query(f, 3, query_ids=db.ids, exclude=2)
+    near = (idx - torch.arange(len(f))[:, None]).abs()
+    assert torch.all(near > 2)  # the entry and frames within 2 of it are skipped
+    assert sims.shape == (len(f), 3) and torch.all(sims[:, :-1] >= sims[:, 1:])
+    with pytest.raises(ValueError, match="width"):
+        db.query(torch.zeros(2, 5), 1)
+
+
+def test_turned_neighbours_add_the_turn_to_the_yaw_and_lookup_takes_the_consensus():
+    db, f = _db()
+    # the query's turn 2 is entry 7's feature: the scan is entry 7 turned back by 180 degrees
+    q = torch.stack([torch.randn(8), torch.randn(8), f[7], torch.randn(8)])[None] * 0.0
+    q[0, 2] = f[7]
+    q[0, [0, 1, 3]] = -f[7]  # dissimilar
+    poses, sims = db.turned_neighbours(q, 2)
+    assert poses.shape == (1, 2, 3) and sims[0, 0] > 0.999
+    np.testing.assert_allclose(poses[0, 0], [14.0, 0.0, -math.pi], atol=1e-9)
+    pose, best = db.lookup(q, k=1)
+    np.testing.assert_allclose(pose[0, :2], [14.0, 0.0])
+    c = consensus(np.array([[0.0, 0.0, 0.1], [2.0, 0.0, -0.1], [50.0, 0.0, 3.0]]))
+    np.testing.assert_allclose(c, [1.0, 0.0, 0.0], atol=1e-12)
+
+
+@pytest.mark.parametrize("standardise", [False, True])
+def test_state_round_trip_keeps_the_lookup(standardise):
+    db, f = _db(standardise=standardise)
+    st = db.state()
+    assert st["keys"].dtype == torch.int8
+    back = FeatureDatabase.from_state(st)
+    (s0, i0), (s1, i1) = db.query(f, 4), back.query(f, 4)
+    assert torch.equal(i1[:, 0], i0[:, 0])  # int8 keys: the similarities move by rounding only
+    torch.testing.assert_close(s1, s0, atol=0.02, rtol=0)
+    np.testing.assert_array_equal(back.ids, db.ids)
+    more = db.concat(_db(n=5, seed=1)[0])
+    assert len(more) == 45 and more.standardise == standardise
+    with pytest.raises(ValueError, match="rebuild"):
+        FeatureDatabase.from_state({"keys": torch.zeros(3, 2)})
+
+
+def test_augmented_encodings_carry_labels_that_match_their_images():
+    from bevdiffloc_core.bev import BEVConfig
+    from bevdiffloc_core.model import BEVDiffLoc, ModelConfig
+    from bevdiffloc_core.train.staged.features import encode_augmented, encode_views
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(bev=BEVConfig(half_size=8.0, resolution=0.5, leaf=0.5, saturation=5), cnn_stem=4,
+                      cnn_widths=(4, 8), cnn_blocks=(1, 1), pooling="mean", num_rotations=1, name="tiny")
+    model = BEVDiffLoc(cfg).eval()
+    rng = np.random.default_rng(0)
+    imgs = (rng.random((3, 32, 32)) < 0.1).astype(np.float32)
+    poses = np.array([[1.0, 2.0, 0.0], [5.0, -1.0, 1.0], [0.0, 0.0, -2.0]])
+    f, lab, src = encode_augmented(model, lambda ks: imgs[ks], poses, copies=4, max_shift=0, seed=0,
+                                   batch=5)
+    assert f.shape == (12, 4 * 2) and list(src) == [0, 1, 2] * 4
+    # no shift: a copy is an exact turn of its source, the position label unchanged, the yaw turned
+    np.testing.assert_allclose(lab[:, :2], poses[src, :2])
+    turns = np.round((poses[src, 2] - lab[:, 2]) / (math.pi / 2)).astype(int) % 4
+    rest = poses[src, 2] - lab[:, 2] - turns * math.pi / 2
+    np.testing.assert_allclose(np.remainder(rest + 1, 2 * math.pi) - 1, 0.0, atol=1e-9)
+    turned = np.stack([np.rot90(imgs[s], t) for s, t in zip(src, turns, strict=True)])
+    torch.testing.assert_close(f, encode_views(model, lambda ks: turned[ks], 12, progress=False))
+    f2, lab2, _ = encode_augmented(model, lambda ks: imgs[ks], poses, copies=4, max_shift=0, seed=0, batch=5)
+    assert torch.equal(f, f2) and np.array_equal(lab, lab2)  # deterministic
+
+
+def test_lookup_ablation_tool_scores_every_variant(tmp_path, capsys):
+    import yaml
+    from scenes import TINY_MODEL, line_bags
+
+    from bevdiffloc_core.checkpoint import save_checkpoint
+    from bevdiffloc_core.model import BEVDiffLoc, PoseCodec
+    from bevdiffloc_core.train.staged import load_staged_config
+    from tools import lookup_ablation
+
+    bags = line_bags(tmp_path / "bags", sequences=2, frames=12)
+    d = {"recipe": "staged", "train_bags": bags, "out_dir": str(tmp_path / "run"),
+         "cache_dir": str(tmp_path / "cache"), "model": TINY_MODEL, "progress": False,
+         "bank": {"tuples_per_anchor": 2, "map_scans": 3, "map_stride": 3, "holdout": 0.5}}
+    (tmp_path / "staged.yaml").write_text(yaml.safe_dump(d))
+    torch.manual_seed(0)
+    model = BEVDiffLoc(load_staged_config(d).model_config())
+    ckpt = save_checkpoint(tmp_path / "enc.pt", model, pose_stats=PoseCodec([0, 0], [5, 5]), map_info={})
+    argv = [bags[0], "--config", str(tmp_path / "staged.yaml"), "--checkpoint", str(ckpt), "--every", "3",
+            "--cache", str(tmp_path / "abl"), "--no-progress"]
+    assert lookup_ablation.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "4 scans of seq0" in text and "24 real" in text and "360 augmented" in text
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "%" in line]
+    assert len(rows) == len(lookup_ablation.VARIANTS)
+    # each scan is a training frame: its own real entry is its top-1 in the raw lookup
+    assert "| real + bank, 1 turn, top-1, raw (the lookup the model was shipped with) | " in text
+    assert [r for r in rows if r.startswith("| real + bank")][0].split(" | ")[2:4] == ["100.0 %", "0.00 m"]
+    assert lookup_ablation.main(argv) == 0  # the training views' encodings are reused
+    assert "the training views in 0 s" in capsys.readouterr().out
