@@ -111,7 +111,7 @@ class _Scheduler:
     def encode(self) -> None:
         """Encode the pending accepted frames in one call, then add every pending frame in input order."""
         good = [np.asarray(f.points, dtype=np.float32) for _, f, rej in self.pending if rej is None]
-        feats = self.loc.estimator.encode_batch(good) if good else []
+        feats = self.loc.encode_batch(good) if good else []
         k = 0
         for slot, frame, rej in self.pending:
             if rej is not None:
@@ -130,31 +130,27 @@ class _Scheduler:
         self.accepted = 0
 
     def localize(self, all_ready: bool) -> None:
-        import torch
-
         while self.waiting and (len(self.waiting) >= self.opt.batch_size or all_ready):
             chunk, self.waiting = self.waiting[: self.opt.batch_size], self.waiting[self.opt.batch_size :]
-            feats = torch.stack([s.result.features for s in chunk])
-            samples = chunk[0].result.num_samples
+            results = [s.result for s in chunk]
             if self.pool is None:
-                self.finish(chunk, self.denoise(feats, samples))
+                self.finish(chunk, self.denoise(results))
                 continue
-            self.jobs.append((chunk, self.pool.submit(self.denoise, feats, samples)))
+            self.jobs.append((chunk, self.pool.submit(self.denoise, results)))
             while len(self.jobs) > 2:  # bounded: wait for the oldest batch
                 self.collect(block=True, keep=2)
 
-    def denoise(self, feats, samples: int) -> list:
-        """Estimates of a stacked batch (B, T, D); a ValueError (e.g. all samples non-finite) is
-        narrowed down to its tuple(s) and returned in their place, the others keep their poses."""
-        est, steps, seed = self.loc.estimator, self.loc.steps, self.loc.seed
+    def denoise(self, results: list[Result]) -> list:
+        """The model's estimates of a batch of READY results (``Localizer.estimates``, one denoiser
+        call); a ValueError (e.g. all samples non-finite) is narrowed down to its tuple(s) and
+        returned in their place, the others keep their poses."""
         try:
-            return est.localize_batch(feats, num_samples=samples, steps=steps, seed=seed)
+            return self.loc.estimates(results)
         except ValueError:
             out = []
-            for k in range(len(feats)):
+            for r in results:
                 try:
-                    one = feats[k : k + 1]
-                    out.extend(est.localize_batch(one, num_samples=samples, steps=steps, seed=seed))
+                    out.extend(self.loc.estimates([r]))
                 except ValueError as exc:
                     out.append(exc)
             return out

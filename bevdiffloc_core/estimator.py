@@ -19,7 +19,13 @@ from bevdiffloc_core.geometry import wrap_angle as _wrap
 from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.posecode import PoseCodec
 
-__all__ = ["Estimator", "PoseEstimate", "cluster_pose", "PRECISIONS", "THREAD_POLICIES", "HEAVY_OP_MACS"]
+__all__ = ["Estimator", "PoseEstimate", "FrameCode", "cluster_pose", "PRECISIONS", "THREAD_POLICIES",
+           "HEAVY_OP_MACS", "LOOKUP_K", "LOOKUP_RADIUS"]
+
+#: the database lookup's pose: the consensus of the LOOKUP_K best entries within LOOKUP_RADIUS metres
+#: of the best (REFERENCE §12b)
+LOOKUP_K = 8
+LOOKUP_RADIUS = 4.0
 
 PRECISIONS = ("float32", "bfloat16")
 THREAD_POLICIES = ("auto", "fixed")
@@ -36,6 +42,18 @@ def _set_threads(n: int | None) -> None:
     """``torch.set_num_threads(n)`` unless n is None or already the count (changing it costs ~50 us)."""
     if n is not None and n != torch.get_num_threads():
         torch.set_num_threads(n)
+
+
+@dataclass
+class FrameCode:
+    """One scan as the model sees it, computed once and kept in the tuple buffer: its feature F_P
+    (D,), and, when the model has a feature database, its ``neighbours`` nearest entries over the
+    scan's exact 90° turns (``FeatureDatabase.turned_neighbours``): their poses (K, 3) in the map
+    frame with the turn added, and similarities (K,), best first."""
+
+    feature: torch.Tensor
+    poses: np.ndarray | None = None
+    sims: np.ndarray | None = None
 
 
 @dataclass
@@ -129,13 +147,16 @@ class Estimator:
         channels-last); ``self.model`` stays the loaded model.
         r_xy, r_yaw: cluster radii (metres, radians); cov_floor_xy, cov_floor_yaw: standard deviations
             added to the covariance diagonal (metres, radians) so it is positive definite.
+        query_turns: the exact 90° turns of each scan whose features are looked up in the feature
+            database (:meth:`code`): 1 (the scan as it is) or 4 (every heading of the same place).
     """
 
     def __init__(self, model: BEVDiffLoc, meta: dict, device: str | torch.device = "cpu",
                  threads: int | None = None, precision: str = "float32", r_xy: float = 2.0,
                  r_yaw: float = float(np.deg2rad(10.0)), cov_floor_xy: float = 0.05,
                  cov_floor_yaw: float = float(np.deg2rad(0.5)), seed: int = 0,
-                 denoiser_precision: str | None = None, thread_policy: str = "auto") -> None:
+                 denoiser_precision: str | None = None, thread_policy: str = "auto",
+                 query_turns: int = 4) -> None:
         for p in (precision, denoiser_precision or precision):
             if p not in PRECISIONS:
                 raise ValueError(f"precision must be one of {PRECISIONS}, got {p!r}")
@@ -159,6 +180,12 @@ class Estimator:
         self.cov_floor = np.diag([cov_floor_xy ** 2, cov_floor_xy ** 2, cov_floor_yaw ** 2])
         self._generator = torch.Generator(device=self.device).manual_seed(seed)
         self.clip_range = self._clip_range()
+        if int(query_turns) not in (1, 4):
+            raise ValueError(f"query_turns must be 1 or 4, got {query_turns!r}")
+        self.query_turns = int(query_turns)
+        self.database = getattr(self.net, "database", None)
+        # neighbours a frame keeps: the denoiser's guidance and the lookup's consensus
+        self.neighbours_k = max(int(self.config.guide_k), LOOKUP_K) if self.database is not None else 0
 
     def share(self) -> None:
         """Make the estimator safe to use from two threads at once: every stage on one torch thread,
@@ -254,19 +281,72 @@ class Estimator:
             raise ValueError("encode_batch needs at least one scan")
         return self.encode_images(np.stack([self.bev(p) for p in points_list]))
 
+    def code_batch(self, points_list) -> list[FrameCode]:
+        """Scans [(N_i, 3)] -> one :class:`FrameCode` each: F_P, and the scan's nearest database
+        entries over its ``query_turns`` exact turns (one batched encoder call, one query)."""
+        if len(points_list) == 0:
+            raise ValueError("code_batch needs at least one scan")
+        images = np.stack([self.bev(p) for p in points_list])
+        r = self.query_turns if self.database is not None else 1
+        if r > 1:
+            turned = [np.rot90(images, t, axes=(1, 2)) for t in range(r)]
+            images = np.stack(turned, 1).reshape(-1, *images.shape[1:])  # scan b, turn t: row b r + t
+        f = self.encode_images(np.ascontiguousarray(images)).view(len(points_list), r, -1)
+        if self.database is None:
+            return [FrameCode(f[b, 0]) for b in range(len(f))]
+        poses, sims = self.database.turned_neighbours(f.cpu(), self.neighbours_k)
+        return [FrameCode(f[b, 0], poses[b], sims[b]) for b in range(len(f))]
+
+    def code(self, points: np.ndarray) -> FrameCode:
+        """One scan (N, 3) -> its :class:`FrameCode`."""
+        return self.code_batch([points])[0]
+
+    def lookup(self, code: FrameCode) -> PoseEstimate:
+        """The database's pose of a scan (no denoiser): the consensus of its ``LOOKUP_K`` best
+        entries that lie within ``LOOKUP_RADIUS`` m of the best (mean position, circular mean yaw).
+        covariance: the spread of those entries plus the floor; confidence: their share of the K."""
+        if code.poses is None:
+            raise ValueError("this checkpoint has no feature database, so there is no lookup pose; use "
+                             "the denoiser (model_pose: denoiser) or a staged checkpoint")
+        cand = np.asarray(code.poses[:LOOKUP_K], dtype=np.float64)
+        near = np.hypot(*(cand[:, :2] - cand[0, :2]).T) <= LOOKUP_RADIUS
+        pose = _mean_pose(cand[near])
+        dev = cand[near] - pose
+        dev[:, 2] = _wrap(dev[:, 2])
+        cov = dev.T @ dev / len(dev) + self.cov_floor
+        x, y, yaw = (float(v) for v in pose)
+        return PoseEstimate(x=x, y=y, yaw=float(_wrap(yaw)), covariance=cov,
+                            confidence=float(near.sum()) / len(cand), samples=cand,
+                            in_bounds=self.in_bounds(x, y))
+
+    def guide_of(self, codes: Sequence[Sequence[FrameCode]]) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The denoiser's guidance inputs of tuples of frame codes (B tuples of T): (similarities
+        (B, T, K), pose codes (B, T, K, 4)); None when the frames carry no neighbours."""
+        if not codes or any(c.poses is None for t in codes for c in t):
+            return None
+        sims = np.stack([[c.sims for c in t] for t in codes])
+        poses = np.stack([[c.poses for c in t] for t in codes])
+        pc = self.codec.encode(poses.reshape(-1, 3)).reshape(*poses.shape[:-1], -1)
+        return torch.as_tensor(sims, dtype=torch.float32), torch.as_tensor(pc, dtype=torch.float32)
+
     # ---- poses ---------------------------------------------------------------------------------
     def localize(self, features, num_samples: int = 8, steps: int = 10,
-                 seed: int | None = None) -> PoseEstimate:
-        """Features (T, D) of a tuple, oldest -> newest -> :class:`PoseEstimate` of the newest frame."""
+                 seed: int | None = None, neighbours=None) -> PoseEstimate:
+        """Features (T, D) of a tuple, oldest -> newest -> :class:`PoseEstimate` of the newest frame.
+        neighbours: the tuple's guidance inputs (similarities (T, K), pose codes (T, K, 4)), else
+        looked up."""
         f = torch.as_tensor(features)
         if f.dim() != 2:
             raise ValueError(f"localize expects features (T, D), got shape {tuple(f.shape)}; "
                              f"use localize_batch for (B, T, D)")
-        return self.localize_batch(f.unsqueeze(0), num_samples, steps, seed)[0]
+        nb = None if neighbours is None else tuple(torch.as_tensor(g).unsqueeze(0) for g in neighbours)
+        return self.localize_batch(f.unsqueeze(0), num_samples, steps, seed, nb)[0]
 
     def sample_codes(self, features, num_samples: int = 8, steps: int = 10,
-                     seed: int | Sequence[int] | None = None) -> torch.Tensor:
-        """Raw DDIM samples: features (B, T, D) -> pose codes (B, S, T, 4) float32 (CPU)."""
+                     seed: int | Sequence[int] | None = None, neighbours=None) -> torch.Tensor:
+        """Raw DDIM samples: features (B, T, D) -> pose codes (B, S, T, 4) float32 (CPU).
+        neighbours: (similarities (B, T, K), pose codes (B, T, K, 4)) found once per frame
+        (:meth:`guide_of`); None: the model looks the frames up itself."""
         f = torch.as_tensor(features, dtype=torch.float32).to(self.device)
         t, d = self.config.tuple_size, self.config.feature_dim
         if f.dim() != 3 or f.shape[1:] != (t, d):
@@ -284,18 +364,18 @@ class Estimator:
         _set_threads(self.stage_threads("denoiser", f.shape[0], int(num_samples)))
         with torch.inference_mode():
             codes = self.net.sample(f, num_samples, steps, generator=self._generator,
-                                    clip_range=self.clip_range, noise=noise)
+                                    clip_range=self.clip_range, noise=noise, neighbours=neighbours)
         return codes.float().cpu()
 
     def localize_batch(self, features, num_samples: int = 8, steps: int = 10,
-                       seed: int | Sequence[int] | None = None) -> list[PoseEstimate]:
+                       seed: int | Sequence[int] | None = None, neighbours=None) -> list[PoseEstimate]:
         """Features (B, T, D) -> B estimates; B x S chains share one denoiser pass per DDIM step.
 
         seed None: draw from the estimator's own generator (seeded at construction, so a run is
         reproducible); an int: every tuple's starting noise from a fresh generator with that seed (same
         tuple -> same output, whatever else is in the batch); a sequence: one seed per tuple.
         """
-        codes = self.sample_codes(features, num_samples, steps, seed)
+        codes = self.sample_codes(features, num_samples, steps, seed, neighbours)
         poses = self.codec.decode(codes[:, :, -1].double().numpy())  # newest frame, (B, S, 3)
         return [self._estimate(p) for p in poses]
 

@@ -133,7 +133,8 @@ def load_estimator(params: LocalizerParams):
     from bevdiffloc_core.estimator import Estimator
 
     est = Estimator.from_checkpoint(checkpoint_path(params.checkpoint), device=params.device,
-                                    threads=params.threads or None, precision=params.precision)
+                                    threads=params.threads or None, precision=params.precision,
+                                    query_turns=params.query_turns)
     if params.pipelined:
         est.share()
     return est
@@ -177,6 +178,7 @@ class Result:
     num_samples: int = 0
     timings: dict = field(default_factory=dict)
     features: Any = None  # READY: the tuple's features (T, D), oldest -> newest (None: tracking only)
+    codes: Any = None  # READY: the tuple's frame codes (estimator.FrameCode), oldest -> newest
     verified: bool | None = None  # with a map: the pose passed the inlier test (None: no map)
     inlier_ratio: float = math.nan  # with a map: the published (or best) registration's inlier ratio
     mode: str = ""  # "model" (no map), "global", "tracking" or "unverified"
@@ -277,8 +279,8 @@ class Localizer:
         if rejected is not None:
             return self.reject(rejected)
         t1 = time.perf_counter()
-        feature = self.estimator.encode(np.asarray(frame.points, dtype=np.float32))
-        out = self.add(frame, feature, num_samples)
+        code = self.encode_batch([np.asarray(frame.points, dtype=np.float32)])[0]
+        out = self.add(frame, code, num_samples)
         out.timings.update(check=t1 - t0, encode=time.perf_counter() - t1)
         if out.kind == READY and self.verifier is not None and not self.sequential:
             self._run_model(out)  # global mode: the model's half of the global step, in this thread
@@ -294,11 +296,54 @@ class Localizer:
         out.neighbours = self._neighbours(out.features[-1], out.cloud, self.verifier.config)
         out.timings.update(localize=t1 - t0, neighbours=time.perf_counter() - t1)
 
+    def encode_batch(self, points_list) -> list:
+        """Scans [(N_i, 3)] -> their frame codes (``estimator.FrameCode``: F_P and, with a feature
+        database, the nearest entries), found once per scan and kept in the tuple buffer."""
+        from bevdiffloc_core.estimator import FrameCode
+
+        est = self.estimator
+        if callable(getattr(est, "code_batch", None)):
+            return est.code_batch(points_list)
+        if callable(getattr(est, "encode_batch", None)):
+            return [FrameCode(f) for f in est.encode_batch(points_list)]
+        return [FrameCode(est.encode(p)) for p in points_list]
+
+    @property
+    def lookup_pose(self) -> bool:
+        """Whether the model's pose is the database lookup (``model_pose: lookup``), not the denoiser."""
+        return self.params.model_pose == "lookup"
+
+    def estimates(self, results: list[Result]) -> list:
+        """The model's PoseEstimates of READY results (one call for the batch), or the ValueError
+        they raised: the database lookup of each newest scan, or the denoiser on the tuples."""
+        if self.lookup_pose:
+            out = []
+            for r in results:
+                try:
+                    out.append(self.estimator.lookup(r.codes[-1]))
+                except ValueError as exc:
+                    out.append(exc)
+            return out
+        import torch
+
+        guide = self._guide([r.codes for r in results])
+        kw = {"num_samples": results[0].num_samples, "steps": self.steps, "seed": self.seed}
+        if guide is not None:
+            kw["neighbours"] = guide
+        if len(results) == 1:  # the node's one-tuple call
+            if guide is not None:
+                kw["neighbours"] = tuple(g[0] for g in guide)
+            return [self.estimator.localize(results[0].features, **kw)]
+        return self.estimator.localize_batch(torch.stack([r.features for r in results]), **kw)
+
+    def _guide(self, codes):
+        guide_of = getattr(self.estimator, "guide_of", None)
+        return guide_of(codes) if callable(guide_of) and codes and codes[0] is not None else None
+
     def _localize(self, out: Result):
         """The estimator's PoseEstimate of a READY tuple, or the ValueError it raised."""
         try:
-            return self.estimator.localize(out.features, num_samples=out.num_samples, steps=self.steps,
-                                           seed=self.seed)
+            return self.estimates([out])[0]
         except ValueError as exc:  # e.g. every sample non-finite
             return exc
 
@@ -404,12 +449,17 @@ class Localizer:
         self._rejected.append((key, result.index, result.reason))
         return result
 
-    def add(self, frame, feature, num_samples: int | None = None) -> Result:
-        """Cache an accepted frame's feature (D,): BUFFERING, or READY with the tuple's features (T, D)."""
+    def add(self, frame, code, num_samples: int | None = None) -> Result:
+        """Cache an accepted frame's code (``estimator.FrameCode``, or a bare feature (D,)): BUFFERING,
+        or READY with the tuple's features (T, D) and codes."""
         import torch
 
+        from bevdiffloc_core.estimator import FrameCode
+
+        if not isinstance(code, FrameCode):
+            code = FrameCode(code)
         key = self._key(frame)
-        event = self.buffer.add(key, (int(frame.index), feature))
+        event = self.buffer.add(key, (int(frame.index), code))
         if event != ADDED:
             self._rejected.clear()
         out = Result(index=int(frame.index), stamp_ns=int(frame.stamp_ns), kind=BUFFERING,
@@ -427,7 +477,8 @@ class Localizer:
             return out
         out.kind, out.exact_tuple = READY, self.buffer.last_exact
         out.tuple = tuple(e.feature[0] for e in selected)
-        out.features = torch.stack([e.feature[1] for e in selected])
+        out.codes = tuple(e.feature[1] for e in selected)
+        out.features = torch.stack([c.feature for c in out.codes])
         out.num_samples = int(num_samples or self.params.num_samples)
         return out
 
@@ -452,7 +503,7 @@ class Localizer:
         try:
             return self._map_pose(out, est, tracked)
         finally:
-            out.cloud = out.scan = out.model_estimate = out.neighbours = None
+            out.cloud = out.scan = out.model_estimate = out.neighbours = out.codes = None
             out.timings["verify"] = time.perf_counter() - t0
 
     def _map_pose(self, out: Result, est, tracked) -> Result:
@@ -518,7 +569,7 @@ class Localizer:
         flags = () if in_bounds else ("out_of_bounds",)
         scale = self.params.flag_covariance_scale if flags else 1.0
         cov6 = covariance6(cov_b * scale, self.params.unknown_variance)
-        out.features = None
+        out.features = out.codes = None
         out.kind, out.reason, out.estimate = POSE, None, reg_est
         out.pose, out.cov3, out.covariance, out.flags = pose, cov_b, cov6, flags
         out.verified, out.inlier_ratio = True, float(chosen.inlier_ratio)
@@ -551,7 +602,7 @@ class Localizer:
     def _from_model(self, out: Result, est) -> Result:
         """The model's estimate -> POSE (base frame, flags, covariance) or REJECTED."""
         p = self.params
-        out.features = None
+        out.features = out.codes = None
         if est is None:
             out.kind, out.reason, out.detail = REJECTED, ESTIMATOR_ERROR, "the model did not run"
             return out
@@ -595,7 +646,9 @@ class Localizer:
         pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-1.5, 3.0, 20000)], 1)
         t0 = time.perf_counter()
         for _ in range(repeats):
-            f = self.estimator.encode(pts.astype(np.float32))
-            self.estimator.localize(torch.stack([f] * self.tuple_size), num_samples=self.params.num_samples,
-                                    steps=self.steps, seed=0)
+            code = self.encode_batch([pts.astype(np.float32)])[0]
+            fake = Result(index=0, stamp_ns=0, kind=READY, codes=(code,) * self.tuple_size,
+                          features=torch.stack([code.feature] * self.tuple_size),
+                          num_samples=self.params.num_samples)
+            self.estimates([fake])
         return time.perf_counter() - t0

@@ -34,6 +34,9 @@ __all__ = [
 
 QOS_CHOICES = ("sensor_data", "reliable")
 PRECISION_CHOICES = ("float32", "bfloat16")
+#: where the model's own pose comes from (no map): the paper's denoiser guided by the feature database,
+#: or the database lookup alone (the consensus of the scan's nearest entries)
+MODEL_POSE_CHOICES = ("denoiser", "lookup")
 
 
 class ParamError(ValueError):
@@ -49,6 +52,9 @@ class LocalizerParams:
     map_frame: frame_id of the published pose. base_frame: the frame whose pose is published
     (documentation of ``base_to_sensor``; it appears in the log and diagnostics).
     steps: DDIM steps K. num_samples: pose samples S per scan (covariance and confidence).
+    model_pose: the model's own pose: "denoiser" (the paper's diffusion model, guided by the feature
+    database) or "lookup" (the database alone: the consensus of the scan's 8 nearest entries, no
+    denoiser). query_turns: 1 or 4 exact 90-degree turns of each scan looked up in the database.
     tuple_spacing: seconds between the tuple's frames (0.2 s = 2 frames at 10 Hz, 4 at 20 Hz).
     tuple_spacing_frames: 0 = tuples by stamp (tuple_spacing); N >= 1 = by frame index instead,
     frames i - 2N, i - N, i (the training tuples; exact only, no stand-ins).
@@ -106,6 +112,8 @@ class LocalizerParams:
     base_frame: str = "base_link"
     steps: int = 10
     num_samples: int = 8
+    model_pose: str = "denoiser"
+    query_turns: int = 4
     tuple_spacing: float = 0.2
     tuple_spacing_frames: int = 0
     tuple_tolerance: float = 0.05
@@ -196,6 +204,10 @@ class LocalizerParams:
         need(_finite(self.flag_covariance_scale) and self.flag_covariance_scale >= 1,
              "flag_covariance_scale", "must be a finite number >= 1")
         need(self.qos in QOS_CHOICES, "qos", f"must be one of {', '.join(QOS_CHOICES)}")
+        need(self.model_pose in MODEL_POSE_CHOICES, "model_pose",
+             f"must be one of {', '.join(MODEL_POSE_CHOICES)}")
+        need(self.query_turns in (1, 4) and not isinstance(self.query_turns, bool), "query_turns",
+             "must be 1 or 4")
         need(self.precision in PRECISION_CHOICES, "precision",
              f"must be one of {', '.join(PRECISION_CHOICES)}")
         need(isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")
@@ -228,7 +240,8 @@ def _finite(v) -> bool:
 
 
 #: Parameters that cannot change while the node runs (the model, device, topics and QoS are set up once).
-READ_ONLY = frozenset({"checkpoint", "map", "input_topic", "output_topic", "device", "threads", "precision",
+READ_ONLY = frozenset({"checkpoint", "map", "query_turns",
+                       "input_topic", "output_topic", "device", "threads", "precision",
                        "qos", "initialpose_topic", "warmup", "pipelined", "diagnostics_period", "log_period"})
 
 #: One-line descriptions (ROS parameter descriptors, `ros2 param describe`).
@@ -240,6 +253,8 @@ DESCRIPTIONS = {
     "base_frame": "frame whose pose is published (base_to_sensor is relative to it)",
     "steps": "DDIM denoising steps per sample (>= 1)",
     "num_samples": "pose samples per scan for pose, covariance and confidence (>= 1)",
+    "model_pose": "the model's own pose: denoiser (diffusion, database-guided) or lookup (database alone)",
+    "query_turns": "exact 90-degree turns of each scan looked up in the feature database (1 or 4)",
     "tuple_spacing": "seconds between the 3 frames of a tuple",
     "tuple_spacing_frames": "0 = tuples by stamp (tuple_spacing); N = by frame index i-2N, i-N, i",
     "tuple_tolerance": "largest stamp offset of a cached scan from a wanted tuple stamp, s",
@@ -280,7 +295,8 @@ DESCRIPTIONS = {
 
 #: The parameters that change what a scan's pose is (the offline tools take these from the file and
 #: as flags; topics, QoS, diagnostics and the relocalize service are the node's alone).
-OFFLINE_PARAMS = ("checkpoint", "map_frame", "steps", "num_samples", "tuple_spacing", "tuple_spacing_frames",
+OFFLINE_PARAMS = ("checkpoint", "map_frame", "steps", "num_samples", "model_pose", "query_turns",
+                  "tuple_spacing", "tuple_spacing_frames",
                   "tuple_tolerance", "tuple_fallback_tolerance", "device", "threads", "precision", "seed",
                   "min_points", "max_points", "base_to_sensor", "confidence_threshold",
                   "flag_covariance_scale", "unknown_variance", "map", "hypothesis_steps", "tracking",

@@ -675,9 +675,12 @@ def test_sample_bag_round_trip(tmp_path, sample_checkpoint, capsys):
     est = Estimator.from_checkpoint(sample_checkpoint)
     loc = Localizer(est, LocalizerParams(seed=3))
     some = list(localize_frames(loc, frames[:14], BatchOptions(batch_size=4)))
-    feats = est.encode_batch([f.points for f in frames[:14]])
+    codes = est.code_batch([f.points for f in frames[:14]])  # features + database neighbours
+    feats = torch.stack([c.feature for c in codes])
     for r in some[4:]:
-        ref = est.localize(feats[list(r.tuple)], num_samples=8, steps=10, seed=3)
+        guide = est.guide_of([[codes[i] for i in r.tuple]])
+        ref = est.localize(feats[list(r.tuple)], num_samples=8, steps=10, seed=3,
+                           neighbours=tuple(g[0] for g in guide))
         assert (r.estimate.x, r.estimate.y, r.estimate.yaw) == pytest.approx((ref.x, ref.y, ref.yaw), 1e-4)
         np.testing.assert_allclose(r.estimate.samples, ref.samples, atol=1e-4)
 

@@ -190,14 +190,14 @@ def test_skip_to_newest_never_queues_and_never_encodes_skipped_scans(running, cl
                                         QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
     graph.spin_until(lambda: burst.get_subscription_count() > 0, 10.0)
     calls = []
-    original = est.encode
+    original = est.code_batch
 
-    def counting(points):  # 20 ms a scan: slower than the 100 Hz input even for the pipelined node,
-        calls.append(len(points))  # whose encoder stage is what takes scans from the input queue
+    def counting(points_list):  # 20 ms a scan: slower than the 100 Hz input even for the pipelined node,
+        calls.append(len(points_list))  # whose encoder stage is what takes scans from the input queue
         time.sleep(0.02)
-        return original(points)
+        return original(points_list)
 
-    est.encode = counting
+    est.code_batch = counting
     try:
         before = node.stats()
         base = T0 + 200 * 10**9
@@ -210,14 +210,14 @@ def test_skip_to_newest_never_queues_and_never_encodes_skipped_scans(running, cl
                          + before["skipped"], 30.0)
         after = node.stats()
     finally:
-        est.encode = original
+        est.code_batch = original
         graph.node.destroy_publisher(burst)
     arrived = after["frames_in"] - before["frames_in"]
     processed = after["processed"] - before["processed"]
     skipped = after["skipped"] - before["skipped"]
     assert arrived == 15
     assert processed + skipped == arrived and skipped >= 1
-    assert len(calls) == processed  # each processed scan encoded once, skipped ones never
+    assert sum(calls) == processed  # each processed scan encoded once, skipped ones never
 
 
 def test_pipelined_encoder_waits_for_a_slow_denoiser_and_skips_input_instead(running, poses):

@@ -172,16 +172,23 @@ class BEVDiffLoc(nn.Module):
     def guidance(self, features: torch.Tensor, neighbours: tuple[torch.Tensor, torch.Tensor] | None = None
                  ) -> Guidance | None:
         """The denoiser's guidance for a batch of tuples' features (B, T, D) (None when unguided).
-        neighbours: the frames' (similarities, indices) (B, T, >= guide_k) when already looked up
-        (a frame in several tuples is looked up once); else :meth:`retrieve` finds them."""
+        neighbours: the frames' neighbours when already looked up (a frame in several tuples is
+        looked up once): (similarities (B, T, >= guide_k), pose codes (B, T, >= guide_k, P)), best
+        first; else :meth:`retrieve` finds them."""
         if not self.guided:
             return None
         g = Guidance()
         if self.config.guide_k:
             k = self.config.guide_k
-            sims, idx = self.retrieve(features) if neighbours is None else neighbours
-            g.sims, idx = sims[..., :k], idx[..., :k]
-            g.codes = self.db_codes[idx]
+            if neighbours is None:
+                g.sims, idx = self.retrieve(features)
+                g.codes = self.db_codes[idx]
+            else:
+                sims, codes = neighbours
+                if sims.shape[-1] < k:
+                    raise ValueError(f"guidance needs {k} neighbours a frame, got {sims.shape[-1]}")
+                g.sims = sims[..., :k].to(features.device, torch.float32)
+                g.codes = codes[..., :k, :].to(features.device, torch.float32)
         if self.config.guide_cells or self.config.guide_headings:
             g.probs = self.class_probs(features)
         return g
