@@ -49,11 +49,13 @@ class FrameCode:
     """One scan as the model sees it, computed once and kept in the tuple buffer: its feature F_P
     (D,), and, when the model has a feature database, its ``neighbours`` nearest entries over the
     scan's exact 90° turns (``FeatureDatabase.turned_neighbours``): their poses (K, 3) in the map
-    frame with the turn added, and similarities (K,), best first."""
+    frame with the turn added, and similarities (K,), best first; ``turns`` the features of those
+    turns (R, D), turn r = the image turned r x 90° (row 0 is ``feature``)."""
 
     feature: torch.Tensor
     poses: np.ndarray | None = None
     sims: np.ndarray | None = None
+    turns: torch.Tensor | None = None
 
 
 @dataclass
@@ -295,7 +297,7 @@ class Estimator:
         if self.database is None:
             return [FrameCode(f[b, 0]) for b in range(len(f))]
         poses, sims = self.database.turned_neighbours(f.cpu(), self.neighbours_k)
-        return [FrameCode(f[b, 0], poses[b], sims[b]) for b in range(len(f))]
+        return [FrameCode(f[b, 0], poses[b], sims[b], f[b]) for b in range(len(f))]
 
     def code(self, points: np.ndarray) -> FrameCode:
         """One scan (N, 3) -> its :class:`FrameCode`."""

@@ -293,7 +293,8 @@ class Localizer:
         t0 = time.perf_counter()
         out.model_estimate = self._localize(out)
         t1 = time.perf_counter()
-        out.neighbours = self._neighbours(out.features[-1], out.cloud, self.verifier.config)
+        out.neighbours = self._neighbours(out.features[-1], out.cloud, self.verifier.config,
+                                          self._turns_of(out))
         out.timings.update(localize=t1 - t0, neighbours=time.perf_counter() - t1)
 
     def encode_batch(self, points_list) -> list:
@@ -521,7 +522,7 @@ class Localizer:
             scan = out.scan
             neighbours = out.neighbours
             if neighbours is None:
-                neighbours = self._neighbours(feature, out.cloud, cfg)
+                neighbours = self._neighbours(feature, out.cloud, cfg, self._turns_of(out))
             hyps = hypotheses_of(est, neighbours, cfg)
             limit = None
             if tracked is not None and tracked.verified and not self._force_global:  # the model check
@@ -576,18 +577,27 @@ class Localizer:
         out.mode, out.source = mode, chosen.source
         return out
 
-    def _neighbours(self, feature, points, cfg) -> np.ndarray | None:
+    @staticmethod
+    def _turns_of(out: Result):
+        """The newest scan's turn features from its frame code, or None."""
+        return getattr(out.codes[-1], "turns", None) if out.codes else None
+
+    def _neighbours(self, feature, points, cfg, turns=None) -> np.ndarray | None:
         """Database neighbours of the newest scan as sensor poses (K, 3): the ``cfg.neighbours`` nearest
         to its feature, then, for each exact 90-degree turn k = 1..3 of its BEV image (``cfg.turn_neighbours``
         > 0), the nearest entries of the turned image's feature with k * 90 degrees added to their yaw: a
-        heading that no training view had is then found from the views of the same place at another one."""
+        heading that no training view had is then found from the views of the same place at another one.
+        ``turns``: the scan's turn features (R, D) when its frame code holds them (no second encoding)."""
         db = self._database
         if db is None or feature is None or not cfg.neighbours:
             return None
         poses = [db.neighbours(feature, cfg.neighbours)[0]]
-        if cfg.turn_neighbours and points is not None and hasattr(self.estimator, "encode_images"):
+        turned = turns[1:4] if turns is not None and len(turns) == 4 else None
+        if turned is None and cfg.turn_neighbours and points is not None and \
+                hasattr(self.estimator, "encode_images"):
             image = self.estimator.bev(points)
             turned = self.estimator.encode_images(np.stack([np.rot90(image, k).copy() for k in (1, 2, 3)]))
+        if cfg.turn_neighbours and turned is not None:
             idx = db.query(turned, cfg.turn_neighbours)[1].numpy()
             for k in (1, 2, 3):
                 p = db.poses[idx[k - 1]].copy()

@@ -1,0 +1,175 @@
+"""The model alone (no map) on whole drives: the database lookup against the denoiser on top of it,
+DDIM steps x samples, accuracy and time per scan.
+
+Every scan with ground truth is coded once (``Estimator.code_batch``: F_P and the scan's nearest
+feature-database entries over its exact 90° turns, as the node does); tuples are frames (i - 2s,
+i - s, i) by index (``--spacing``, 2 = the node's 0.2 s at 10 Hz). Then, on the same codes:
+
+* **lookup**: the consensus of each scan's 8 nearest entries (``model_pose: lookup``);
+* **denoiser, steps x samples**: the guided diffusion model on the tuples (``model_pose: denoiser``);
+* **hypotheses**: whether any of the scan's 24 nearest entries over 4 turns is right (2 m / 5°), and
+  whether any of the denoiser's 8 samples (10 steps) is right when none of those entries is: what
+  the samples add to the map verifier's hypotheses beyond the neighbours.
+
+Prints Markdown tables (SR at 2 m / 5°, same / opposite direction with ``--benchmark``, median e_t,
+within 5 m, within 10°, ms per scan on this CPU, one torch thread). From the repository root::
+
+    python -m tools.model_alone data/synth/test_0? --benchmark data/synth/benchmark.json \\
+        --checkpoint runs/small_cnn/model.pt --grid
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["main", "code_drive", "tuples_of", "GRID_STEPS", "GRID_SAMPLES"]
+
+GRID_STEPS = (2, 4, 10)
+GRID_SAMPLES = (1, 4, 8)
+
+
+def code_drive(est, bag, batch: int = 16):
+    """Every scan with ground truth of a bag -> (frame codes, ground truth (F, 3), frame indices (F,),
+    seconds spent coding)."""
+    from bevdiffloc_core.bags import BagReader
+    from bevdiffloc_core.geometry import pose2d_of
+
+    codes, gts, idx, pts = [], [], [], []
+    t = 0.0
+    with BagReader(bag) as reader:
+        for k, frame in enumerate(reader):
+            if frame.pose is None or len(frame.points) == 0:
+                continue
+            pts.append(np.asarray(frame.points, np.float32))
+            gts.append(pose2d_of(np.asarray(frame.pose)))
+            idx.append(k)
+            if len(pts) == batch:
+                t0 = time.perf_counter()
+                codes.extend(est.code_batch(pts))
+                t += time.perf_counter() - t0
+                pts = []
+    if pts:
+        t0 = time.perf_counter()
+        codes.extend(est.code_batch(pts))
+        t += time.perf_counter() - t0
+    return codes, np.array(gts), np.array(idx), t
+
+
+def tuples_of(idx: np.ndarray, spacing: int, size: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (n, size) into ``idx`` of the tuples (i - (size-1) s, ..., i) whose frames all exist, and
+    the row of each tuple's newest frame (n,)."""
+    where = {int(f): r for r, f in enumerate(idx)}
+    rows = []
+    for f in idx:
+        want = [int(f) - k * spacing for k in range(size - 1, -1, -1)]
+        if all(w in where for w in want):
+            rows.append([where[w] for w in want])
+    rows = np.array(rows, np.int64).reshape(-1, size)
+    return rows, rows[:, -1]
+
+
+def _scores(pred, gt, opposite):
+    from bevdiffloc_core.evaluate import pose_errors
+
+    t, y = pose_errors(pred, gt)
+    ok = (t < 2) & (y < 5)
+    same = "-"
+    if opposite is not None:
+        same = f"{100 * ok[~opposite].mean():.1f} / {100 * ok[opposite].mean():.1f}"
+    return (f"{100 * ok.mean():.1f} % | {same} | {np.median(t):.2f} m | {100 * np.mean(t < 5):.1f} % | "
+            f"{100 * np.mean(y < 10):.1f} %")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="model_alone", description=__doc__.split("\n")[0])
+    p.add_argument("bags", nargs="+", type=Path, help="test bags")
+    p.add_argument("--checkpoint", default="", help="model ('' = the shipped one)")
+    p.add_argument("--benchmark", type=Path, default=None, help="benchmark.json: split same / opposite")
+    p.add_argument("--spacing", type=int, default=2, help="tuple spacing in frames (default 2)")
+    p.add_argument("--grid", action="store_true", help="DDIM steps {2, 4, 10} x samples {1, 4, 8}")
+    p.add_argument("--batch", type=int, default=32, help="tuples per denoiser call (default 32)")
+    args = p.parse_args(argv)
+    from bevdiffloc_core.estimator import Estimator
+    from bevdiffloc_core.params import checkpoint_path
+
+    torch.set_num_threads(1)
+    est = Estimator.from_checkpoint(checkpoint_path(args.checkpoint), threads=1, thread_policy="fixed")
+    if est.database is None:
+        print(f"model_alone: {checkpoint_path(args.checkpoint)} has no feature database", file=sys.stderr)
+        return 2
+    flags = None
+    if args.benchmark:
+        from tools.direction_split import protocol_flags
+
+        flags = protocol_flags(args.benchmark)
+    codes, gts, opp, tups, newest, t_code = [], [], [], [], [], 0.0
+    for bag in args.bags:
+        c, g, idx, t = code_drive(est, bag)
+        rows, last = tuples_of(idx, args.spacing, est.config.tuple_size)
+        base = len(codes)
+        codes += c
+        tups.append(rows + base)
+        newest.append(last + base)
+        gts.append(g)
+        opp.append(flags[bag.name][idx] if flags is not None else np.zeros(len(idx), bool))
+        t_code += t
+    gts, opp = np.concatenate(gts), np.concatenate(opp)
+    tups, newest = np.concatenate(tups), np.concatenate(newest)
+    gt_t, opp_t = gts[newest], (opp[newest] if flags is not None else None)
+    n = len(newest)
+    print(f"{n} tuples of {', '.join(b.name for b in args.bags)}; database {est.database}; "
+          f"host {platform.processor() or platform.machine()}, one torch thread")
+    print(f"coding (BEV, encoder at {est.query_turns} turns, database query): "
+          f"{1000 * t_code / len(codes):.1f} ms a scan\n")
+    head = ("| model pose | SR (2 m / 5°) | SR same / opposite | median e_t | within 5 m | within 10° | "
+            "ms a scan (+ coding) |")
+    print(head + "\n|---|" + "---:|" * (head.count("|") - 2))
+    t0 = time.perf_counter()
+    look = np.array([est.lookup(codes[i]).pose for i in newest])
+    ms = 1000 * (time.perf_counter() - t0) / n
+    print(f"| lookup (consensus of 8) | {_scores(look, gt_t, opp_t)} | {ms:.1f} |", flush=True)
+    top1 = np.array([codes[i].poses[0] for i in newest])
+    print(f"| lookup, top-1 entry | {_scores(top1, gt_t, opp_t)} | - |", flush=True)
+    grid = [(s, m) for s in GRID_STEPS for m in GRID_SAMPLES] if args.grid else [(10, 8)]
+    samples_right = None
+    for steps, samples in grid:
+        poses, right = [], []
+        t0 = time.perf_counter()
+        for a in range(0, n, args.batch):
+            chunk = tups[a:a + args.batch]
+            feats = torch.stack([torch.stack([codes[i].feature for i in t]) for t in chunk])
+            guide = est.guide_of([[codes[i] for i in t] for t in chunk])
+            for e in est.localize_batch(feats, num_samples=samples, steps=steps, seed=0, neighbours=guide):
+                poses.append(e.pose)
+                right.append(e.samples)
+        ms = 1000 * (time.perf_counter() - t0) / n
+        poses = np.array(poses)
+        print(f"| denoiser, {steps} steps x {samples} samples | {_scores(poses, gt_t, opp_t)} | {ms:.1f} |",
+              flush=True)
+        if (steps, samples) == (10, 8):
+            samples_right = right
+    if samples_right is not None:
+        from bevdiffloc_core.evaluate import pose_errors
+
+        def any_right(cands, gt):
+            t, y = pose_errors(cands, np.repeat(gt[None], len(cands), 0))
+            return bool(np.any((t < 2) & (y < 5)))
+
+        nb = np.array([any_right(est.database.turned_neighbours(codes[i].turns[None], 24)[0][0], gts[i])
+                       for i in newest])
+        smp = np.array([any_right(s, gts[i]) for s, i in zip(samples_right, newest, strict=True)])
+        print(f"\nhypotheses: a right entry among the neighbours in {100 * nb.mean():.1f} % of scans; a "
+              f"right sample (10 steps x 8) in {100 * smp.mean():.1f} %; a right sample where no neighbour "
+              f"is right in {100 * (smp & ~nb).mean():.1f} % ({int((smp & ~nb).sum())} of {n})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
