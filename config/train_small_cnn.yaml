@@ -58,7 +58,7 @@ encoder:
   checkpoint_every: 100
   seed: 0
 database:
-  copies: 0               # augmented encodings of each real frame
+  copies: 15              # augmented encodings of each real frame (REFERENCE §12b: 16 in all)
   views: [0, 1, 2]        # every view of the encoder split's bank tuples
   standardise: false
 denoiser:

@@ -119,3 +119,87 @@ def test_lookup_ablation_tool_scores_every_variant(tmp_path, capsys):
     assert [r for r in rows if r.startswith("| real + bank")][0].split(" | ")[2:4] == ["100.0 %", "0.00 m"]
     assert lookup_ablation.main(argv) == 0  # the training views' encodings are reused
     assert "the training views in 0 s" in capsys.readouterr().out
+
+
+def _guided_estimator(tmp_path, query_turns=4):
+    """A tiny guided model whose database holds 6 training scans of a wall scene, as an Estimator, and
+    the scans with their poses."""
+    from scenes import wall_scene
+
+    from bevdiffloc_core.bev import BEVConfig
+    from bevdiffloc_core.checkpoint import load_checkpoint, save_checkpoint
+    from bevdiffloc_core.estimator import Estimator
+    from bevdiffloc_core.geometry import se3_from_pose2d
+    from bevdiffloc_core.model import BEVDiffLoc, ModelConfig, PoseCodec
+    from bevdiffloc_core.train.staged.features import encode_views
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(bev=BEVConfig(half_size=12.8, resolution=0.8, leaf=0.8, saturation=5), num_rotations=1,
+                      cnn_stem=4, cnn_widths=(4, 8), cnn_blocks=(1, 1), pooling="mean", den_dim=16,
+                      den_layers=1,
+                      den_heads=2, den_ff=32, den_time_dim=8, guide_k=2, name="tiny")
+    model = BEVDiffLoc(cfg).eval()
+    world = wall_scene(0, walls=25, extent=30, half_length=3, points=300, height=5)
+    poses = np.array([[2.0 * k - 5, 0.5 * k, 0.3 * k] for k in range(6)])
+    scans = []
+    for x, y, yaw in poses:
+        T = se3_from_pose2d(x, y, yaw, 1.0)
+        p = (world - T[:3, 3]) @ T[:3, :3]
+        scans.append(p[np.abs(p[:, :2]).max(1) < 12].astype(np.float32))
+    images = np.stack([cfg.bev.image(s) for s in scans])
+    codec = PoseCodec([0.0, 0.0], [5.0, 5.0])
+    model.set_database(FeatureDatabase(encode_views(model, lambda ks: images[ks], 6, progress=False), poses,
+                                       np.column_stack([np.zeros(6, int), np.arange(6)])), codec)
+    path = save_checkpoint(tmp_path / "g.pt", model, pose_stats=codec, map_info={})
+    m, meta = load_checkpoint(path)
+    return Estimator(m, meta, threads=1, thread_policy="fixed", query_turns=query_turns), scans, poses
+
+
+def test_lookup_pose_of_a_training_scan_is_its_own_and_turns_find_a_turned_scan(tmp_path):
+    est, scans, poses = _guided_estimator(tmp_path)
+    codes = est.code_batch(scans)
+    assert codes[0].poses.shape == (6, 3) and codes[0].turns.shape[0] == 4  # K = 8, clipped to the 6 entries
+    for code, p in zip(codes, poses, strict=True):
+        assert code.sims[0] > 0.99
+        np.testing.assert_allclose(code.poses[0], p, atol=1e-6)  # the scan itself, first
+    # a scan turned by -90 degrees about z: its turn 1 is the training scan, found with the yaw turned
+    c, s = 0.0, -1.0
+    turned = scans[2] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32).T
+    code = est.code(turned)
+    assert code.sims[0] > 0.99
+    np.testing.assert_allclose(code.poses[0, :2], poses[2, :2], atol=1e-6)
+    assert abs(math.remainder(code.poses[0, 2] - (poses[2, 2] + math.pi / 2), 2 * math.pi)) < 1e-6
+    e = est.lookup(code)
+    assert e.samples.shape == (6, 3) and 0 < e.confidence <= 1
+    assert np.all(np.linalg.eigvalsh(e.covariance) > 0)
+    with pytest.raises(ValueError, match="query_turns"):
+        type(est)(est.model, est.meta, query_turns=2)
+
+
+def test_the_localizer_looks_each_scan_up_once_and_poses_by_lookup_or_denoiser(tmp_path):
+    from bevdiffloc_core.bags import Frame
+    from bevdiffloc_core.localizer import Localizer
+    from bevdiffloc_core.params import LocalizerParams
+
+    est, scans, poses = _guided_estimator(tmp_path)
+    calls = []
+    query = est.database.query
+    est.database.query = lambda f, k, *a, **kw: (calls.append(tuple(f.shape)), query(f, k, *a, **kw))[1]
+    frames = [Frame(stamp_ns=10**9 + k * 10**8, points=scans[k % 6], pose=None, frame_id="lidar", index=k)
+              for k in range(12)]
+    look = Localizer(est, LocalizerParams(model_pose="lookup", tuple_spacing_frames=1, map="none"))
+    res = [look.feed(f) for f in frames]
+    assert len(calls) == 12  # one query per scan (its 4 turns at once), none per tuple
+    for r, f in zip(res[2:], frames[2:], strict=True):
+        assert r.ok and r.estimate.x == pytest.approx(est.lookup(est.code(f.points)).x)
+    calls.clear()
+    den = Localizer(est, LocalizerParams(model_pose="denoiser", tuple_spacing_frames=1, map="none", steps=3,
+                                         num_samples=4))
+    out = [den.feed(f) for f in frames]
+    assert len(calls) == 12 and all(r.ok for r in out[2:])
+    # the denoiser was guided by the neighbours kept with each frame: the same tuple, looked up anew,
+    # gives the same pose
+    codes = [est.code(f.points) for f in frames[9:12]]
+    ref = est.localize(torch.stack([c.feature for c in codes]), num_samples=4, steps=3, seed=0,
+                       neighbours=tuple(g[0] for g in est.guide_of([codes])))
+    assert out[11].estimate.x == pytest.approx(ref.x) and out[11].estimate.yaw == pytest.approx(ref.yaw)

@@ -20,7 +20,8 @@ manifest. From the repository root::
     python -m tools.lookup_ablation data/synth/test_0? --config config/train_small_cnn.yaml \\
         --checkpoint runs/small_cnn/model.pt --every 5 --benchmark data/synth/benchmark.json
 
-The encodings of the training views are cached in ``--cache`` (one folder per checkpoint).
+The encodings of the training views are cached in ``--cache`` (one folder per checkpoint; a staged
+run folder reuses the run's ``features_*.pt``).
 """
 
 from __future__ import annotations
@@ -111,7 +112,9 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", default="", help="model ('' = the shipped one)")
     p.add_argument("--every", type=int, default=5, help="every N-th scan (default 5)")
     p.add_argument("--benchmark", type=Path, default=None, help="benchmark.json: split same / opposite")
-    p.add_argument("--cache", type=Path, default=Path("out/lookup_ablation"), help="feature cache folder")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="folder of the training views' encodings (default out/lookup_ablation/<checkpoint>-"
+                        "<hash>); a staged run folder reuses the run's own (same encoder)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     import yaml
@@ -126,7 +129,8 @@ def main(argv=None) -> int:
     cfg = load_staged_config(yaml.safe_load(args.config.read_text()))
     cfg.progress = not args.no_progress
     tag = hashlib.sha1(ckpt.read_bytes()).hexdigest()[:12]
-    full, build_s = training_database(model, cfg, args.cache / f"{ckpt.stem}-{tag}")
+    cache = args.cache or Path("out/lookup_ablation") / f"{ckpt.stem}-{tag}"
+    full, build_s = training_database(model, cfg, cache)
     t0 = time.perf_counter()
     feats, gts, idx = encode_scans(model, args.bags, args.every)
     per_scan = (time.perf_counter() - t0) / max(1, len(gts))
@@ -162,7 +166,7 @@ def main(argv=None) -> int:
             line += f" {same:.1f} / {opp:.1f} % |"
         print(line + f" <!-- {ms:.1f} ms a scan -->", flush=True)
     print(f"\nencoding: {1000 * per_scan:.1f} ms a scan (4 turns); the training views in {build_s:.0f} s "
-          f"(0 when cached in {args.cache})")
+          f"(0 when cached in {cache})")
     return 0
 
 
