@@ -95,6 +95,7 @@ def main(argv=None) -> int:
     p.add_argument("--spacing", type=int, default=2, help="tuple spacing in frames (default 2)")
     p.add_argument("--grid", action="store_true", help="DDIM steps {2, 4, 10} x samples {1, 4, 8}")
     p.add_argument("--batch", type=int, default=32, help="tuples per denoiser call (default 32)")
+    p.add_argument("--every", type=int, default=1, help="score every N-th tuple (default 1: all)")
     args = p.parse_args(argv)
     from bevdiffloc_core.estimator import Estimator
     from bevdiffloc_core.params import checkpoint_path
@@ -113,6 +114,7 @@ def main(argv=None) -> int:
     for bag in args.bags:
         c, g, idx, t = code_drive(est, bag)
         rows, last = tuples_of(idx, args.spacing, est.config.tuple_size)
+        rows, last = rows[::args.every], last[::args.every]
         base = len(codes)
         codes += c
         tups.append(rows + base)
