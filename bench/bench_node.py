@@ -123,11 +123,12 @@ def _run_case(preset: str, precision: str, threads: int, ckpt: Path, clouds, arg
     params = [f"checkpoint:={ckpt}", f"threads:={threads}", f"precision:={precision}",
               f"pipelined:={'true' if pipelined else 'false'}",
               "diagnostics_period:=0.1", "confidence_threshold:=0.0", "log_period:=1000.0",
-              f"map:={map_ or chr(34) * 2}", f"tracking:={'true' if tracking else 'false'}"]
+              f"map:={map_ or chr(34) * 2}", f"tracking:={'true' if tracking else 'false'}",
+              *args.param]
     loc = start_process(cmd + ["--ros-args"] + sum((["-p", p] for p in params), []), env=ros_env(domain),
                         log_path=log)
     result = {"preset": preset, "precision": precision, "threads": threads, "pipelined": pipelined,
-              "map": map_ or "(checkpoint's)", "tracking": tracking}
+              "map": map_ or "(checkpoint's)", "tracking": tracking, "params": " ".join(args.param) or "-"}
     try:
         if not feeder.spin_until(lambda: loc.poll() is not None or (
                 feeder.pub.get_subscription_count() > 0 and feeder.node.count_publishers("/pose") > 0), 180):
@@ -226,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="the node's map parameter(s): '' = the checkpoint's map, none = the model alone")
     p.add_argument("--tracking", nargs="+", default=["true"], choices=["true", "false"],
                    help="the node's tracking parameter(s), with a map")
+    p.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                   help="another node parameter for every case, e.g. --param model_pose:=lookup; repeatable")
     args = p.parse_args(argv)
     clouds = _clouds(Path(args.bag), args.frames)
     print(f"bench_node: {len(clouds)} clouds ({np.mean([len(c) for c in clouds]):.0f} points avg), "
@@ -254,8 +257,8 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"{preset}/{precision}/{threads}: {exc}", file=sys.stderr)
                         return 1
                     print(rows[-1], flush=True)
-    keys = ["preset", "precision", "threads", "pipelined", "map", "tracking", "saturated_hz", "saturated_out",
-            "closed_loop_hz", "node_p50_ms", "node_p95_ms", "e2e_p50_ms"] + [
+    keys = ["preset", "precision", "threads", "pipelined", "map", "tracking", "params", "saturated_hz",
+            "saturated_out", "closed_loop_hz", "node_p50_ms", "node_p95_ms", "e2e_p50_ms"] + [
         f"open_{r:g}hz" for r in args.rate]
     print("\n| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
     for r in rows:
