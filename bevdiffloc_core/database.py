@@ -32,6 +32,8 @@ __all__ = ["FeatureDatabase", "KINDS", "consensus"]
 
 #: entry kinds (``FeatureDatabase.kinds`` holds their index)
 KINDS = ("real", "augmented", "bank")
+#: how many more entries than k a query with exclusion ranks before it skips the near-copies
+EXCLUDE_ROOM = 256
 
 
 def consensus(poses: np.ndarray, radius: float = 4.0) -> np.ndarray:
@@ -118,7 +120,9 @@ class FeatureDatabase:
         qid = None
         if query_ids is not None and exclude >= 0:
             qid = torch.as_tensor(np.asarray(query_ids).reshape(-1, 2))
-        extra = min(64, len(self) - k) if qid is not None else 0
+        # room for the skipped near-copies: a frame's augmented copies and its neighbours' (16 each) and
+        # the bank views of nearby anchors can fill the first hundred places
+        extra = min(EXCLUDE_ROOM, len(self) - k) if qid is not None else 0
         db_ids = torch.as_tensor(self.ids) if qid is not None else None
         sims = [torch.empty((0, k))]
         idx = [torch.empty((0, k), dtype=torch.long)]
