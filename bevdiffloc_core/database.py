@@ -51,28 +51,48 @@ class FeatureDatabase:
 
     features (N, D): raw F_P (any norm); poses (N, 3) x, y, yaw in the map frame; ids (N, 2) the
     (training sequence, frame) each entry comes from (a bank view: its anchor frame; -1 unknown);
-    kinds (N,) indices into :data:`KINDS`; standardise: z-score each dimension over the database
-    before the cosine (``mean`` / ``std`` given, or computed from ``features``). unit_keys: the
-    features are already the keys (transformed and unit-norm, as :meth:`state` stores them).
+    kinds (N,) indices into :data:`KINDS`.
+
+    The comparison (:meth:`transform`): optionally z-score each dimension over the database
+    (``standardise``), optionally project onto the ``dims`` principal axes of the database (``dims``
+    > 0: a smaller key, so a query reads less memory), then the cosine. The statistics (``mean``,
+    ``std``, ``centre``, ``basis``) are computed from ``features`` unless given. unit_keys: the
+    features are already the keys (transformed and unit-norm, as :meth:`state` stores them); the
+    statistics must then be given.
     """
 
     def __init__(self, features: torch.Tensor, poses: np.ndarray, ids: np.ndarray | None = None,
-                 kinds: np.ndarray | None = None, *, standardise: bool = False,
+                 kinds: np.ndarray | None = None, *, standardise: bool = False, dims: int = 0,
                  mean: torch.Tensor | None = None, std: torch.Tensor | None = None,
+                 centre: torch.Tensor | None = None, basis: torch.Tensor | None = None,
                  unit_keys: bool = False) -> None:
         f = torch.as_tensor(features).float()
         if f.dim() != 2 or len(f) == 0:
             raise ValueError(f"a feature database needs features (N, D) with N >= 1, got {tuple(f.shape)}")
-        n, d = f.shape
+        n = len(f)
         self.poses = np.asarray(poses, dtype=np.float64).reshape(n, 3)
         self.ids = (np.full((n, 2), -1, np.int64) if ids is None else np.asarray(ids, np.int64).reshape(n, 2))
         self.kinds = np.zeros(n, np.uint8) if kinds is None else np.asarray(kinds, np.uint8).reshape(n)
         self.standardise = bool(standardise)
-        if self.standardise and not unit_keys:
-            mean = f.mean(0) if mean is None else torch.as_tensor(mean).float()
-            std = f.std(0).clamp_min(1e-6) if std is None else torch.as_tensor(std).float()
-        self.mean = None if not self.standardise else torch.as_tensor(mean).float().reshape(d)
-        self.std = None if not self.standardise else torch.as_tensor(std).float().reshape(d)
+        self.mean, self.std, self.centre, self.basis = (None if v is None else torch.as_tensor(v).float()
+                                                        for v in (mean, std, centre, basis))
+        if not unit_keys:
+            z = f
+            if self.standardise:
+                if self.mean is None:
+                    self.mean, self.std = f.mean(0), f.std(0).clamp_min(1e-6)
+                z = (f - self.mean) / self.std
+            if dims and self.basis is None:
+                if not 0 < dims < f.shape[1]:
+                    raise ValueError(f"dims must be in (0, {f.shape[1]}), got {dims}")
+                self.centre = z.mean(0)
+                # principal axes of the (standardised) features: the top right singular vectors
+                _, _, v = torch.linalg.svd(z[:: max(1, n // 50000)] - self.centre, full_matrices=False)
+                self.basis = v[:dims].T.contiguous()
+        if self.standardise and (self.mean is None or self.std is None):
+            raise ValueError("a standardised database needs its mean and std")
+        self.feature_dim = int(self.mean.shape[0]) if self.mean is not None else (
+            int(self.basis.shape[0]) if self.basis is not None else int(f.shape[1]))
         self.keys = f if unit_keys else self.transform(f)
         self._codes: tuple | None = None
 
@@ -82,7 +102,12 @@ class FeatureDatabase:
 
     @property
     def dim(self) -> int:
-        """D, the feature width."""
+        """D, the width of the features it compares (F_P)."""
+        return self.feature_dim
+
+    @property
+    def key_dim(self) -> int:
+        """The width of the stored keys (``dims`` when projected, else D)."""
         return int(self.keys.shape[1])
 
     def counts(self) -> dict[str, int]:
@@ -91,7 +116,8 @@ class FeatureDatabase:
 
     def __repr__(self) -> str:
         kinds = ", ".join(f"{v} {k}" for k, v in self.counts().items() if v)
-        return f"FeatureDatabase({len(self)} entries: {kinds}; D {self.dim}, standardised {self.standardise})"
+        return (f"FeatureDatabase({len(self)} entries: {kinds}; D {self.dim}, keys {self.key_dim}, "
+                f"standardised {self.standardise})")
 
     # ---- queries ---------------------------------------------------------------------------------
     def transform(self, features: torch.Tensor) -> torch.Tensor:
@@ -100,6 +126,8 @@ class FeatureDatabase:
         f = torch.as_tensor(features).float()
         if self.standardise:
             f = (f - self.mean) / self.std
+        if self.basis is not None:
+            f = (f - self.centre) @ self.basis
         return F.normalize(f, dim=-1)
 
     def query(self, features: torch.Tensor, k: int, query_ids: np.ndarray | None = None, exclude: int = -1,
@@ -179,28 +207,27 @@ class FeatureDatabase:
         return self._codes[1]
 
     # ---- building and storage -------------------------------------------------------------------
-    def concat(self, *others: FeatureDatabase) -> FeatureDatabase:
-        """This database with the entries of ``others`` added (same width; the keys are re-standardised
-        over the union when this one is standardised)."""
-        parts = (self, *others)
-        if any(o.dim != self.dim for o in others):
-            raise ValueError("databases of different feature widths cannot be joined")
-        raw = [p.raw_features() for p in parts]
-        return FeatureDatabase(torch.cat(raw), np.concatenate([p.poses for p in parts]),
-                               np.concatenate([p.ids for p in parts]),
-                               np.concatenate([p.kinds for p in parts]),
-                               standardise=self.standardise)
+    def extend(self, features: torch.Tensor, poses: np.ndarray, ids: np.ndarray | None = None,
+               kinds: np.ndarray | None = None) -> FeatureDatabase:
+        """This database with more entries (e.g. a new drive's frames), compared the same way (this
+        database's statistics; nothing is refitted, no new model configuration)."""
+        f = torch.as_tensor(features).float()
+        if f.dim() != 2 or f.shape[1] != self.dim:
+            raise ValueError(f"features of width {f.shape[-1]} cannot join a database of width {self.dim}")
+        n = len(f)
+        ids = np.full((n, 2), -1, np.int64) if ids is None else np.asarray(ids, np.int64).reshape(n, 2)
+        kinds = np.zeros(n, np.uint8) if kinds is None else np.asarray(kinds, np.uint8).reshape(n)
+        return self._like(torch.cat([self.keys, self.transform(f)]), np.concatenate([self.poses, poses]),
+                          np.concatenate([self.ids, ids]), np.concatenate([self.kinds, kinds]))
 
-    def raw_features(self) -> torch.Tensor:
-        """The features as compared before normalisation (the unit keys, de-standardised when
-        standardised: equal to the input features up to their norm)."""
-        return self.keys * self.std + self.mean if self.standardise else self.keys
+    def _like(self, keys, poses, ids, kinds) -> FeatureDatabase:
+        return FeatureDatabase(keys, poses, ids, kinds, standardise=self.standardise, mean=self.mean,
+                               std=self.std, centre=self.centre, basis=self.basis, unit_keys=True)
 
     def subset(self, mask: np.ndarray) -> FeatureDatabase:
         """The entries where ``mask`` (N,) is true (keys as they are, no re-standardisation)."""
         m = np.asarray(mask, bool)
-        return FeatureDatabase(self.keys[torch.as_tensor(m)], self.poses[m], self.ids[m], self.kinds[m],
-                               standardise=self.standardise, mean=self.mean, std=self.std, unit_keys=True)
+        return self._like(self.keys[torch.as_tensor(m)], self.poses[m], self.ids[m], self.kinds[m])
 
     def state(self) -> dict:
         """Plain tensors for a checkpoint (``torch.load(weights_only=True)`` reads them back)."""
@@ -209,8 +236,9 @@ class FeatureDatabase:
              "ids": torch.as_tensor(self.ids, dtype=torch.int32),
              "kinds": torch.as_tensor(self.kinds, dtype=torch.uint8),
              "standardise": self.standardise}
-        if self.standardise:
-            d["mean"], d["std"] = self.mean.clone(), self.std.clone()
+        for name in ("mean", "std", "centre", "basis"):
+            if getattr(self, name) is not None:
+                d[name] = getattr(self, name).clone()
         return d
 
     @classmethod
@@ -222,8 +250,8 @@ class FeatureDatabase:
             poses = d["poses"].double().numpy().reshape(n, 3)
             ids = d["ids"].long().numpy().reshape(n, 2)
             kinds = d["kinds"].numpy().reshape(n)
-            std = bool(d.get("standardise", False))
-            return cls(keys, poses, ids, kinds, standardise=std, mean=d.get("mean"), std=d.get("std"),
+            return cls(keys, poses, ids, kinds, standardise=bool(d.get("standardise", False)),
+                       mean=d.get("mean"), std=d.get("std"), centre=d.get("centre"), basis=d.get("basis"),
                        unit_keys=True)
         except (KeyError, AttributeError, RuntimeError, ValueError, TypeError) as e:
             raise ValueError(f"{where} is not a feature database ({type(e).__name__}: {e}); "

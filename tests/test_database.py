@@ -58,10 +58,29 @@ def test_state_round_trip_keeps_the_lookup(standardise):
     assert torch.equal(i1[:, 0], i0[:, 0])  # int8 keys: the similarities move by rounding only
     torch.testing.assert_close(s1, s0, atol=0.02, rtol=0)
     np.testing.assert_array_equal(back.ids, db.ids)
-    more = db.concat(_db(n=5, seed=1)[0])
+    extra, f2 = _db(n=5, seed=1)
+    more = db.extend(f2, extra.poses, extra.ids)  # a new drive: compared exactly as the old entries
     assert len(more) == 45 and more.standardise == standardise
+    assert torch.equal(more.query(f2, 1)[1][:, 0], torch.arange(40, 45))
+    assert torch.equal(more.query(f, 1)[1][:, 0], db.query(f, 1)[1][:, 0])
     with pytest.raises(ValueError, match="rebuild"):
         FeatureDatabase.from_state({"keys": torch.zeros(3, 2)})
+
+
+def test_a_projected_database_keeps_the_nearest_entries_in_fewer_dimensions():
+    rng = np.random.default_rng(0)
+    basis = rng.normal(size=(4, 32))  # features that vary in 4 directions of 32 dimensions
+    f = torch.as_tensor(rng.normal(size=(200, 4)) @ basis + 0.01 * rng.normal(size=(200, 32)),
+                        dtype=torch.float32)
+    poses = np.zeros((200, 3))
+    full = FeatureDatabase(f, poses, standardise=True)
+    small = FeatureDatabase(f, poses, standardise=True, dims=4)
+    assert small.key_dim == 4 and small.dim == 32 and small.keys.shape == (200, 4)
+    assert torch.equal(small.query(f, 1)[1], full.query(f, 1)[1])
+    back = FeatureDatabase.from_state(small.state())
+    assert back.key_dim == 4 and torch.equal(back.query(f, 1)[1][:, 0], torch.arange(200))
+    with pytest.raises(ValueError, match="dims"):
+        FeatureDatabase(f, poses, dims=32)
 
 
 def test_augmented_encodings_carry_labels_that_match_their_images():
@@ -113,7 +132,7 @@ def test_lookup_ablation_tool_scores_every_variant(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "4 scans of seq0" in text and "24 real" in text and "360 augmented" in text
     rows = [line for line in text.splitlines() if line.startswith("| ") and "%" in line]
-    assert len(rows) == len(lookup_ablation.VARIANTS)
+    assert len(rows) == sum(len(v) < 6 or v[5] < 16 for v in lookup_ablation.VARIANTS)  # D = 16 here
     # each scan is a training frame: its own real entry is its top-1 in the raw lookup
     assert "| real + bank, 1 turn, top-1, raw (the lookup the model was shipped with) | " in text
     assert [r for r in rows if r.startswith("| real + bank")][0].split(" | ")[2:4] == ["100.0 %", "0.00 m"]

@@ -39,7 +39,7 @@ __all__ = ["main", "VARIANTS", "encode_scans", "score"]
 
 #: the database parts' letters in VARIANTS
 PARTS = {"r": "real", "a": "augmented", "b": "bank"}
-#: (name, database parts, turns, consensus of 8, standardised)
+#: (name, database parts, turns, consensus of 8, standardised[, projected dimensions])
 VARIANTS = (
     ("all: real + augmented + bank, 4 turns, consensus, standardised", "rab", 4, True, True),
     ("- augmented entries", "rb", 4, True, True),
@@ -49,6 +49,8 @@ VARIANTS = (
     ("- consensus (top-1)", "rab", 4, False, True),
     ("- standardisation", "rab", 4, True, False),
     ("real + bank, 1 turn, top-1, raw (the lookup the model was shipped with)", "rb", 1, False, False),
+    ("all, keys projected to 128 dimensions", "rab", 4, True, True, 128),
+    ("all, keys projected to 64 dimensions", "rab", 4, True, True, 64),
 )
 
 
@@ -147,11 +149,14 @@ def main(argv=None) -> int:
     if opposite is not None:
         head += " SR same / opposite |"
     print(head + "\n|---|" + "---:|" * (head.count("|") - 2))
-    for name, which, turns, cons, stdz in VARIANTS:
+    for name, which, turns, cons, stdz, *proj in VARIANTS:
+        dims = proj[0] if proj else 0
+        if dims >= full.dim:
+            continue
         keep = np.isin(full.kinds, [KINDS.index(PARTS[c]) for c in which])
         m = torch.as_tensor(keep)
         db = FeatureDatabase(full.keys[m], full.poses[keep], full.ids[keep], full.kinds[keep],
-                             standardise=stdz)
+                             standardise=stdz, dims=dims)
         t1 = time.perf_counter()
         if cons:
             pred, _ = db.lookup(feats[:, :turns], k=8)
