@@ -48,17 +48,20 @@ class DatabaseConfig:
     """What the model's feature database holds: every real training frame, ``copies`` augmented
     encodings of each (exact 90° turns, shifts of up to ``max_shift`` px), the bank views ``views``
     (0 oldest .. 2 newest) of the encoder split's tuples; ``standardise``: z-score each dimension
-    before the cosine."""
+    before the cosine; ``dims`` > 0: keys projected onto the database's ``dims`` principal axes (less
+    memory read per query)."""
 
     copies: int = 15
     max_shift: int = 4
     views: tuple[int, ...] = (0, 1, 2)
     standardise: bool = False
+    dims: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "views", tuple(int(v) for v in self.views))
-        if self.copies < 0 or self.max_shift < 0 or any(v not in (0, 1, 2) for v in self.views):
-            raise ValueError("database: copies and max_shift must be >= 0 and views a subset of [0, 1, 2]")
+        if min(self.copies, self.max_shift, self.dims) < 0 or any(v not in (0, 1, 2) for v in self.views):
+            raise ValueError("database: copies, max_shift and dims must be >= 0 and views a subset of "
+                             "[0, 1, 2]")
 
     @classmethod
     def from_dict(cls, d: dict | None) -> DatabaseConfig:
@@ -234,7 +237,7 @@ def database(cfg: StagedConfig, prep: Prepared, model: BEVDiffLoc, cache: Featur
         kinds.append(2)
     kind = np.concatenate([np.full(len(p), k, np.uint8) for p, k in zip(poses, kinds, strict=True)])
     db = FeatureDatabase(torch.cat(feats), np.concatenate(poses), np.concatenate(ids), kind,
-                         standardise=dc.standardise)
+                         standardise=dc.standardise, dims=dc.dims)
     log(f"database: {db} in {time.perf_counter() - t0:.0f} s")
     return db
 
