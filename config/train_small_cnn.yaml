@@ -64,7 +64,7 @@ database:
 denoiser:
   guide_k: 8
   class_guidance: false
-  steps: 1500
+  steps: 1000              # 6.5 min on one core (the shipped ViT model's fine-tune ran 1000)
   batch_size: 128
   draws: 4
   lr: 1.0e-3
