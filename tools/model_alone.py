@@ -96,12 +96,14 @@ def main(argv=None) -> int:
     p.add_argument("--grid", action="store_true", help="DDIM steps {2, 4, 10} x samples {1, 4, 8}")
     p.add_argument("--batch", type=int, default=32, help="tuples per denoiser call (default 32)")
     p.add_argument("--every", type=int, default=1, help="score every N-th tuple (default 1: all)")
+    p.add_argument("--query-turns", type=int, default=4, choices=(1, 4), help="turns looked up (default 4)")
     args = p.parse_args(argv)
     from bevdiffloc_core.estimator import Estimator
     from bevdiffloc_core.params import checkpoint_path
 
     torch.set_num_threads(1)
-    est = Estimator.from_checkpoint(checkpoint_path(args.checkpoint), threads=1, thread_policy="fixed")
+    est = Estimator.from_checkpoint(checkpoint_path(args.checkpoint), threads=1, thread_policy="fixed",
+                                    query_turns=args.query_turns)
     if est.database is None:
         print(f"model_alone: {checkpoint_path(args.checkpoint)} has no feature database", file=sys.stderr)
         return 2
