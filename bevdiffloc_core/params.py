@@ -110,7 +110,7 @@ class LocalizerParams:
     output_topic: str = "pose"
     map_frame: str = "map"
     base_frame: str = "base_link"
-    steps: int = 10
+    steps: int = 2
     num_samples: int = 8
     model_pose: str = "denoiser"
     query_turns: int = 4

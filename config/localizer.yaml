@@ -11,7 +11,7 @@
     output_topic: pose              # geometry_msgs/PoseWithCovarianceStamped out
     map_frame: map                  # frame_id of the published pose
     base_frame: base_link           # frame whose pose is published
-    steps: 10                       # DDIM steps per sample
+    steps: 2                        # DDIM steps per sample (the model alone: 2 scored as 10, 5x cheaper)
     num_samples: 8                  # pose samples per scan (pose = densest cluster; covariance from it)
     model_pose: denoiser            # the model's own pose: denoiser (diffusion) or lookup (database alone)
     query_turns: 4                  # exact 90-degree turns of each scan looked up in the feature database

@@ -476,7 +476,7 @@ def test_cli_two_bags_real_estimator(tmp_path, tiny_checkpoint, capsys):
         if r["status"] == "pose":
             i = int(r["index"])
             members = [int(j) for j in r["tuple"].split(";")]
-            ref = est.localize(feats[members], num_samples=8, steps=10, seed=4)
+            ref = est.localize(feats[members], num_samples=8, steps=LocalizerParams().steps, seed=4)
             assert (float(r["x"]), float(r["y"]), float(r["yaw"])) == pytest.approx((ref.x, ref.y, ref.yaw),
                                                                                        abs=1e-5)
             assert float(r["confidence"]) == ref.confidence
@@ -679,7 +679,7 @@ def test_sample_bag_round_trip(tmp_path, sample_checkpoint, capsys):
     feats = torch.stack([c.feature for c in codes])
     for r in some[4:]:
         guide = est.guide_of([[codes[i] for i in r.tuple]])
-        ref = est.localize(feats[list(r.tuple)], num_samples=8, steps=10, seed=3,
+        ref = est.localize(feats[list(r.tuple)], num_samples=8, steps=LocalizerParams().steps, seed=3,
                            neighbours=tuple(g[0] for g in guide))
         assert (r.estimate.x, r.estimate.y, r.estimate.yaw) == pytest.approx((ref.x, ref.y, ref.yaw), 1e-4)
         np.testing.assert_allclose(r.estimate.samples, ref.samples, atol=1e-4)

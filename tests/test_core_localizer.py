@@ -102,7 +102,7 @@ def test_localizer_buffers_until_tuple_then_poses_each_scan_encoded_once():
     kinds = [process(proc, cloud(i, T0 + i * DT)).kind for i in range(8)]
     assert kinds == [BUFFERING] * 4 + [POSE] * 4
     assert fake.encoded == 8  # once per scan, never again for later tuples
-    assert fake.calls[0] == ((3, 3), 8, 10, 3)
+    assert fake.calls[0] == ((3, 3), 8, 2, 3)
     out = process(proc, cloud(8, T0 + 8 * DT))
     assert out.stamp_ns == T0 + 8 * DT and out.flags == ()
     assert out.pose[2] == pytest.approx(0.1)

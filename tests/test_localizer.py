@@ -20,6 +20,7 @@ import torch
 from clouds import DT, PROBLEM, T0, bad_clouds, cloud
 from ros_helpers import Collector, RosGraph, module_domain_id, start_process, stop_process
 
+from bevdiffloc_core.params import LocalizerParams
 from bevdiffloc_core.pointcloud import pointcloud_to_cdr
 from bevdiffloc_ros.diagnostics import LatencyStats, RateLimiter
 
@@ -145,7 +146,7 @@ def test_node_poses_match_the_estimator_on_the_same_tuples(running, cloud_pub, p
     feats = _features(est, clouds)
     for m, i in zip(got, (4, 5, 6), strict=True):
         tup = torch.stack([feats[i - 4], feats[i - 2], feats[i]])
-        ref = est.localize(tup, num_samples=8, steps=10, seed=0)
+        ref = est.localize(tup, num_samples=8, steps=LocalizerParams().steps, seed=0)
         assert m.header.frame_id == "map"
         assert m.pose.pose.position.x == pytest.approx(ref.x, abs=1e-3)
         assert m.pose.pose.position.y == pytest.approx(ref.y, abs=1e-3)
@@ -342,10 +343,10 @@ def test_runtime_parameter_updates_are_validated(running):
     assert not wrong_type.successful
     read_only = node.set_parameters([Parameter("device", value="cuda")])[0]
     assert not read_only.successful
-    assert node.params.steps == 10 and node.params.device == "cpu"
+    assert node.params.steps == LocalizerParams().steps and node.params.device == "cpu"
     ok = node.set_parameters([Parameter("steps", value=5)])[0]
     assert ok.successful and node.params.steps == 5 and node.localizer.params.steps == 5
-    assert node.set_parameters([Parameter("steps", value=10)])[0].successful
+    assert node.set_parameters([Parameter("steps", value=LocalizerParams().steps)])[0].successful
 
 
 def test_relocalize_service_publishes_on_initialpose_with_more_samples(running, cloud_pub):

@@ -26,7 +26,7 @@ def test_default_parameters_are_valid_and_documented():
     p = LocalizerParams()
     p.validate()
     got = (p.input_topic, p.output_topic, p.map_frame, p.steps, p.num_samples, p.tuple_spacing, p.device)
-    assert got == ("points", "pose", "map", 10, 8, 0.2, "cpu")
+    assert got == ("points", "pose", "map", 2, 8, 0.2, "cpu")
     assert p.qos == "sensor_data" and p.base_to_sensor == [0.0] * 6
     import yaml
 
