@@ -36,13 +36,14 @@ KINDS = ("real", "augmented", "bank")
 EXCLUDE_ROOM = 256
 
 
-def consensus(poses: np.ndarray, radius: float = 4.0) -> np.ndarray:
-    """Mean of the poses (K, 3) within ``radius`` metres of the first; circular mean yaw."""
+def consensus(poses: np.ndarray, radius: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """The poses (K, 3) within ``radius`` metres of the first -> (their mean pose (3,) with a circular
+    mean yaw, the member mask (K,))."""
     poses = np.asarray(poses, dtype=np.float64)
     near = np.hypot(*(poses[:, :2] - poses[0, :2]).T) <= radius
     p = poses[near]
     yaw = math.atan2(np.sin(p[:, 2]).sum(), np.cos(p[:, 2]).sum())
-    return np.array([p[:, 0].mean(), p[:, 1].mean(), yaw])
+    return np.array([p[:, 0].mean(), p[:, 1].mean(), yaw]), near
 
 
 class FeatureDatabase:
@@ -197,7 +198,7 @@ class FeatureDatabase:
         """The database's pose of each scan: (B, R, D) turn features -> (poses (B, 3), best similarity
         (B,)): the consensus (:func:`consensus`) of the k best entries over all turns."""
         poses, sims = self.turned_neighbours(turn_features, k)
-        return np.stack([consensus(p, radius) for p in poses]), sims[:, 0]
+        return np.stack([consensus(p, radius)[0] for p in poses]), sims[:, 0]
 
     def codes(self, codec) -> torch.Tensor:
         """Pose codes (N, 4) of the entries under ``codec`` (the denoiser's guidance), computed once."""
@@ -223,11 +224,6 @@ class FeatureDatabase:
     def _like(self, keys, poses, ids, kinds) -> FeatureDatabase:
         return FeatureDatabase(keys, poses, ids, kinds, standardise=self.standardise, mean=self.mean,
                                std=self.std, centre=self.centre, basis=self.basis, unit_keys=True)
-
-    def subset(self, mask: np.ndarray) -> FeatureDatabase:
-        """The entries where ``mask`` (N,) is true (keys as they are, no re-standardisation)."""
-        m = np.asarray(mask, bool)
-        return self._like(self.keys[torch.as_tensor(m)], self.poses[m], self.ids[m], self.kinds[m])
 
     def state(self) -> dict:
         """Plain tensors for a checkpoint (``torch.load(weights_only=True)`` reads them back)."""

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT, CheckpointError, load_checkpoint
+from bevdiffloc_core.database import consensus
 from bevdiffloc_core.geometry import wrap_angle as _wrap
 from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.posecode import PoseCodec
@@ -50,12 +51,14 @@ class FrameCode:
     (D,), and, when the model has a feature database, its ``neighbours`` nearest entries over the
     scan's exact 90° turns (``FeatureDatabase.turned_neighbours``): their poses (K, 3) in the map
     frame with the turn added, and similarities (K,), best first; ``turns`` the features of those
-    turns (R, D), turn r = the image turned r x 90° (row 0 is ``feature``)."""
+    turns (R, D), turn r = the image turned r x 90° (row 0 is ``feature``); ``codes`` the poses as
+    the denoiser's pose codes (K, 4), computed once with the scan rather than for every tuple."""
 
     feature: torch.Tensor
     poses: np.ndarray | None = None
     sims: np.ndarray | None = None
     turns: torch.Tensor | None = None
+    codes: np.ndarray | None = None
 
 
 @dataclass
@@ -297,7 +300,8 @@ class Estimator:
         if self.database is None:
             return [FrameCode(f[b, 0]) for b in range(len(f))]
         poses, sims = self.database.turned_neighbours(f.cpu(), self.neighbours_k)
-        return [FrameCode(f[b, 0], poses[b], sims[b], f[b]) for b in range(len(f))]
+        codes = self.codec.encode(poses.reshape(-1, 3)).reshape(*poses.shape[:-1], -1)
+        return [FrameCode(f[b, 0], poses[b], sims[b], f[b], codes[b]) for b in range(len(f))]
 
     def code(self, points: np.ndarray) -> FrameCode:
         """One scan (N, 3) -> its :class:`FrameCode`."""
@@ -311,24 +315,15 @@ class Estimator:
             raise ValueError("this checkpoint has no feature database, so there is no lookup pose; use "
                              "the denoiser (model_pose: denoiser) or a staged checkpoint")
         cand = np.asarray(code.poses[:LOOKUP_K], dtype=np.float64)
-        near = np.hypot(*(cand[:, :2] - cand[0, :2]).T) <= LOOKUP_RADIUS
-        pose = _mean_pose(cand[near])
-        dev = cand[near] - pose
-        dev[:, 2] = _wrap(dev[:, 2])
-        cov = dev.T @ dev / len(dev) + self.cov_floor
-        x, y, yaw = (float(v) for v in pose)
-        return PoseEstimate(x=x, y=y, yaw=float(_wrap(yaw)), covariance=cov,
-                            confidence=float(near.sum()) / len(cand), samples=cand,
-                            in_bounds=self.in_bounds(x, y))
+        return self._pose_of(*consensus(cand, LOOKUP_RADIUS), cand)
 
     def guide_of(self, codes: Sequence[Sequence[FrameCode]]) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The denoiser's guidance inputs of tuples of frame codes (B tuples of T): (similarities
         (B, T, K), pose codes (B, T, K, 4)); None when the frames carry no neighbours."""
-        if not codes or any(c.poses is None for t in codes for c in t):
+        if not codes or any(c.codes is None for t in codes for c in t):
             return None
         sims = np.stack([[c.sims for c in t] for t in codes])
-        poses = np.stack([[c.poses for c in t] for t in codes])
-        pc = self.codec.encode(poses.reshape(-1, 3)).reshape(*poses.shape[:-1], -1)
+        pc = np.stack([[c.codes for c in t] for t in codes])
         return torch.as_tensor(sims, dtype=torch.float32), torch.as_tensor(pc, dtype=torch.float32)
 
     # ---- poses ---------------------------------------------------------------------------------
@@ -382,7 +377,11 @@ class Estimator:
         return [self._estimate(p) for p in poses]
 
     def _estimate(self, samples: np.ndarray) -> PoseEstimate:
-        pose, members = cluster_pose(samples, self.r_xy, self.r_yaw)
+        return self._pose_of(*cluster_pose(samples, self.r_xy, self.r_yaw), samples)
+
+    def _pose_of(self, pose: np.ndarray, members: np.ndarray, samples: np.ndarray) -> PoseEstimate:
+        """PoseEstimate of ``pose`` whose covariance is the spread of ``samples[members]`` (plus the
+        floor) and whose confidence is their share of the samples."""
         dev = samples[members] - pose
         dev[:, 2] = _wrap(dev[:, 2])
         cov = dev.T @ dev / len(dev) + self.cov_floor

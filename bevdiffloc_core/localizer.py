@@ -44,7 +44,7 @@ import numpy as np
 from bevdiffloc_core.geometry import euler_to_matrix, inv_se3, pose2d_of, se3, se3_from_pose2d, wrap_angle
 from bevdiffloc_core.mapping.loader import load_verifier, verifier_config
 from bevdiffloc_core.mapping.verifier import Tracker
-from bevdiffloc_core.params import LocalizerParams, checkpoint_path
+from bevdiffloc_core.params import LocalizerParams, ParamError, checkpoint_path
 from bevdiffloc_core.tuples import ADDED, TupleBuffer
 
 __all__ = [
@@ -210,6 +210,7 @@ class Localizer:
         self.tuple_size = int(getattr(getattr(estimator, "config", None), "tuple_size", 3))
         self.params = params or LocalizerParams()
         self.params.validate()
+        self._check_model_pose(self.params)
         self.buffer = self._make_buffer(self.params)
         self._T_sensor_base = self._extrinsic(self.params)
         self._rejected: deque[tuple[int, int, str]] = deque()  # (buffer key, index, reason), recent
@@ -241,9 +242,19 @@ class Localizer:
         return TupleBuffer(spacing_s=p.tuple_spacing, size=self.tuple_size, tolerance_s=p.tuple_tolerance,
                            fallback_tolerance_s=p.tuple_fallback_tolerance)
 
+    def _check_model_pose(self, params: LocalizerParams) -> None:
+        """``model_pose: lookup`` needs a checkpoint with a feature database: refuse it up front (one
+        clear error) instead of rejecting every scan."""
+        if params.model_pose == "lookup" and getattr(self.estimator, "database", False) is None:
+            path = getattr(self.estimator, "meta", {}).get("path", "the checkpoint")
+            raise ParamError(f"parameter model_pose = 'lookup' needs a feature database, and {path} has "
+                             f"none: set model_pose to denoiser, or use a staged checkpoint (train "
+                             f"--config config/train_small_cnn.yaml)")
+
     def set_params(self, params: LocalizerParams) -> None:
         """Apply new (validated) parameters; a new tuple spacing/tolerance empties the buffer."""
         params.validate()
+        self._check_model_pose(params)
         old, self.params = self.params, params
         keys = ("tuple_spacing", "tuple_spacing_frames", "tuple_tolerance", "tuple_fallback_tolerance")
         if any(getattr(old, k) != getattr(params, k) for k in keys):

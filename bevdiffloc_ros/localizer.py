@@ -215,8 +215,12 @@ class LocalizerNode(Node):
             self.get_logger().warning(f"rejected parameter update: {exc}")
             return SetParametersResult(successful=False, reason=str(exc))
         with self._lock:
+            try:
+                self.localizer.set_params(new)  # refuses what this model cannot do, changing nothing
+            except ParamError as exc:
+                self.get_logger().warning(f"rejected parameter update: {exc}")
+                return SetParametersResult(successful=False, reason=str(exc))
             self.params = new
-            self.localizer.set_params(new)
             self._warn.period_s = new.warn_period
         self.get_logger().info("parameters updated: " + ", ".join(f"{k}={v!r}" for k, v in changes.items()))
         return SetParametersResult(successful=True)

@@ -44,8 +44,9 @@ def test_turned_neighbours_add_the_turn_to_the_yaw_and_lookup_takes_the_consensu
     np.testing.assert_allclose(poses[0, 0], [14.0, 0.0, -math.pi], atol=1e-9)
     pose, best = db.lookup(q, k=1)
     np.testing.assert_allclose(pose[0, :2], [14.0, 0.0])
-    c = consensus(np.array([[0.0, 0.0, 0.1], [2.0, 0.0, -0.1], [50.0, 0.0, 3.0]]))
+    c, members = consensus(np.array([[0.0, 0.0, 0.1], [2.0, 0.0, -0.1], [50.0, 0.0, 3.0]]))
     np.testing.assert_allclose(c, [1.0, 0.0, 0.0], atol=1e-12)
+    assert members.tolist() == [True, True, False]
 
 
 @pytest.mark.parametrize("standardise", [False, True])
@@ -222,3 +223,25 @@ def test_the_localizer_looks_each_scan_up_once_and_poses_by_lookup_or_denoiser(t
     ref = est.localize(torch.stack([c.feature for c in codes]), num_samples=4, steps=3, seed=0,
                        neighbours=tuple(g[0] for g in est.guide_of([codes])))
     assert out[11].estimate.x == pytest.approx(ref.x) and out[11].estimate.yaw == pytest.approx(ref.yaw)
+
+
+def test_lookup_pose_is_refused_up_front_for_a_checkpoint_without_a_database(tmp_path):
+    from bevdiffloc_core.bev import BEVConfig
+    from bevdiffloc_core.checkpoint import load_checkpoint, save_checkpoint
+    from bevdiffloc_core.estimator import Estimator
+    from bevdiffloc_core.localizer import Localizer
+    from bevdiffloc_core.model import BEVDiffLoc, ModelConfig, PoseCodec
+    from bevdiffloc_core.params import LocalizerParams, ParamError
+
+    cfg = ModelConfig(bev=BEVConfig(half_size=8.0, resolution=0.5, leaf=0.5, saturation=5), cnn_stem=4,
+                      cnn_widths=(4, 8), cnn_blocks=(1, 1), vit_dim=16, vit_depth=1, vit_heads=2, den_dim=16,
+                      den_layers=1, den_heads=2, den_ff=32, den_time_dim=8, name="tiny")
+    path = save_checkpoint(tmp_path / "plain.pt", BEVDiffLoc(cfg), pose_stats=PoseCodec([0, 0], [1, 1]),
+                           map_info={})
+    est = Estimator(*load_checkpoint(path), threads=1)
+    with pytest.raises(ParamError, match="plain.pt has none"):
+        Localizer(est, LocalizerParams(model_pose="lookup", map="none"))
+    loc = Localizer(est, LocalizerParams(map="none"))
+    with pytest.raises(ParamError, match="model_pose"):
+        loc.set_params(LocalizerParams(model_pose="lookup", map="none"))
+    assert loc.params.model_pose == "denoiser"  # nothing changed
