@@ -146,3 +146,28 @@ def test_shipped_configs_load_for_their_recipes():
     for name in ("train_e2e_small.yaml", "finetune_small.yaml", "train_paper.yaml"):
         assert read_config(repo / "config" / name).get("recipe", "end_to_end") == "end_to_end"
         load_config(repo / "config" / name)
+
+
+def test_numbers_written_as_yaml_strings_are_read_as_numbers_and_bad_ones_named():
+    from pathlib import Path
+
+    from bevdiffloc_core.train.config import TrainError, load_config, read_config
+    from bevdiffloc_core.train.staged.denoiser import DenoiserStageConfig
+
+    repo = Path(__file__).resolve().parents[1]
+    # YAML reads 7e-4 (no dot) as the string "7e-4"; the optimiser would fail on it deep in the run
+    d = read_config(repo / "config" / "train_small_cnn.yaml",
+                    ["encoder.lr=7e-4", "seed=2", "denoiser.lr=3e-4", "bank.yaw_jitter=5"])
+    cfg = load_staged_config(d)
+    assert cfg.encoder.lr == 7e-4 and isinstance(cfg.encoder.lr, float)
+    assert isinstance(cfg.bank.yaw_jitter, float) and cfg.seed == 2
+    stage = {k: v for k, v in cfg.denoiser.items() if k not in ("guide_k", "class_guidance")}
+    assert DenoiserStageConfig.from_dict(stage).lr == 3e-4
+    with pytest.raises(ValueError, match="encoder stage: lr must be a number"):
+        load_staged_config(read_config(repo / "config" / "train_small_cnn.yaml", ["encoder.lr=fast"]))
+    with pytest.raises(ValueError, match="steps must be a whole number"):
+        load_staged_config(read_config(repo / "config" / "train_small_cnn.yaml", ["encoder.steps=2.5"]))
+    e2e = load_config(repo / "config" / "train_e2e_small.yaml", ["lr=1e-4"])
+    assert e2e.lr == 1e-4
+    with pytest.raises(TrainError, match="lr must be a number"):
+        load_config(repo / "config" / "train_e2e_small.yaml", ["lr=[1]"])

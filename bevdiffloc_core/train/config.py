@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -128,7 +129,9 @@ class TrainConfig:
                 f"{sorted(f.name for f in dataclasses.fields(cls))}"
             )
         try:
-            return cls(**d)
+            return cls(**coerce_numbers(cls, d, "train config"))
+        except TrainError:
+            raise
         except (TypeError, ValueError) as exc:
             raise TrainError(f"train config: {exc}") from exc
 
@@ -143,14 +146,51 @@ def _set_dotted(d: dict, key: str, value) -> None:
     cur[parts[-1]] = value
 
 
+def _as_number(value, kind: type, key: str, what: str):
+    """``value`` as ``kind`` (float or int). YAML reads ``7e-4`` (no dot) as a string and ``1`` as an
+    int, so numeric strings and ints given for a float field are converted; anything else is refused
+    with the key named."""
+    if isinstance(value, bool):
+        raise ValueError(f"{what}: {key} must be a number, got {value!r}")
+    if kind is float and isinstance(value, int):
+        return float(value)
+    if isinstance(value, str):
+        try:
+            num = float(value)
+        except ValueError:
+            raise ValueError(f"{what}: {key} must be a number, got {value!r}") from None
+        if kind is int:
+            if not num.is_integer():
+                raise ValueError(f"{what}: {key} must be a whole number, got {value!r}")
+            return int(num)
+        return num
+    if kind is int and isinstance(value, float):
+        raise ValueError(f"{what}: {key} must be a whole number, got {value!r}")
+    if not isinstance(value, (int, float)):
+        raise ValueError(f"{what}: {key} must be a number, got {value!r}")
+    return value
+
+
+def coerce_numbers(cls, d: dict, what: str) -> dict:
+    """``d`` with the values of ``cls``'s float and int fields converted by :func:`_as_number`."""
+    hints = typing.get_type_hints(cls)
+    out = dict(d)
+    for key, value in d.items():
+        kind = hints.get(key)
+        if kind in (float, int) and value is not None:
+            out[key] = _as_number(value, kind, key, what)
+    return out
+
+
 def strict_from_dict(cls, d: dict | None, what: str):
-    """``cls(**d)`` for a dataclass, refusing unknown keys by name (``what`` names the YAML section)."""
+    """``cls(**d)`` for a dataclass, refusing unknown keys by name (``what`` names the YAML section)
+    and converting numbers given as YAML strings (``lr: 7e-4``) to the field's type."""
     d = dict(d or {})
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = set(d) - known
     if unknown:
         raise ValueError(f"{what}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
-    return cls(**d)
+    return cls(**coerce_numbers(cls, d, what))
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> TrainConfig:

@@ -31,7 +31,7 @@ from ...checkpoint import save_checkpoint
 from ...database import FeatureDatabase
 from ...model.network import BEVDiffLoc
 from ...model.presets import get_preset
-from ..config import strict_from_dict
+from ..config import coerce_numbers, strict_from_dict
 from ..dataset import SequenceCache, load_sequences, map_info_of, pose_stats
 from .bank import TUPLE, BankConfig, SparseImages, ViewBank, build_bank
 from .denoiser import DenoiserStageConfig, neighbour_table, train_denoiser
@@ -317,4 +317,4 @@ def load_staged_config(d: dict) -> StagedConfig:
     if unknown:
         raise ValueError(f"staged train config: unknown keys {sorted(unknown)}; known: "
                          f"{sorted(f.name for f in dataclasses.fields(StagedConfig))}")
-    return StagedConfig(**d)
+    return StagedConfig(**coerce_numbers(StagedConfig, d, "staged train config"))
