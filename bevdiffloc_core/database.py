@@ -183,15 +183,31 @@ class FeatureDatabase:
         entry's plus r x 90°.
         """
         f = torch.as_tensor(turn_features)
-        b, r = f.shape[:2]
         k = int(min(max(1, k), len(self)))
-        sims, idx = self.query(f, k)  # (B, R, k)
-        sims, idx = sims.reshape(b, r * k), idx.reshape(b, r * k)
+        return self.merge_turns(*self.query(f, k), k)
+
+    def merge_turns(self, sims: torch.Tensor, idx: torch.Tensor, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per-turn query results (B, R, K) (``query`` of (B, R, D) turn features, K >= k) -> the k
+        best over all turns as :meth:`turned_neighbours` returns them (its top k lie in each turn's
+        top k, so a query with a larger K merges to the same result)."""
+        sims, idx = torch.as_tensor(sims), torch.as_tensor(idx)
+        b, r, kk = sims.shape
+        k = int(min(max(1, k), kk))
+        sims, idx = sims[..., :k].reshape(b, r * k), idx[..., :k].reshape(b, r * k)
         order = sims.argsort(dim=1, descending=True, stable=True)[:, :k]
         best, turn = idx.gather(1, order).numpy(), (order // k).numpy()
         poses = self.poses[best].copy()
         poses[..., 2] = np.remainder(poses[..., 2] + turn * (math.pi / 2) + math.pi, 2 * math.pi) - math.pi
         return poses, sims.gather(1, order).numpy()
+
+    def turn_poses(self, idx: np.ndarray) -> np.ndarray:
+        """Entry indices per turn (R, K) -> their poses (R, K, 3) with turn r's r x 90° added to the
+        yaw: the scan's own pose as each entry of each turn says it is."""
+        idx = np.asarray(idx)
+        poses = self.poses[idx].copy()
+        turn = np.arange(idx.shape[0])[:, None]
+        poses[..., 2] = np.remainder(poses[..., 2] + turn * (math.pi / 2) + math.pi, 2 * math.pi) - math.pi
+        return poses
 
     def lookup(self, turn_features: torch.Tensor, k: int = 8,
                radius: float = 4.0) -> tuple[np.ndarray, np.ndarray]:

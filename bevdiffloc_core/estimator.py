@@ -52,13 +52,16 @@ class FrameCode:
     scan's exact 90° turns (``FeatureDatabase.turned_neighbours``): their poses (K, 3) in the map
     frame with the turn added, and similarities (K,), best first; ``turns`` the features of those
     turns (R, D), turn r = the image turned r x 90° (row 0 is ``feature``); ``codes`` the poses as
-    the denoiser's pose codes (K, 4), computed once with the scan rather than for every tuple."""
+    the denoiser's pose codes (K, 4), computed once with the scan rather than for every tuple;
+    ``turn_idx`` the database indices of each turn's own nearest entries (R, Q), best first, from the
+    same query (``Estimator.query_k`` of them: the map verifier's hypotheses when it needs more than K)."""
 
     feature: torch.Tensor
     poses: np.ndarray | None = None
     sims: np.ndarray | None = None
     turns: torch.Tensor | None = None
     codes: np.ndarray | None = None
+    turn_idx: np.ndarray | None = None
 
 
 @dataclass
@@ -150,8 +153,11 @@ class Estimator:
             float32). denoiser_precision: override for the denoiser alone (None = ``precision``).
         Inference runs on ``self.net``, an inference copy of ``model`` (BatchNorm folded,
         channels-last); ``self.model`` stays the loaded model.
-        r_xy, r_yaw: cluster radii (metres, radians); cov_floor_xy, cov_floor_yaw: standard deviations
-            added to the covariance diagonal (metres, radians) so it is positive definite.
+        r_xy, r_yaw: cluster radii (metres, radians). The covariance of a pose is the spread of the
+            samples (or entries) it stands for, times cov_scale_xy / cov_scale_yaw (the x-y block /
+            the yaw variance, cross terms by the geometric mean), plus cov_floor_xy / cov_floor_yaw
+            squared on the diagonal (standard deviations, metres / radians):
+            :meth:`set_covariance`, fitted by ``tools/model_alone.py --fit``.
         query_turns: the exact 90° turns of each scan whose features are looked up in the feature
             database (:meth:`code`): 1 (the scan as it is) or 4 (every heading of the same place).
     """
@@ -161,7 +167,7 @@ class Estimator:
                  r_yaw: float = float(np.deg2rad(10.0)), cov_floor_xy: float = 0.05,
                  cov_floor_yaw: float = float(np.deg2rad(0.5)), seed: int = 0,
                  denoiser_precision: str | None = None, thread_policy: str = "auto",
-                 query_turns: int = 4) -> None:
+                 query_turns: int = 4, cov_scale_xy: float = 1.0, cov_scale_yaw: float = 1.0) -> None:
         for p in (precision, denoiser_precision or precision):
             if p not in PRECISIONS:
                 raise ValueError(f"precision must be one of {PRECISIONS}, got {p!r}")
@@ -182,7 +188,7 @@ class Estimator:
         self.codec: PoseCodec = meta["codec"] if "codec" in meta else PoseCodec.from_dict(meta["pose_stats"])
         self.precision = precision
         self.r_xy, self.r_yaw = float(r_xy), float(r_yaw)
-        self.cov_floor = np.diag([cov_floor_xy ** 2, cov_floor_xy ** 2, cov_floor_yaw ** 2])
+        self.set_covariance(cov_scale_xy, cov_scale_yaw, cov_floor_xy, cov_floor_yaw)
         self._generator = torch.Generator(device=self.device).manual_seed(seed)
         self.clip_range = self._clip_range()
         if int(query_turns) not in (1, 4):
@@ -191,6 +197,18 @@ class Estimator:
         self.database = getattr(self.net, "database", None)
         # neighbours a frame keeps: the denoiser's guidance and the lookup's consensus
         self.neighbours_k = max(int(self.config.guide_k), LOOKUP_K) if self.database is not None else 0
+        #: nearest entries kept per turn (>= neighbours_k; the localizer raises it to what its map
+        #: verifier's hypotheses need, so one query per scan serves both)
+        self.query_k = self.neighbours_k
+
+    def set_covariance(self, scale_xy: float, scale_yaw: float, floor_xy: float, floor_yaw: float) -> None:
+        """The covariance model of every later pose: spread x scale (x-y block, yaw) + floor^2."""
+        vals = (scale_xy, scale_yaw, floor_xy, floor_yaw)
+        if not all(np.isfinite(v) and v > 0 for v in vals):
+            raise ValueError(f"covariance scales and floors must be finite and > 0, got {vals}")
+        root = np.sqrt([scale_xy, scale_xy, scale_yaw])
+        self.cov_scale = np.outer(root, root)
+        self.cov_floor = np.diag([floor_xy ** 2, floor_xy ** 2, floor_yaw ** 2])
 
     def share(self) -> None:
         """Make the estimator safe to use from two threads at once: every stage on one torch thread,
@@ -299,9 +317,12 @@ class Estimator:
         f = self.encode_images(np.ascontiguousarray(images)).view(len(points_list), r, -1)
         if self.database is None:
             return [FrameCode(f[b, 0]) for b in range(len(f))]
-        poses, sims = self.database.turned_neighbours(f.cpu(), self.neighbours_k)
+        db = self.database
+        q_sims, q_idx = db.query(f.cpu(), max(self.query_k, self.neighbours_k))  # (B, R, Q)
+        poses, sims = db.merge_turns(q_sims, q_idx, self.neighbours_k)
         codes = self.codec.encode(poses.reshape(-1, 3)).reshape(*poses.shape[:-1], -1)
-        return [FrameCode(f[b, 0], poses[b], sims[b], f[b], codes[b]) for b in range(len(f))]
+        q_idx = q_idx.numpy()
+        return [FrameCode(f[b, 0], poses[b], sims[b], f[b], codes[b], q_idx[b]) for b in range(len(f))]
 
     def code(self, points: np.ndarray) -> FrameCode:
         """One scan (N, 3) -> its :class:`FrameCode`."""
@@ -380,11 +401,11 @@ class Estimator:
         return self._pose_of(*cluster_pose(samples, self.r_xy, self.r_yaw), samples)
 
     def _pose_of(self, pose: np.ndarray, members: np.ndarray, samples: np.ndarray) -> PoseEstimate:
-        """PoseEstimate of ``pose`` whose covariance is the spread of ``samples[members]`` (plus the
-        floor) and whose confidence is their share of the samples."""
+        """PoseEstimate of ``pose`` whose covariance is the spread of ``samples[members]`` (scaled,
+        plus the floor: :meth:`set_covariance`) and whose confidence is their share of the samples."""
         dev = samples[members] - pose
         dev[:, 2] = _wrap(dev[:, 2])
-        cov = dev.T @ dev / len(dev) + self.cov_floor
+        cov = (dev.T @ dev / len(dev)) * self.cov_scale + self.cov_floor
         x, y, yaw = (float(v) for v in pose)
         return PoseEstimate(x=x, y=y, yaw=float(_wrap(yaw)), covariance=cov,
                             confidence=float(members.sum()) / len(samples), samples=samples,

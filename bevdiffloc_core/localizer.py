@@ -211,6 +211,7 @@ class Localizer:
         self.params = params or LocalizerParams()
         self.params.validate()
         self._check_model_pose(self.params)
+        self._set_covariance(self.params)
         self.buffer = self._make_buffer(self.params)
         self._T_sensor_base = self._extrinsic(self.params)
         self._rejected: deque[tuple[int, int, str]] = deque()  # (buffer key, index, reason), recent
@@ -219,6 +220,7 @@ class Localizer:
         self._force_global = False
         # the model's FeatureDatabase: its neighbours are hypotheses for the map verifier
         self._database = getattr(getattr(estimator, "net", None), "database", None) if verifier else None
+        self._set_query_k()
 
     @property
     def sequential(self) -> bool:
@@ -255,6 +257,7 @@ class Localizer:
         """Apply new (validated) parameters; a new tuple spacing/tolerance empties the buffer."""
         params.validate()
         self._check_model_pose(params)
+        self._set_covariance(params)
         old, self.params = self.params, params
         keys = ("tuple_spacing", "tuple_spacing_frames", "tuple_tolerance", "tuple_fallback_tolerance")
         if any(getattr(old, k) != getattr(params, k) for k in keys):
@@ -266,6 +269,13 @@ class Localizer:
             self.tracker.reset()
         if self.verifier is not None:
             self.verifier.config = verifier_config(params, self.verifier.config)
+            self._set_query_k()
+
+    def _set_covariance(self, params: LocalizerParams) -> None:
+        """The estimator's covariance model of the model's own pose (``model_covariance_*``)."""
+        set_cov = getattr(self.estimator, "set_covariance", None)
+        if set_cov is not None:
+            set_cov(*params.model_covariance_scale, *params.model_covariance_floor)
 
     def reset(self) -> None:
         """Forget every cached scan and the track (a new recording starts)."""
@@ -305,7 +315,7 @@ class Localizer:
         out.model_estimate = self._localize(out)
         t1 = time.perf_counter()
         out.neighbours = self._neighbours(out.features[-1], out.cloud, self.verifier.config,
-                                          self._turns_of(out))
+                                          self._turns_of(out), self._code_of(out))
         out.timings.update(localize=t1 - t0, neighbours=time.perf_counter() - t1)
 
     def encode_batch(self, points_list) -> list:
@@ -533,7 +543,7 @@ class Localizer:
             scan = out.scan
             neighbours = out.neighbours
             if neighbours is None:
-                neighbours = self._neighbours(feature, out.cloud, cfg, self._turns_of(out))
+                neighbours = self._neighbours(feature, out.cloud, cfg, self._turns_of(out), self._code_of(out))
             hyps = hypotheses_of(est, neighbours, cfg)
             limit = None
             if tracked is not None and tracked.verified and not self._force_global:  # the model check
@@ -593,15 +603,38 @@ class Localizer:
         """The newest scan's turn features from its frame code, or None."""
         return getattr(out.codes[-1], "turns", None) if out.codes else None
 
-    def _neighbours(self, feature, points, cfg, turns=None) -> np.ndarray | None:
+    @staticmethod
+    def _code_of(out: Result):
+        """The newest scan's frame code, or None."""
+        return out.codes[-1] if out.codes else None
+
+    def _set_query_k(self) -> None:
+        """Let the estimator's one query per scan keep as many entries per turn as the map
+        verifier's hypotheses take (``neighbour_hypotheses``, ``turn_hypotheses``)."""
+        est = self.estimator
+        if self.verifier is not None and hasattr(est, "query_k") and self._database is not None:
+            cfg = self.verifier.config
+            est.query_k = max(int(est.neighbours_k), int(cfg.neighbours), int(cfg.turn_neighbours))
+
+    def _neighbours(self, feature, points, cfg, turns=None, code=None) -> np.ndarray | None:
         """Database neighbours of the newest scan as sensor poses (K, 3): the ``cfg.neighbours`` nearest
         to its feature, then, for each exact 90-degree turn k = 1..3 of its BEV image (``cfg.turn_neighbours``
         > 0), the nearest entries of the turned image's feature with k * 90 degrees added to their yaw: a
         heading that no training view had is then found from the views of the same place at another one.
-        ``turns``: the scan's turn features (R, D) when its frame code holds them (no second encoding)."""
+        ``turns``: the scan's turn features (R, D) when its frame code holds them (no second encoding);
+        ``code``: the scan's frame code, whose per-turn entries (``turn_idx``, from the scan's one query)
+        are used when it holds enough of them (no second query)."""
         db = self._database
         if db is None or feature is None or not cfg.neighbours:
             return None
+        idx = getattr(code, "turn_idx", None)
+        if idx is not None and idx.shape[1] >= max(cfg.neighbours, cfg.turn_neighbours) and \
+                (idx.shape[0] == 4 or not cfg.turn_neighbours):
+            turned = db.turn_poses(idx)
+            poses = [turned[0, :cfg.neighbours]]
+            if cfg.turn_neighbours:
+                poses += [turned[k, :cfg.turn_neighbours] for k in (1, 2, 3)]
+            return np.concatenate(poses)
         poses = [db.neighbours(feature, cfg.neighbours)[0]]
         turned = turns[1:4] if turns is not None and len(turns) == 4 else None
         if turned is None and cfg.turn_neighbours and points is not None and \

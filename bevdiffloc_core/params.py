@@ -103,6 +103,12 @@ class LocalizerParams:
     Hessian); registration_covariance_floor: [xy (m), yaw (rad)] standard deviations added to it
     (the error the map's voxels leave whatever the Hessian says). Both fitted on validation drives
     (``python -m tools.map_eval BAGS --fit``) so that about 95 % of the errors lie in the 95 % region.
+    model_covariance_scale / model_covariance_floor: the same for the model's own pose (no map, or
+    unverified): [xy, yaw] factors of the spread of the samples (the database entries for
+    ``model_pose: lookup``) and [xy (m), yaw (rad)] standard deviations added to it; fitted on
+    validation drives (``python -m tools.model_alone BAGS --fit``) so that the 25, 50 and 75 % regions
+    hold about those shares of the errors. The gross errors (a wrong place) are beyond any Gaussian:
+    they are what the confidence flag and the map are for.
     """
 
     checkpoint: str = ""
@@ -149,6 +155,8 @@ class LocalizerParams:
     turn_hypotheses: int = 24
     registration_covariance_scale: list[float] = field(default_factory=lambda: [30.0, 3.3])
     registration_covariance_floor: list[float] = field(default_factory=lambda: [0.05, 0.0017])
+    model_covariance_scale: list[float] = field(default_factory=lambda: [1.0, 1.0])
+    model_covariance_floor: list[float] = field(default_factory=lambda: [0.05, 0.0087])
 
     @classmethod
     def names(cls) -> list[str]:
@@ -226,7 +234,8 @@ class LocalizerParams:
             value = getattr(self, name)
             need(isinstance(value, int) and not isinstance(value, bool) and value >= 0, name,
                  "must be an integer >= 0")
-        for name in ("registration_covariance_scale", "registration_covariance_floor"):
+        for name in ("registration_covariance_scale", "registration_covariance_floor",
+                     "model_covariance_scale", "model_covariance_floor"):
             vals = list(getattr(self, name))
             need(len(vals) == 2 and all(_finite(v) and v > 0 for v in vals), name,
                  "must be 2 numbers > 0 [xy, yaw]")
@@ -290,6 +299,8 @@ DESCRIPTIONS = {
     "turn_hypotheses": "neighbours of each 90-degree turn of the scan tried as hypotheses (0 = none)",
     "registration_covariance_scale": "[xy, yaw] factors of the registration covariance (fitted)",
     "registration_covariance_floor": "[xy m, yaw rad] standard deviations added to it (fitted)",
+    "model_covariance_scale": "[xy, yaw] factors of the model pose's sample spread (fitted)",
+    "model_covariance_floor": "[xy m, yaw rad] standard deviations added to the model's covariance (fitted)",
 }
 
 
@@ -303,7 +314,8 @@ OFFLINE_PARAMS = ("checkpoint", "map_frame", "steps", "num_samples", "model_pose
                   "model_check_period",
                   "verify_ratio", "early_accept_ratio", "max_hypotheses", "neighbour_hypotheses",
                   "turn_hypotheses",
-                  "registration_covariance_scale", "registration_covariance_floor")
+                  "registration_covariance_scale", "registration_covariance_floor",
+                  "model_covariance_scale", "model_covariance_floor")
 
 
 def checkpoint_path(checkpoint: str | Path | None) -> Path:

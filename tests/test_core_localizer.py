@@ -238,3 +238,20 @@ def test_yaw_quaternion_is_a_unit_rotation_about_z():
         q = np.array(yaw_quaternion(yaw))
         assert np.linalg.norm(q) == pytest.approx(1.0) and q[0] == q[1] == 0.0
         assert 2 * math.atan2(q[2], q[3]) == pytest.approx(yaw)
+
+
+def test_model_covariance_parameters_reach_the_estimator_and_are_validated():
+    calls = []
+
+    class Recording(FakeEstimator):
+        def set_covariance(self, *values):
+            calls.append(values)
+
+    loc = Localizer(Recording(), LocalizerParams(model_covariance_scale=[50.0, 20.0],
+                                                 model_covariance_floor=[1.8, 0.01]))
+    assert calls[-1] == (50.0, 20.0, 1.8, 0.01)
+    loc.set_params(LocalizerParams(model_covariance_floor=[2.5, 0.02]))
+    assert calls[-1] == (1.0, 1.0, 2.5, 0.02)
+    for bad in ([1.0], [1.0, 0.0], [float("inf"), 1.0]):
+        with pytest.raises(ValueError, match="model_covariance_floor"):
+            LocalizerParams(model_covariance_floor=bad).validate()

@@ -122,7 +122,8 @@ def test_lookup_ablation_tool_scores_every_variant(tmp_path, capsys):
     bags = line_bags(tmp_path / "bags", sequences=2, frames=12)
     d = {"recipe": "staged", "train_bags": bags, "out_dir": str(tmp_path / "run"),
          "cache_dir": str(tmp_path / "cache"), "model": TINY_MODEL, "progress": False,
-         "bank": {"tuples_per_anchor": 2, "map_scans": 3, "map_stride": 3, "holdout": 0.5}}
+         "bank": {"tuples_per_anchor": 2, "map_scans": 3, "map_stride": 3, "holdout": 0.5},
+         "database": {"copies": 0, "wide_copies": 2, "wide_shift": 6}}  # no copies: the tool takes 15
     (tmp_path / "staged.yaml").write_text(yaml.safe_dump(d))
     torch.manual_seed(0)
     model = BEVDiffLoc(load_staged_config(d).model_config())
@@ -131,9 +132,12 @@ def test_lookup_ablation_tool_scores_every_variant(tmp_path, capsys):
             "--cache", str(tmp_path / "abl"), "--no-progress"]
     assert lookup_ablation.main(argv) == 0
     text = capsys.readouterr().out
-    assert "4 scans of seq0" in text and "24 real" in text and "360 augmented" in text
+    assert "4 scans of seq0" in text and "24 real" in text and "408 augmented" in text  # 24 x (15 + 2)
     rows = [line for line in text.splitlines() if line.startswith("| ") and "%" in line]
     assert len(rows) == sum(len(v) < 6 or v[5] < 16 for v in lookup_ablation.VARIANTS)  # D = 16 here
+    entries = {r.split(" | ")[0][2:]: int(r.split(" | ")[1].replace(",", "")) for r in rows}
+    assert entries["all: real + augmented + wide + bank, 4 turns, consensus, standardised"] - \
+        entries["- wide augmented entries"] == 48
     # each scan is a training frame: its own real entry is its top-1 in the raw lookup
     assert "| real + bank, 1 turn, top-1, raw (the lookup the model was shipped with) | " in text
     assert [r for r in rows if r.startswith("| real + bank")][0].split(" | ")[2:4] == ["100.0 %", "0.00 m"]

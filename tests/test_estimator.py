@@ -285,3 +285,44 @@ def test_a_shared_estimator_gives_two_threads_the_results_of_one(est):
         torch.testing.assert_close(a, b)
     np.testing.assert_allclose(np.array(got_poses), np.array(ref), atol=1e-6)
     assert torch.get_num_threads() == 1
+
+
+def test_covariance_model_scales_the_spread_and_adds_the_floor(tmp_path):
+    path = tmp_path / "tiny.pt"
+    save_checkpoint(path, tiny_model(), pose_stats=PoseCodec([100.0, 50.0], [20.0, 10.0]), map_info={})
+    e = Estimator.from_checkpoint(path, threads=1, cov_scale_xy=4.0, cov_scale_yaw=9.0, cov_floor_xy=0.5,
+                                  cov_floor_yaw=0.1)
+    rng = np.random.default_rng(3)
+    samples = np.c_[rng.normal(100, 0.3, 8), rng.normal(50, 0.2, 8), rng.normal(0.5, 0.01, 8)]
+    dev = samples - samples.mean(0)
+    raw = dev.T @ dev / 8
+    got = e._estimate(samples).covariance
+    np.testing.assert_allclose(got[:2, :2], 4.0 * raw[:2, :2] + 0.25 * np.eye(2), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got[2, 2], 9.0 * raw[2, 2] + 0.01, rtol=1e-9)
+    np.testing.assert_allclose(got[0, 2], 6.0 * raw[0, 2], rtol=1e-9, atol=1e-15)  # cross: sqrt(4 * 9)
+    assert np.all(np.linalg.eigvalsh(got) > 0)
+    e.set_covariance(1.0, 1.0, 0.05, 0.01)
+    np.testing.assert_allclose(e._estimate(samples).covariance[0, 0], raw[0, 0] + 0.0025, rtol=1e-9)
+    for bad in ((0.0, 1.0, 0.1, 0.1), (1.0, 1.0, float("nan"), 0.1), (1.0, -2.0, 0.1, 0.1)):
+        with pytest.raises(ValueError, match="covariance scales and floors"):
+            e.set_covariance(*bad)
+
+
+def test_covariance_fit_recovers_a_known_model_and_covers_its_levels():
+    from tools.model_alone import coverage, fit_covariance
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    a = rng.normal(size=(n, 3, 3)) * [0.05, 0.05, 0.002]
+    spread = a @ a.transpose(0, 2, 1)  # random positive definite spreads, like 8 samples' covariance
+    true = np.array([400.0, 100.0, 1.5, 0.01])
+    root = np.sqrt([true[0], true[0], true[1]])
+    cov = spread * np.outer(root, root) + np.diag([true[2] ** 2, true[2] ** 2, true[3] ** 2])
+    err = np.einsum("nij,nj->ni", np.linalg.cholesky(cov), rng.normal(size=(n, 3)))
+    fit = fit_covariance(spread, err)
+    for level in (0.25, 0.5, 0.75, 0.95):
+        xy, yaw = coverage(spread, err, fit, level)
+        assert abs(xy - level) < 0.03 and abs(yaw - level) < 0.03
+    assert fit[2] == pytest.approx(1.5, rel=0.3)  # here the yaw floor is hidden by the spread
+    # the unfitted default (spread + a 5 cm floor) is far too confident for such errors
+    assert coverage(spread, err, (1.0, 1.0, 0.05, 0.0087), 0.95)[0] < 0.2

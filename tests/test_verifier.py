@@ -218,6 +218,20 @@ def test_turned_neighbours_find_a_heading_no_training_view_had(shipped, frames):
         turned = loc._neighbours(feature, pts, VerifierConfig(neighbours=24, turn_neighbours=24))
         assert len(plain) == 24 and len(turned) == 96
         np.testing.assert_array_equal(turned[:24], plain)  # the plain neighbours come first
+        # the scan's frame code (one query of its 4 turns, 24 kept per turn for the verifier) gives
+        # the same hypotheses without a second encoding or query
+        code = est.code(pts)
+        assert est.query_k == 24 and code.turn_idx.shape == (4, 24)
+        queries = []
+        query = est.database.query
+        est.database.query = lambda f, k, *a, **kw: (queries.append(k), query(f, k, *a, **kw))[1]
+        try:
+            again = loc._neighbours(code.feature, pts, VerifierConfig(neighbours=24, turn_neighbours=24),
+                                    code.turns, code)
+        finally:
+            est.database.query = query
+        assert queries == []
+        np.testing.assert_allclose(again, turned, atol=1e-6)
         found_plain += near(plain, truth)
         found_turned += near(turned, truth)
     assert found_turned >= 3 and found_turned >= found_plain, (found_plain, found_turned)

@@ -4,7 +4,8 @@ On one encoder (a checkpoint's) and the same scans, each scan's pose is looked u
 :class:`~bevdiffloc_core.database.FeatureDatabase` built from the training drives of a staged config
 (its real frames, their augmented encodings, the bank views of the encoder split), with:
 
-* **database**: which entries it holds (real frames, + 15 augmented encodings of each, + bank views);
+* **database**: which entries it holds (real frames, + the augmented encodings of each (15 when the
+  config has none), + the wide augmented ones (``database.wide_copies``), + bank views);
 * **turns**: the query at 1 turn (the scan as it is) or at its 4 exact 90° turns, merged by
   similarity (``FeatureDatabase.turned_neighbours``);
 * **pose**: the top-1 entry, or the consensus of the top 8 (those within 4 m of the top 1: mean
@@ -37,20 +38,22 @@ import torch
 
 __all__ = ["main", "VARIANTS", "encode_scans", "score"]
 
-#: the database parts' letters in VARIANTS
-PARTS = {"r": "real", "a": "augmented", "b": "bank"}
+#: the database parts' letters in VARIANTS: real frames, augmented encodings (shifts up to
+#: ``database.max_shift``), wide augmented encodings (up to ``database.wide_shift``), bank views
+PARTS = ("r", "a", "w", "b")
 #: (name, database parts, turns, consensus of 8, standardised[, projected dimensions])
 VARIANTS = (
-    ("all: real + augmented + bank, 4 turns, consensus, standardised", "rab", 4, True, True),
-    ("- augmented entries", "rb", 4, True, True),
-    ("- bank entries", "ra", 4, True, True),
+    ("all: real + augmented + wide + bank, 4 turns, consensus, standardised", "rawb", 4, True, True),
+    ("- wide augmented entries", "rab", 4, True, True),
+    ("- augmented entries (both groups)", "rb", 4, True, True),
+    ("- bank entries", "raw", 4, True, True),
     ("- augmented and bank (real frames only)", "r", 4, True, True),
-    ("- 4 turns (1 turn)", "rab", 1, True, True),
-    ("- consensus (top-1)", "rab", 4, False, True),
-    ("- standardisation", "rab", 4, True, False),
+    ("- 4 turns (1 turn)", "rawb", 1, True, True),
+    ("- consensus (top-1)", "rawb", 4, False, True),
+    ("- standardisation", "rawb", 4, True, False),
     ("real + bank, 1 turn, top-1, raw (the lookup the model was shipped with)", "rb", 1, False, False),
-    ("all, keys projected to 128 dimensions", "rab", 4, True, True, 128),
-    ("all, keys projected to 64 dimensions", "rab", 4, True, True, 64),
+    ("all, keys projected to 128 dimensions", "rawb", 4, True, True, 128),
+    ("all, keys projected to 64 dimensions", "rawb", 4, True, True, 64),
 )
 
 
@@ -91,19 +94,26 @@ def score(pred: np.ndarray, gt: np.ndarray, mask=None) -> dict:
 
 
 def training_database(model, cfg, cache: Path, log=lambda *_: None):
-    """The full database of every part (real frames, 15 augmented encodings each, all bank views of
-    the encoder split; raw cosine), built by the staged recipe's own stages with ``cache`` as the run
-    folder (its encodings are kept there and reused)."""
+    """The full database of every part (real frames, the config's augmented encodings of each, 15
+    when it has none, its wide ones, all bank views of the encoder split; raw cosine), built by the
+    staged recipe's own stages with ``cache`` as the run folder (its encodings are kept there and
+    reused) -> (database, part letter of each entry (N,), seconds)."""
     import dataclasses
 
-    from bevdiffloc_core.train.staged import DatabaseConfig, database, prepare, run_cache
+    from bevdiffloc_core.train.staged import database, prepare, run_cache
 
-    cfg = dataclasses.replace(cfg, out_dir=str(cache), database=DatabaseConfig(copies=15, views=(0, 1, 2)))
+    dc = dataclasses.replace(cfg.database, copies=cfg.database.copies or 15, views=(0, 1, 2), dims=0,
+                             standardise=False)
+    cfg = dataclasses.replace(cfg, out_dir=str(cache), database=dc)
     cache.mkdir(parents=True, exist_ok=True)
     prep = prepare(cfg, log=log)
     t0 = time.perf_counter()
     feats = run_cache(cfg, prep, model, log=log)
-    return database(cfg, prep, model, feats, log=log), time.perf_counter() - t0
+    db = database(cfg, prep, model, feats, log=log)
+    n = len(feats.real)  # layout of the stage: real, augmented, wide augmented, bank
+    sizes = (n, dc.copies * n, dc.wide_copies * n, len(db) - n * (1 + dc.copies + dc.wide_copies))
+    part = np.repeat(np.array(PARTS), sizes)
+    return db, part, time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
@@ -122,7 +132,7 @@ def main(argv=None) -> int:
     import yaml
 
     from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
-    from bevdiffloc_core.database import KINDS, FeatureDatabase
+    from bevdiffloc_core.database import FeatureDatabase
     from bevdiffloc_core.train.staged import load_staged_config
 
     torch.set_num_threads(1)
@@ -132,7 +142,7 @@ def main(argv=None) -> int:
     cfg.progress = not args.no_progress
     tag = hashlib.sha1(ckpt.read_bytes()).hexdigest()[:12]
     cache = args.cache or Path("out/lookup_ablation") / f"{ckpt.stem}-{tag}"
-    full, build_s = training_database(model, cfg, cache)
+    full, part, build_s = training_database(model, cfg, cache)
     t0 = time.perf_counter()
     feats, gts, idx = encode_scans(model, args.bags, args.every)
     per_scan = (time.perf_counter() - t0) / max(1, len(gts))
@@ -153,7 +163,9 @@ def main(argv=None) -> int:
         dims = proj[0] if proj else 0
         if dims >= full.dim:
             continue
-        keep = np.isin(full.kinds, [KINDS.index(PARTS[c]) for c in which])
+        if which == "rab" and not (part == "w").any():
+            continue  # no wide group in this config: the row would repeat the first
+        keep = np.isin(part, list(which))
         m = torch.as_tensor(keep)
         db = FeatureDatabase(full.keys[m], full.poses[keep], full.ids[keep], full.kinds[keep],
                              standardise=stdz, dims=dims)

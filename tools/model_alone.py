@@ -11,6 +11,12 @@ i - s, i) by index (``--spacing``, 2 = the node's 0.2 s at 10 Hz). Then, on the 
   whether any of the denoiser's 8 samples (10 steps) is right when none of those entries is: what
   the samples add to the map verifier's hypotheses beyond the neighbours.
 
+* **covariance** (``--fit``): the node's parameters ``model_covariance_scale`` and
+  ``model_covariance_floor`` fitted to the errors of the default pose (2 steps x 8 samples) and of the
+  lookup, so that the 25, 50 and 75 % regions of the predicted covariance hold about those shares of
+  the errors, with the share inside the 95 % region the fit gives (fit on validation drives, report on
+  others: ``--covariance SCALE_XY SCALE_YAW FLOOR_XY FLOOR_YAW`` scores given values).
+
 Prints Markdown tables (SR at 2 m / 5°, same / opposite direction with ``--benchmark``, median e_t,
 within 5 m, within 10°, ms per scan on this CPU, one torch thread). From the repository root::
 
@@ -29,10 +35,61 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["main", "code_drive", "tuples_of", "GRID_STEPS", "GRID_SAMPLES"]
+__all__ = ["main", "code_drive", "tuples_of", "fit_covariance", "coverage", "GRID_STEPS", "GRID_SAMPLES"]
 
 GRID_STEPS = (2, 4, 10)
 GRID_SAMPLES = (1, 4, 8)
+#: the regions the covariance fit matches (the gross errors of a wrong place lie beyond any of them)
+FIT_LEVELS = (0.25, 0.5, 0.75)
+
+
+def _d2(spread: np.ndarray, err: np.ndarray, s_xy, s_yaw, f_xy, f_yaw) -> tuple[np.ndarray, np.ndarray]:
+    """Squared Mahalanobis distances of the errors (N, 3) under spread (N, 3, 3) x scale + floor^2:
+    x-y (N, ...) and yaw (N, ...); the scales and floors broadcast against each other."""
+    s_xy, f_xy = np.asarray(s_xy, float)[..., None], np.asarray(f_xy, float)[..., None]
+    s_yaw, f_yaw = np.asarray(s_yaw, float)[..., None], np.asarray(f_yaw, float)[..., None]
+    a = s_xy * spread[:, 0, 0] + f_xy ** 2
+    b = s_xy * spread[:, 0, 1]
+    d = s_xy * spread[:, 1, 1] + f_xy ** 2
+    ex, ey = err[:, 0], err[:, 1]
+    xy = (d * ex ** 2 - 2 * b * ex * ey + a * ey ** 2) / (a * d - b * b)
+    yaw = err[:, 2] ** 2 / (s_yaw * spread[:, 2, 2] + f_yaw ** 2)
+    return xy, yaw
+
+
+def coverage(spread, err, params, level: float = 0.95) -> tuple[float, float]:
+    """Shares of the errors inside the ``level`` region (x-y ellipse, yaw interval) of the covariance
+    spread x scale + floor^2 with ``params`` = (scale xy, scale yaw, floor xy, floor yaw)."""
+    from scipy.stats import chi2
+
+    xy, yaw = _d2(spread, err, *params)
+    return float(np.mean(xy < chi2.ppf(level, 2))), float(np.mean(yaw < chi2.ppf(level, 1)))
+
+
+def fit_covariance(spread: np.ndarray, err: np.ndarray) -> tuple[float, float, float, float]:
+    """(scale xy, scale yaw, floor xy (m), floor yaw (rad)) whose covariance puts about 25, 50 and
+    75 % of the errors (N, 3: x, y, wrapped yaw) inside its 25, 50 and 75 % regions; spread (N, 3, 3)
+    the poses' unscaled sample covariances. A grid search (x-y and yaw apart)."""
+    from scipy.stats import chi2
+
+    levels = np.asarray(FIT_LEVELS)
+    scales = np.geomspace(0.1, 1e4, 61)
+    floors_xy, floors_yaw = np.geomspace(0.01, 20.0, 61), np.geomspace(1e-4, 0.5, 61)
+    sg, fg = np.meshgrid(scales, floors_xy, indexing="ij")
+    best = []
+    for k, (fgrid, q) in enumerate(((fg, chi2.ppf(levels, 2)), (None, chi2.ppf(levels, 1)))):
+        if k == 0:
+            d2 = np.stack([_d2(spread, err, sg[i], 1.0, fg[i], 1.0)[0] for i in range(len(scales))])
+        else:
+            sy, fy = np.meshgrid(scales, floors_yaw, indexing="ij")
+            d2 = np.stack([_d2(spread, err, 1.0, sy[i], 1.0, fy[i])[1] for i in range(len(scales))])
+            fgrid = fy
+        cov = (d2[..., None] < q).mean(axis=2)  # (scales, floors, levels)
+        loss = ((cov - levels) ** 2).sum(-1)
+        i, j = np.unravel_index(np.argmin(loss), loss.shape)
+        best.append((float(scales[i]), float(fgrid[i, j])))
+    (s_xy, f_xy), (s_yaw, f_yaw) = best
+    return s_xy, s_yaw, f_xy, f_yaw
 
 
 def code_drive(est, bag, batch: int = 16):
@@ -97,6 +154,10 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=32, help="tuples per denoiser call (default 32)")
     p.add_argument("--every", type=int, default=1, help="score every N-th tuple (default 1: all)")
     p.add_argument("--query-turns", type=int, default=4, choices=(1, 4), help="turns looked up (default 4)")
+    p.add_argument("--fit", action="store_true",
+                   help="fit model_covariance_scale / model_covariance_floor (validation drives only)")
+    p.add_argument("--covariance", type=float, nargs=4, metavar=("SCALE_XY", "SCALE_YAW", "FLOOR_XY", "FLOOR_YAW"),
+                   help="score these covariance settings (default: the node's)")
     args = p.parse_args(argv)
     from bevdiffloc_core.estimator import Estimator
     from bevdiffloc_core.params import checkpoint_path
@@ -104,6 +165,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     est = Estimator.from_checkpoint(checkpoint_path(args.checkpoint), threads=1, thread_policy="fixed",
                                     query_turns=args.query_turns)
+    calib = args.fit or args.covariance is not None
+    if calib:
+        est.set_covariance(1.0, 1.0, 1e-9, 1e-9)  # every estimate's covariance = its raw spread
     if est.database is None:
         print(f"model_alone: {checkpoint_path(args.checkpoint)} has no feature database", file=sys.stderr)
         return 2
@@ -136,15 +200,19 @@ def main(argv=None) -> int:
             "ms a scan (+ coding) |")
     print(head + "\n|---|" + "---:|" * (head.count("|") - 2))
     t0 = time.perf_counter()
-    look = np.array([est.lookup(codes[i]).pose for i in newest])
+    look_est = [est.lookup(codes[i]) for i in newest]
     ms = 1000 * (time.perf_counter() - t0) / n
+    look = np.array([e.pose for e in look_est])
+    spreads = {"lookup": (np.array([e.covariance for e in look_est]), look)}
     print(f"| lookup (consensus of 8) | {_scores(look, gt_t, opp_t)} | {ms:.1f} |", flush=True)
     top1 = np.array([codes[i].poses[0] for i in newest])
     print(f"| lookup, top-1 entry | {_scores(top1, gt_t, opp_t)} | - |", flush=True)
     grid = [(s, m) for s in GRID_STEPS for m in GRID_SAMPLES] if args.grid else [(10, 8)]
+    if calib and (2, 8) not in grid:
+        grid.insert(0, (2, 8))
     samples_right = None
     for steps, samples in grid:
-        poses, right = [], []
+        poses, right, covs = [], [], []
         t0 = time.perf_counter()
         for a in range(0, n, args.batch):
             chunk = tups[a:a + args.batch]
@@ -153,12 +221,15 @@ def main(argv=None) -> int:
             for e in est.localize_batch(feats, num_samples=samples, steps=steps, seed=0, neighbours=guide):
                 poses.append(e.pose)
                 right.append(e.samples)
+                covs.append(e.covariance)
         ms = 1000 * (time.perf_counter() - t0) / n
         poses = np.array(poses)
         print(f"| denoiser, {steps} steps x {samples} samples | {_scores(poses, gt_t, opp_t)} | {ms:.1f} |",
               flush=True)
         if (steps, samples) == (10, 8):
             samples_right = right
+        if (steps, samples) == (2, 8):
+            spreads["denoiser"] = (np.array(covs), poses)
     if samples_right is not None:
         from bevdiffloc_core.evaluate import pose_errors
 
@@ -172,7 +243,33 @@ def main(argv=None) -> int:
         print(f"\nhypotheses: a right entry among the neighbours in {100 * nb.mean():.1f} % of scans; a "
               f"right sample (10 steps x 8) in {100 * smp.mean():.1f} %; a right sample where no neighbour "
               f"is right in {100 * (smp & ~nb).mean():.1f} % ({int((smp & ~nb).sum())} of {n})")
+    if calib:
+        _covariance_report(spreads, gt_t, args)
     return 0
+
+
+def _covariance_report(spreads: dict, gt: np.ndarray, args) -> None:
+    """Print the covariance fit (``--fit``) or the coverage of given settings (``--covariance``)."""
+    from bevdiffloc_core.geometry import wrap_angle
+    from bevdiffloc_core.params import LocalizerParams
+
+    node = LocalizerParams()
+    given = tuple(args.covariance) if args.covariance is not None else (
+        *node.model_covariance_scale, *node.model_covariance_floor)
+    print("\n| model pose | covariance (scale xy, scale yaw, floor xy m, floor yaw rad) | inside 25 / 50 / 75 / 95 % "
+          "xy | inside 25 / 50 / 75 / 95 % yaw |\n|---|---|---:|---:|")
+    for name, (spread, pred) in spreads.items():
+        err = np.asarray(pred, float) - gt
+        err[:, 2] = wrap_angle(err[:, 2])
+        rows = [("given", given)]
+        if args.fit:
+            rows.append(("fitted", fit_covariance(spread, err)))
+        for what, prm in rows:
+            cov = [coverage(spread, err, prm, level) for level in (*FIT_LEVELS, 0.95)]
+            xy = " / ".join(f"{100 * c[0]:.0f}" for c in cov)
+            yaw = " / ".join(f"{100 * c[1]:.0f}" for c in cov)
+            vals = ", ".join(f"{v:.4g}" for v in prm)
+            print(f"| {name} ({what}) | [{vals}] | {xy} % | {yaw} % |")
 
 
 if __name__ == "__main__":

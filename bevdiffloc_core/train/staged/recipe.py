@@ -46,22 +46,26 @@ __all__ = ["StagedConfig", "DatabaseConfig", "Prepared", "FeatureCache", "prepar
 @dataclass(frozen=True)
 class DatabaseConfig:
     """What the model's feature database holds: every real training frame, ``copies`` augmented
-    encodings of each (exact 90° turns, shifts of up to ``max_shift`` px), the bank views ``views``
-    (0 oldest .. 2 newest) of the encoder split's tuples; ``standardise``: z-score each dimension
-    before the cosine; ``dims`` > 0: keys projected onto the database's ``dims`` principal axes (less
-    memory read per query)."""
+    encodings of each (exact 90° turns, shifts of up to ``max_shift`` px), ``wide_copies`` more with
+    shifts of up to ``wide_shift`` px (far enough to reach the other lanes of the street, where drives
+    the opposite way run), the bank views ``views`` (0 oldest .. 2 newest) of the encoder split's
+    tuples; ``standardise``: z-score each dimension before the cosine; ``dims`` > 0: keys projected
+    onto the database's ``dims`` principal axes (less memory read per query)."""
 
     copies: int = 15
     max_shift: int = 4
+    wide_copies: int = 0
+    wide_shift: int = 8
     views: tuple[int, ...] = (0, 1, 2)
     standardise: bool = False
     dims: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "views", tuple(int(v) for v in self.views))
-        if min(self.copies, self.max_shift, self.dims) < 0 or any(v not in (0, 1, 2) for v in self.views):
-            raise ValueError("database: copies, max_shift and dims must be >= 0 and views a subset of "
-                             "[0, 1, 2]")
+        if min(self.copies, self.max_shift, self.wide_copies, self.wide_shift, self.dims) < 0 or \
+                any(v not in (0, 1, 2) for v in self.views):
+            raise ValueError("database: copies, max_shift, wide_copies, wide_shift and dims must be >= 0 "
+                             "and views a subset of [0, 1, 2]")
 
     @classmethod
     def from_dict(cls, d: dict | None) -> DatabaseConfig:
@@ -206,18 +210,24 @@ def run_cache(cfg: StagedConfig, prep: Prepared, model: BEVDiffLoc, log=print) -
 def database(cfg: StagedConfig, prep: Prepared, model: BEVDiffLoc, cache: FeatureCache,
              log=print) -> FeatureDatabase:
     """Stage 4: the model's feature database (:class:`DatabaseConfig`), from the cached real and bank
-    features and the augmented encodings (cached in ``out_dir/features_augmented.pt``)."""
+    features and the augmented encodings (cached in ``out_dir/features_augmented.pt`` and, for the
+    wide group, ``features_augmented_wide.pt``)."""
     dc = cfg.database
     t0 = time.perf_counter()
     feats, poses, ids, kinds = [cache.real], [cache.real_poses], [cache.real_ids], [0]
-    if dc.copies:
-        path = Path(cfg.out_dir) / "features_augmented.pt"
+    # (file, copies, shift, seed): each group of augmented encodings is cached on its own
+    groups = (("features_augmented.pt", dc.copies, dc.max_shift, cfg.seed),
+              ("features_augmented_wide.pt", dc.wide_copies, dc.wide_shift, cfg.seed + 1))
+    for name, copies, shift, seed in groups:
+        if not copies:
+            continue
+        path = Path(cfg.out_dir) / name
         saved = torch.load(path, map_location="cpu", weights_only=True) if path.is_file() else None
-        want = {"copies": dc.copies, "max_shift": dc.max_shift, "seed": cfg.seed}
+        want = {"copies": copies, "max_shift": shift, "seed": seed}
         stale = saved is None or saved.get("settings") != want
-        if stale or len(saved["features"]) != dc.copies * len(cache.real):
+        if stale or len(saved["features"]) != copies * len(cache.real):
             real, _ = real_views(prep.sequences, model.config.bev)
-            f, lab, src = encode_augmented(model, real.dense, real.poses, dc.copies, dc.max_shift, cfg.seed,
+            f, lab, src = encode_augmented(model, real.dense, real.poses, copies, shift, seed,
                                            progress=cfg.progress)
             saved = {"settings": want, "features": f, "poses": torch.as_tensor(lab),
                      "source": torch.as_tensor(src)}
@@ -301,7 +311,8 @@ def run_all(cfg: StagedConfig, log=print) -> Path:
     db = database(cfg, prep, encoder, cache, log)
     model = run_denoiser(cfg, prep, encoder, heads, cache, db, log)
     info = {"recipe": "staged", "bank": {k: v for k, v in prep.bank.info.items() if k != "sequences"},
-            "encoder": dataclasses.asdict(cfg.encoder), "denoiser": dict(cfg.denoiser),
+            "encoder": dataclasses.asdict(cfg.encoder), "database": dataclasses.asdict(cfg.database),
+            "denoiser": dict(cfg.denoiser),
             "train_bags": list(cfg.train_bags), "cells": prep.centres.tolist(),
             "wall_s": time.perf_counter() - t0}
     path = save_checkpoint(Path(cfg.out_dir) / "model.pt", model, pose_stats=prep.codec,
