@@ -21,7 +21,7 @@ from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.posecode import PoseCodec
 
 __all__ = ["Estimator", "PoseEstimate", "FrameCode", "cluster_pose", "PRECISIONS", "THREAD_POLICIES",
-           "HEAVY_OP_MACS", "LOOKUP_K", "LOOKUP_RADIUS"]
+           "HEAVY_OP_MACS", "LOOKUP_K", "LOOKUP_RADIUS", "DATABASE_SEARCHES"]
 
 #: the database lookup's pose: the consensus of the LOOKUP_K best entries within LOOKUP_RADIUS metres
 #: of the best (REFERENCE §12b)
@@ -29,6 +29,11 @@ LOOKUP_K = 8
 LOOKUP_RADIUS = 4.0
 
 PRECISIONS = ("float32", "bfloat16")
+#: how the database is searched at inference (``FeatureDatabase.use_coarse``): the coarse pass ranks
+#: by COARSE_DIMS principal components, the exact pass the COARSE_CANDIDATES best of those
+DATABASE_SEARCHES = ("coarse", "exact")
+COARSE_DIMS = 64
+COARSE_CANDIDATES = 512
 THREAD_POLICIES = ("auto", "fixed")
 # A stage whose typical operation (one conv of the first CNN layer, one transformer projection)
 # has fewer multiply-accumulates than this runs on one thread under the "auto" policy. Measured on
@@ -160,6 +165,8 @@ class Estimator:
             :meth:`set_covariance`, fitted by ``tools/model_alone.py --fit``.
         query_turns: the exact 90° turns of each scan whose features are looked up in the feature
             database (:meth:`code`): 1 (the scan as it is) or 4 (every heading of the same place).
+        database_search: "coarse" (two passes, ``FeatureDatabase.use_coarse``: about half the time of
+            a full pass over the shipped database) or "exact".
     """
 
     def __init__(self, model: BEVDiffLoc, meta: dict, device: str | torch.device = "cpu",
@@ -167,7 +174,8 @@ class Estimator:
                  r_yaw: float = float(np.deg2rad(10.0)), cov_floor_xy: float = 0.05,
                  cov_floor_yaw: float = float(np.deg2rad(0.5)), seed: int = 0,
                  denoiser_precision: str | None = None, thread_policy: str = "auto",
-                 query_turns: int = 4, cov_scale_xy: float = 1.0, cov_scale_yaw: float = 1.0) -> None:
+                 query_turns: int = 4, cov_scale_xy: float = 1.0, cov_scale_yaw: float = 1.0,
+                 database_search: str = "coarse") -> None:
         for p in (precision, denoiser_precision or precision):
             if p not in PRECISIONS:
                 raise ValueError(f"precision must be one of {PRECISIONS}, got {p!r}")
@@ -195,6 +203,10 @@ class Estimator:
             raise ValueError(f"query_turns must be 1 or 4, got {query_turns!r}")
         self.query_turns = int(query_turns)
         self.database = getattr(self.net, "database", None)
+        if database_search not in DATABASE_SEARCHES:
+            raise ValueError(f"database_search must be one of {DATABASE_SEARCHES}, got {database_search!r}")
+        if self.database is not None:
+            self.database.use_coarse(COARSE_DIMS if database_search == "coarse" else 0, COARSE_CANDIDATES)
         # neighbours a frame keeps: the denoiser's guidance and the lookup's consensus
         self.neighbours_k = max(int(self.config.guide_k), LOOKUP_K) if self.database is not None else 0
         #: nearest entries kept per turn (>= neighbours_k; the localizer raises it to what its map

@@ -134,7 +134,8 @@ def load_estimator(params: LocalizerParams):
 
     est = Estimator.from_checkpoint(checkpoint_path(params.checkpoint), device=params.device,
                                     threads=params.threads or None, precision=params.precision,
-                                    query_turns=params.query_turns)
+                                    query_turns=params.query_turns,
+                                    database_search=params.database_search)
     if params.pipelined:
         est.share()
     return est

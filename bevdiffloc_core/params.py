@@ -55,6 +55,8 @@ class LocalizerParams:
     model_pose: the model's own pose: "denoiser" (the paper's diffusion model, guided by the feature
     database) or "lookup" (the database alone: the consensus of the scan's 8 nearest entries, no
     denoiser). query_turns: 1 or 4 exact 90-degree turns of each scan looked up in the database.
+    database_search: "coarse" (a pass over the keys' 64 principal components, then the 512 best
+    exactly: about half the time) or "exact" (every key, the full width).
     tuple_spacing: seconds between the tuple's frames (0.2 s = 2 frames at 10 Hz, 4 at 20 Hz).
     tuple_spacing_frames: 0 = tuples by stamp (tuple_spacing); N >= 1 = by frame index instead,
     frames i - 2N, i - N, i (the training tuples; exact only, no stand-ins).
@@ -120,6 +122,7 @@ class LocalizerParams:
     num_samples: int = 8
     model_pose: str = "denoiser"
     query_turns: int = 4
+    database_search: str = "coarse"
     tuple_spacing: float = 0.2
     tuple_spacing_frames: int = 0
     tuple_tolerance: float = 0.05
@@ -216,6 +219,7 @@ class LocalizerParams:
              f"must be one of {', '.join(MODEL_POSE_CHOICES)}")
         need(self.query_turns in (1, 4) and not isinstance(self.query_turns, bool), "query_turns",
              "must be 1 or 4")
+        need(self.database_search in ("coarse", "exact"), "database_search", "must be coarse or exact")
         need(self.precision in PRECISION_CHOICES, "precision",
              f"must be one of {', '.join(PRECISION_CHOICES)}")
         need(isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")
@@ -249,7 +253,7 @@ def _finite(v) -> bool:
 
 
 #: Parameters that cannot change while the node runs (the model, device, topics and QoS are set up once).
-READ_ONLY = frozenset({"checkpoint", "map", "query_turns",
+READ_ONLY = frozenset({"checkpoint", "map", "query_turns", "database_search",
                        "input_topic", "output_topic", "device", "threads", "precision",
                        "qos", "initialpose_topic", "warmup", "pipelined", "diagnostics_period", "log_period"})
 
@@ -264,6 +268,7 @@ DESCRIPTIONS = {
     "num_samples": "pose samples per scan for pose, covariance and confidence (>= 1)",
     "model_pose": "the model's own pose: denoiser (diffusion, database-guided) or lookup (database alone)",
     "query_turns": "exact 90-degree turns of each scan looked up in the feature database (1 or 4)",
+    "database_search": "feature-database search: coarse (two passes, about 2x faster) or exact",
     "tuple_spacing": "seconds between the 3 frames of a tuple",
     "tuple_spacing_frames": "0 = tuples by stamp (tuple_spacing); N = by frame index i-2N, i-N, i",
     "tuple_tolerance": "largest stamp offset of a cached scan from a wanted tuple stamp, s",
@@ -307,6 +312,7 @@ DESCRIPTIONS = {
 #: The parameters that change what a scan's pose is (the offline tools take these from the file and
 #: as flags; topics, QoS, diagnostics and the relocalize service are the node's alone).
 OFFLINE_PARAMS = ("checkpoint", "map_frame", "steps", "num_samples", "model_pose", "query_turns",
+                  "database_search",
                   "tuple_spacing", "tuple_spacing_frames",
                   "tuple_tolerance", "tuple_fallback_tolerance", "device", "threads", "precision", "seed",
                   "min_points", "max_points", "base_to_sensor", "confidence_threshold",

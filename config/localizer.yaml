@@ -15,6 +15,7 @@
     num_samples: 8                  # pose samples per scan (pose = densest cluster; covariance from it)
     model_pose: denoiser            # the model's own pose: denoiser (diffusion) or lookup (database alone)
     query_turns: 4                  # exact 90-degree turns of each scan looked up in the feature database
+    database_search: coarse         # coarse (64 principal components, then the 512 best exactly) or exact
     tuple_spacing: 0.2              # s between the tuple's 3 frames (past only: t-0.4, t-0.2, t)
     tuple_spacing_frames: 0         # 0 = tuples by stamp; N = by frame index i-2N, i-N, i instead
     tuple_tolerance: 0.05           # s a cached scan may be off a wanted stamp

@@ -59,6 +59,8 @@ encoder:
   seed: 0
 database:
   copies: 15              # augmented encodings of each real frame (REFERENCE §12b: 16 in all)
+  wide_copies: 15         # 15 more with shifts of up to 8 px (6.4 m): they reach the other lanes, where
+  wide_shift: 8           # the opposite-direction drives run (lookup SR +7.1 points on validation)
   views: [0, 1, 2]        # every view of the encoder split's bank tuples
   standardise: false
 denoiser:

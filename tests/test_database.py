@@ -249,3 +249,31 @@ def test_lookup_pose_is_refused_up_front_for_a_checkpoint_without_a_database(tmp
     with pytest.raises(ParamError, match="model_pose"):
         loc.set_params(LocalizerParams(model_pose="lookup", map="none"))
     assert loc.params.model_pose == "denoiser"  # nothing changed
+
+
+def test_coarse_search_finds_the_exact_neighbours_and_stays_exact_where_it_must():
+    rng = np.random.default_rng(1)
+    # features with a low-dimensional structure (like F_P): 6 strong directions, weak noise
+    basis = rng.normal(size=(6, 48))
+    f = torch.as_tensor(rng.normal(size=(3000, 6)) @ basis + 0.05 * rng.normal(size=(3000, 48)),
+                        dtype=torch.float32)
+    db = FeatureDatabase(f, np.zeros((3000, 3)), np.column_stack([np.zeros(3000, int), np.arange(3000)]))
+    q = f[:50] + 0.05 * torch.as_tensor(rng.normal(size=(50, 48)), dtype=torch.float32)
+    ref_s, ref_i = db.query(q, 10)
+    assert not db.coarse and db.use_coarse(dims=8, candidates=200) is db and db.coarse
+    s, i = db.query(q, 10)
+    recall = np.mean([len(set(a.tolist()) & set(b.tolist())) / 10 for a, b in zip(i, ref_i, strict=True)])
+    assert recall > 0.98
+    same = (i == ref_i).all(dim=1)
+    torch.testing.assert_close(s[same], ref_s[same])  # where both agree, the similarities are the exact ones
+    # exclusion (training queries) and k beyond the candidates stay exact
+    ex = db.query(q, 5, query_ids=db.ids[:50], exclude=2)
+    db.use_coarse(0)
+    assert not db.coarse
+    ex_ref = db.query(q, 5, query_ids=db.ids[:50], exclude=2)
+    assert torch.equal(ex[1], ex_ref[1])
+    db.use_coarse(dims=8, candidates=200)
+    assert torch.equal(db.query(q, 300)[1], FeatureDatabase(f, np.zeros((3000, 3))).query(q, 300)[1])
+    # a database too small for two passes searches exactly
+    small, sf = _db(n=40, d=8)
+    assert not small.use_coarse(dims=4, candidates=64).coarse
