@@ -146,7 +146,7 @@ def test_direction_split_row_and_main(bench, tmp_path, capsys):
             for k, (t, y) in enumerate([(1.0, 1.0), (3.0, 1.0), (1.0, 10.0), (50.0, 1.0)])]
     csv_path = write_frame_csv(tmp_path / "frames.csv", rows)
     assert direction_split.split_rows(csv_path, flags) == (
-        "| frames.csv | 4 | 50.0 % | 50.0 / 0.0 | 2.0 / 25.5 | 1.0 / 5.5 |")
+        "| frames.csv | 4 | 50.0 % | 50.0 / 0.0 | 2.0 / 25.5 | 1.0 / 5.5 | 100.0 / 50.0 | 100.0 / 50.0 |")
     with pytest.raises(ValueError, match="not a test frame"):
         direction_split.split_rows(csv_path, {"test_00": np.zeros(2, dtype=bool)})
     # end to end on the tiny benchmark: its protocol's flags for test_00

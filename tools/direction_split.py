@@ -24,8 +24,9 @@ __all__ = ["protocol_flags", "split_rows", "main"]
 
 HEADER = (
     "| per-frame file | frames | share opposite | SR same / opposite (%) "
-    "| median e_t same / opposite (m) | median e_y same / opposite (deg) |\n"
-    "|---|---:|---:|---:|---:|---:|"
+    "| median e_t same / opposite (m) | median e_y same / opposite (deg) "
+    "| within 5 m same / opposite (%) | within 10° same / opposite (%) |\n"
+    "|---|---:|---:|---:|---:|---:|---:|---:|"
 )
 
 
@@ -60,7 +61,8 @@ def split_rows(path: str | Path, flags: dict[str, np.ndarray]) -> str:
     ok = success_mask(et, ey)
     same = ~opp
     return (f"| {Path(path).name} | {len(rows)} | {_pct(opp)} % | {_pct(ok[same])} / {_pct(ok[opp])} | "
-            f"{_median(et[same])} / {_median(et[opp])} | {_median(ey[same])} / {_median(ey[opp])} |")
+            f"{_median(et[same])} / {_median(et[opp])} | {_median(ey[same])} / {_median(ey[opp])} | "
+            f"{_pct(et[same] < 5)} / {_pct(et[opp] < 5)} | {_pct(ey[same] < 10)} / {_pct(ey[opp] < 10)} |")
 
 
 def build_parser() -> argparse.ArgumentParser:
