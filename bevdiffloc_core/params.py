@@ -158,8 +158,8 @@ class LocalizerParams:
     turn_hypotheses: int = 24
     registration_covariance_scale: list[float] = field(default_factory=lambda: [30.0, 3.3])
     registration_covariance_floor: list[float] = field(default_factory=lambda: [0.05, 0.0017])
-    model_covariance_scale: list[float] = field(default_factory=lambda: [1.0, 1.0])
-    model_covariance_floor: list[float] = field(default_factory=lambda: [0.05, 0.0087])
+    model_covariance_scale: list[float] = field(default_factory=lambda: [562.0, 147.0])
+    model_covariance_floor: list[float] = field(default_factory=lambda: [1.23, 0.0001])
 
     @classmethod
     def names(cls) -> list[str]:

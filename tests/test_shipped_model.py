@@ -1,7 +1,8 @@
 """The shipped checkpoint still localises the committed sample bag.
 
 `bevdiffloc_core/models/bevdiffloc_small_synth.pt` (the staged recipe with the plain-CNN encoder:
-`config/train_small_cnn.yaml`; report in `docs/results/synth_small_cnn/`) on `bags/sample_test` (150
+`config/train_small_cnn.yaml`, then `config/train_small_cnn_long.yaml`; report in
+`docs/results/synth_small_cnn/`) on `bags/sample_test` (150
 scans of the benchmark's test_00) through the batch path (Localizer + Estimator with the default
 parameters: the denoiser guided by the feature database, 4 query turns, past-only tuples i-4, i-2,
 i, 8 samples, 2 DDIM steps, seed 0). A change to the simulator, the BEV, the model, the database,
@@ -9,8 +10,9 @@ the retrieval guidance or the sampler that breaks localisation fails here.
 
 Thresholds: the SR measured on this bag when the checkpoint was committed minus 5 points (or 80 %,
 whichever is lower), the median position error at 1.5 x and the median yaw error at 2 x the
-measured values. The ViT-encoder checkpoint this one replaced scored SR 35.6 %, 3.37 m / 1.37 deg
-here (10 DDIM steps), the end-to-end one before it 0.0 %, 19.7 m / 6.15 deg. Set the *_MEASURED
+measured values. The checkpoint this one replaced (the same encoder 3,600 steps shorter, the database
+without its wide entries) scored SR 61.0 %, 1.51 m / 0.54 deg here, the ViT-encoder one before it
+35.6 %, 3.37 m / 1.37 deg (10 DDIM steps), the end-to-end one before that 0.0 %, 19.7 m / 6.15 deg. Set the *_MEASURED
 values anew whenever a better checkpoint is committed.
 """
 
@@ -26,9 +28,9 @@ from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "bags" / "sample_test"
 # measured when the checkpoint was committed (docs/results/synth_small_cnn/report.md, "Sample bag")
-SR_MEASURED = 61.0  # percent
-MEDIAN_T_MEASURED = 1.51  # metres
-MEDIAN_Y_MEASURED = 0.54  # degrees
+SR_MEASURED = 82.9  # percent
+MEDIAN_T_MEASURED = 0.74  # metres
+MEDIAN_Y_MEASURED = 0.72  # degrees
 SR_THRESHOLD = min(SR_MEASURED - 5.0, 80.0)
 
 

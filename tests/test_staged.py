@@ -143,6 +143,12 @@ def test_shipped_configs_load_for_their_recipes():
     staged = load_staged_config(read_config(repo / "config" / "train_small.yaml"))
     assert staged.model_config().num_rotations == 1 and staged.bank.tuples_per_anchor == 4
     assert staged.denoiser["guide_k"] > 0
+    first = load_staged_config(read_config(repo / "config" / "train_small_cnn.yaml"))
+    long = load_staged_config(read_config(repo / "config" / "train_small_cnn_long.yaml"))
+    # the shipped model's second command continues the first one's encoder, all else repeated
+    assert long.encoder.init_state == f"{first.out_dir}/encoder_state.pt" and long.out_dir != first.out_dir
+    assert long.database == first.database and long.database.wide_copies == 15
+    assert long.bank == first.bank and long.model == first.model and long.denoiser == first.denoiser
     for name in ("train_e2e_small.yaml", "finetune_small.yaml", "train_paper.yaml"):
         assert read_config(repo / "config" / name).get("recipe", "end_to_end") == "end_to_end"
         load_config(repo / "config" / name)
