@@ -251,7 +251,7 @@ def test_model_covariance_parameters_reach_the_estimator_and_are_validated():
                                                  model_covariance_floor=[1.8, 0.01]))
     assert calls[-1] == (50.0, 20.0, 1.8, 0.01)
     loc.set_params(LocalizerParams(model_covariance_floor=[2.5, 0.02]))
-    assert calls[-1] == (1.0, 1.0, 2.5, 0.02)
+    assert calls[-1] == (*LocalizerParams().model_covariance_scale, 2.5, 0.02)  # the default scale
     for bad in ([1.0], [1.0, 0.0], [float("inf"), 1.0]):
         with pytest.raises(ValueError, match="model_covariance_floor"):
             LocalizerParams(model_covariance_floor=bad).validate()
