@@ -290,3 +290,20 @@ def test_map_eval_tool_reports_fits_and_plots(tmp_path, capsys):
     assert len(rows) == 146 and {"verified", "ratio", "mode", "e_x", "gt_x"} <= set(rows[0])
     s = map_eval.summary([{**r, "verified": r["verified"] == "True"} for r in rows])
     assert s["verified"] > 90 and s["wrong_verified"] == 0
+
+
+def test_map_eval_global_mode_buffers_frames_with_their_database_neighbours(shipped):
+    """Between two evaluated tuples the tool only buffers frames; it must keep their whole frame codes
+    (the node does), or the denoiser of the next tuple runs unguided by them."""
+    from bevdiffloc_core.localizer import Localizer
+    from bevdiffloc_core.params import LocalizerParams
+    from tools import map_eval
+
+    est, ver = shipped
+    loc = Localizer(est, LocalizerParams(threads=1, tracking=False), ver)
+    added = []
+    add = loc.add
+    loc.add = lambda frame, code, *a, **kw: (added.append(code), add(frame, code, *a, **kw))[1]
+    rows = map_eval.run_bag(loc, SAMPLE, global_every=50, progress=False)
+    assert len(rows) == 2 and len(added) >= 140
+    assert all(getattr(c, "codes", None) is not None for c in added)
