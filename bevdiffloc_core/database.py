@@ -103,7 +103,8 @@ class FeatureDatabase:
         components (a quarter of the memory a full pass reads), then the ``candidates`` best by their
         exact cosine. The k best of those are the exact k best unless one lies beyond the candidates
         in the coarse ranking (recall of the 24 best: 0.9994 on the shipped database). Queries with
-        near-copy exclusion (training) stay exact. ``dims`` 0 switches back to exact search."""
+        near-copy exclusion (training) stay exact. ``dims`` 0 switches back to exact search. It sets
+        the search of this object, so of every estimator and model that shares it."""
         if not dims or dims >= self.key_dim or candidates >= len(self):
             self._coarse = None
             return self
@@ -177,7 +178,8 @@ class FeatureDatabase:
         db_ids = torch.as_tensor(self.ids) if qid is not None else None
         sims = [torch.empty((0, k))]
         idx = [torch.empty((0, k), dtype=torch.long)]
-        coarse = self._coarse if qid is None and k <= (self._coarse or (0, 0, 0, 0))[3] else None
+        # two passes only for plain queries (no exclusion) that want no more than the candidates
+        coarse = self._coarse if qid is None and self._coarse and k <= self._coarse[3] else None
         step = min(chunk, 64) if coarse is not None else chunk  # the candidates' keys: 64 x C x D floats
         for a in range(0, len(q), step):
             qa = q[a:a + step]
@@ -194,7 +196,7 @@ class FeatureDatabase:
             s = (self.keys @ qa.T).T
             v, i = s.topk(k + extra, dim=1)
             if extra:
-                qi, di = qid[a:a + chunk], db_ids[i]
+                qi, di = qid[a:a + step], db_ids[i]
                 bad = (di[..., 0] == qi[:, None, 0]) & ((di[..., 1] - qi[:, None, 1]).abs() <= exclude) & \
                       (qi[:, None, 0] >= 0)
                 v = v.masked_fill(bad, -2.0)
@@ -230,18 +232,19 @@ class FeatureDatabase:
         sims, idx = sims[..., :k].reshape(b, r * k), idx[..., :k].reshape(b, r * k)
         order = sims.argsort(dim=1, descending=True, stable=True)[:, :k]
         best, turn = idx.gather(1, order).numpy(), (order // k).numpy()
-        poses = self.poses[best].copy()
+        return self._turned(best, turn), sims.gather(1, order).numpy()
+
+    def _turned(self, idx: np.ndarray, turn: np.ndarray) -> np.ndarray:
+        """Poses of entries ``idx`` with ``turn`` x 90° added to the yaw (wrapped), same shapes."""
+        poses = self.poses[idx].copy()
         poses[..., 2] = np.remainder(poses[..., 2] + turn * (math.pi / 2) + math.pi, 2 * math.pi) - math.pi
-        return poses, sims.gather(1, order).numpy()
+        return poses
 
     def turn_poses(self, idx: np.ndarray) -> np.ndarray:
         """Entry indices per turn (R, K) -> their poses (R, K, 3) with turn r's r x 90° added to the
         yaw: the scan's own pose as each entry of each turn says it is."""
         idx = np.asarray(idx)
-        poses = self.poses[idx].copy()
-        turn = np.arange(idx.shape[0])[:, None]
-        poses[..., 2] = np.remainder(poses[..., 2] + turn * (math.pi / 2) + math.pi, 2 * math.pi) - math.pi
-        return poses
+        return self._turned(idx, np.arange(idx.shape[0])[:, None])
 
     def lookup(self, turn_features: torch.Tensor, k: int = 8,
                radius: float = 4.0) -> tuple[np.ndarray, np.ndarray]:

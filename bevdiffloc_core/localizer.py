@@ -316,7 +316,7 @@ class Localizer:
         out.model_estimate = self._localize(out)
         t1 = time.perf_counter()
         out.neighbours = self._neighbours(out.features[-1], out.cloud, self.verifier.config,
-                                          self._turns_of(out), self._code_of(out))
+                                          self._code_of(out))
         out.timings.update(localize=t1 - t0, neighbours=time.perf_counter() - t1)
 
     def encode_batch(self, points_list) -> list:
@@ -544,7 +544,7 @@ class Localizer:
             scan = out.scan
             neighbours = out.neighbours
             if neighbours is None:
-                neighbours = self._neighbours(feature, out.cloud, cfg, self._turns_of(out), self._code_of(out))
+                neighbours = self._neighbours(feature, out.cloud, cfg, self._code_of(out))
             hyps = hypotheses_of(est, neighbours, cfg)
             limit = None
             if tracked is not None and tracked.verified and not self._force_global:  # the model check
@@ -600,11 +600,6 @@ class Localizer:
         return out
 
     @staticmethod
-    def _turns_of(out: Result):
-        """The newest scan's turn features from its frame code, or None."""
-        return getattr(out.codes[-1], "turns", None) if out.codes else None
-
-    @staticmethod
     def _code_of(out: Result):
         """The newest scan's frame code, or None."""
         return out.codes[-1] if out.codes else None
@@ -617,14 +612,14 @@ class Localizer:
             cfg = self.verifier.config
             est.query_k = max(int(est.neighbours_k), int(cfg.neighbours), int(cfg.turn_neighbours))
 
-    def _neighbours(self, feature, points, cfg, turns=None, code=None) -> np.ndarray | None:
+    def _neighbours(self, feature, points, cfg, code=None) -> np.ndarray | None:
         """Database neighbours of the newest scan as sensor poses (K, 3): the ``cfg.neighbours`` nearest
         to its feature, then, for each exact 90-degree turn k = 1..3 of its BEV image (``cfg.turn_neighbours``
         > 0), the nearest entries of the turned image's feature with k * 90 degrees added to their yaw: a
         heading that no training view had is then found from the views of the same place at another one.
-        ``turns``: the scan's turn features (R, D) when its frame code holds them (no second encoding);
-        ``code``: the scan's frame code, whose per-turn entries (``turn_idx``, from the scan's one query)
-        are used when it holds enough of them (no second query)."""
+        ``code``: the scan's frame code: its per-turn entries (``turn_idx``, from the scan's one query)
+        are used when it holds enough of them (no second query), else its turn features (``turns``, no
+        second encoding)."""
         db = self._database
         if db is None or feature is None or not cfg.neighbours:
             return None
@@ -637,6 +632,7 @@ class Localizer:
                 poses += [turned[k, :cfg.turn_neighbours] for k in (1, 2, 3)]
             return np.concatenate(poses)
         poses = [db.neighbours(feature, cfg.neighbours)[0]]
+        turns = getattr(code, "turns", None)
         turned = turns[1:4] if turns is not None and len(turns) == 4 else None
         if turned is None and cfg.turn_neighbours and points is not None and \
                 hasattr(self.estimator, "encode_images"):

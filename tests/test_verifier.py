@@ -226,8 +226,7 @@ def test_turned_neighbours_find_a_heading_no_training_view_had(shipped, frames):
         query = est.database.query
         est.database.query = lambda f, k, *a, **kw: (queries.append(k), query(f, k, *a, **kw))[1]
         try:
-            again = loc._neighbours(code.feature, pts, VerifierConfig(neighbours=24, turn_neighbours=24),
-                                    code.turns, code)
+            again = loc._neighbours(code.feature, pts, VerifierConfig(neighbours=24, turn_neighbours=24), code)
         finally:
             est.database.query = query
         assert queries == []

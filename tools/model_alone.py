@@ -41,13 +41,15 @@ GRID_STEPS = (2, 4, 10)
 GRID_SAMPLES = (1, 4, 8)
 #: the regions the covariance fit matches (the gross errors of a wrong place lie beyond any of them)
 FIT_LEVELS = (0.25, 0.5, 0.75)
+#: the fit's grid: factors of the spread, floors (standard deviations, metres and radians)
+FIT_SCALES = np.geomspace(0.1, 1e4, 61)
+FIT_FLOORS_XY = np.geomspace(0.01, 20.0, 61)
+FIT_FLOORS_YAW = np.geomspace(1e-4, 0.5, 61)
 
 
 def _d2(spread: np.ndarray, err: np.ndarray, s_xy, s_yaw, f_xy, f_yaw) -> tuple[np.ndarray, np.ndarray]:
     """Squared Mahalanobis distances of the errors (N, 3) under spread (N, 3, 3) x scale + floor^2:
-    x-y (N, ...) and yaw (N, ...); the scales and floors broadcast against each other."""
-    s_xy, f_xy = np.asarray(s_xy, float)[..., None], np.asarray(f_xy, float)[..., None]
-    s_yaw, f_yaw = np.asarray(s_yaw, float)[..., None], np.asarray(f_yaw, float)[..., None]
+    x-y (N,) and yaw (N,)."""
     a = s_xy * spread[:, 0, 0] + f_xy ** 2
     b = s_xy * spread[:, 0, 1]
     d = s_xy * spread[:, 1, 1] + f_xy ** 2
@@ -66,29 +68,29 @@ def coverage(spread, err, params, level: float = 0.95) -> tuple[float, float]:
     return float(np.mean(xy < chi2.ppf(level, 2))), float(np.mean(yaw < chi2.ppf(level, 1)))
 
 
-def fit_covariance(spread: np.ndarray, err: np.ndarray) -> tuple[float, float, float, float]:
-    """(scale xy, scale yaw, floor xy (m), floor yaw (rad)) whose covariance puts about 25, 50 and
-    75 % of the errors (N, 3: x, y, wrapped yaw) inside its 25, 50 and 75 % regions; spread (N, 3, 3)
-    the poses' unscaled sample covariances. A grid search (x-y and yaw apart)."""
+def _grid_fit(d2_of, floors: np.ndarray, dof: int) -> tuple[float, float]:
+    """(scale, floor) of the grid whose regions best hold the FIT_LEVELS shares of the errors;
+    ``d2_of(scale, floor)`` the squared Mahalanobis distances (N,) under them."""
     from scipy.stats import chi2
 
     levels = np.asarray(FIT_LEVELS)
-    scales = np.geomspace(0.1, 1e4, 61)
-    floors_xy, floors_yaw = np.geomspace(0.01, 20.0, 61), np.geomspace(1e-4, 0.5, 61)
-    sg, fg = np.meshgrid(scales, floors_xy, indexing="ij")
-    best = []
-    for k, (fgrid, q) in enumerate(((fg, chi2.ppf(levels, 2)), (None, chi2.ppf(levels, 1)))):
-        if k == 0:
-            d2 = np.stack([_d2(spread, err, sg[i], 1.0, fg[i], 1.0)[0] for i in range(len(scales))])
-        else:
-            sy, fy = np.meshgrid(scales, floors_yaw, indexing="ij")
-            d2 = np.stack([_d2(spread, err, 1.0, sy[i], 1.0, fy[i])[1] for i in range(len(scales))])
-            fgrid = fy
-        cov = (d2[..., None] < q).mean(axis=2)  # (scales, floors, levels)
-        loss = ((cov - levels) ** 2).sum(-1)
-        i, j = np.unravel_index(np.argmin(loss), loss.shape)
-        best.append((float(scales[i]), float(fgrid[i, j])))
-    (s_xy, f_xy), (s_yaw, f_yaw) = best
+    q = chi2.ppf(levels, dof)
+    best = (np.inf, 0.0, 0.0)
+    for s in FIT_SCALES:
+        for f in floors:
+            cov = (d2_of(s, f)[:, None] < q).mean(axis=0)
+            loss = float(((cov - levels) ** 2).sum())
+            if loss < best[0]:
+                best = (loss, float(s), float(f))
+    return best[1], best[2]
+
+
+def fit_covariance(spread: np.ndarray, err: np.ndarray) -> tuple[float, float, float, float]:
+    """(scale xy, scale yaw, floor xy (m), floor yaw (rad)) whose covariance puts about 25, 50 and
+    75 % of the errors (N, 3: x, y, wrapped yaw) inside its 25, 50 and 75 % regions; spread (N, 3, 3)
+    the poses' unscaled sample covariances. A grid search, x-y and yaw apart."""
+    s_xy, f_xy = _grid_fit(lambda s, f: _d2(spread, err, s, 1.0, f, 1.0)[0], FIT_FLOORS_XY, 2)
+    s_yaw, f_yaw = _grid_fit(lambda s, f: _d2(spread, err, 1.0, s, 1.0, f)[1], FIT_FLOORS_YAW, 1)
     return s_xy, s_yaw, f_xy, f_yaw
 
 
