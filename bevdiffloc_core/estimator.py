@@ -21,12 +21,20 @@ from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.posecode import PoseCodec
 
 __all__ = ["Estimator", "PoseEstimate", "FrameCode", "cluster_pose", "PRECISIONS", "THREAD_POLICIES",
-           "HEAVY_OP_MACS", "LOOKUP_K", "LOOKUP_RADIUS", "DATABASE_SEARCHES"]
+           "HEAVY_OP_MACS", "LOOKUP_K", "LOOKUP_RADIUS", "DATABASE_SEARCHES", "FUSE_SAMPLE_WEIGHT", "FUSE_R_XY",
+           "FUSE_R_YAW"]
 
 #: the database lookup's pose: the consensus of the LOOKUP_K best entries within LOOKUP_RADIUS metres
 #: of the best (REFERENCE §12b)
 LOOKUP_K = 8
 LOOKUP_RADIUS = 4.0
+#: the fused pose (``Estimator.fuse``): the densest mode of the denoiser's samples, each weighing
+#: FUSE_SAMPLE_WEIGHT, and the scan's LOOKUP_K nearest entries, each weighing 1, with modes FUSE_R_XY
+#: metres and FUSE_R_YAW radians wide (validation drives: SR +2.2 points over the samples' own mode,
+#: flat from 5 to 7 m, 10 to 30 degrees and weights 0.25 to 0.5)
+FUSE_SAMPLE_WEIGHT = 0.5
+FUSE_R_XY = 6.0
+FUSE_R_YAW = float(np.deg2rad(20.0))
 
 PRECISIONS = ("float32", "bfloat16")
 #: how the database is searched at inference (``FeatureDatabase.use_coarse``): the coarse pass ranks
@@ -95,7 +103,7 @@ class PoseEstimate:
 
 
 def cluster_pose(samples: np.ndarray, r_xy: float = 2.0, r_yaw: float = np.deg2rad(10.0),
-                 iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+                 iterations: int = 3, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Densest cluster of pose samples (S, 3) [x, y, yaw] -> (pose (3,), member mask (S,)).
 
     Each sample counts the samples within r_xy metres and r_yaw radians (yaw on the circle); the
@@ -103,34 +111,38 @@ def cluster_pose(samples: np.ndarray, r_xy: float = 2.0, r_yaw: float = np.deg2r
     then a few flat-kernel mean-shift iterations: members = samples within the radii of the cluster
     pose, pose = their mean (circular mean for yaw). Multi-modal samples thus give one mode's pose,
     never the midpoint. Non-finite samples are never members; all non-finite raises ValueError.
+    weights (S,) > 0: each sample counts, and weighs in the means, this much (None: 1 each).
     """
     s = np.asarray(samples, dtype=np.float64)
     if s.ndim != 2 or s.shape[1] != 3 or len(s) == 0:
         raise ValueError(f"cluster_pose expects samples (S, 3), got shape {s.shape}")
+    w = np.ones(len(s)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(len(s))
     finite = np.all(np.isfinite(s), axis=1)
     if not finite.any():
         raise ValueError("all pose samples are non-finite (NaN/inf): the model or its input is broken")
     dxy = np.linalg.norm(s[:, None, :2] - s[None, :, :2], axis=-1)
     dyaw = np.abs(_wrap(s[:, None, 2] - s[None, :, 2]))
     nb = (dxy <= r_xy) & (dyaw <= r_yaw) & finite[None, :] & finite[:, None]
-    counts = nb.sum(1)
+    counts = nb @ w
     spread = np.where(nb, dxy / r_xy + dyaw / r_yaw, 0.0).sum(1)
     cand = np.flatnonzero(counts == counts.max())
     seed = cand[np.argmin(spread[cand])]
     members = nb[seed]
-    pose = _mean_pose(s[members])
+    pose = _mean_pose(s[members], w[members])
     for _ in range(iterations):
         m = finite & (np.linalg.norm(s[:, :2] - pose[:2], axis=1) <= r_xy) & \
             (np.abs(_wrap(s[:, 2] - pose[2])) <= r_yaw)
         if not m.any() or np.array_equal(m, members):
             break
-        members, pose = m, _mean_pose(s[m])
+        members, pose = m, _mean_pose(s[m], w[m])
     return pose, members
 
 
-def _mean_pose(s: np.ndarray) -> np.ndarray:
-    yaw = np.arctan2(np.sin(s[:, 2]).sum(), np.cos(s[:, 2]).sum())
-    return np.array([s[:, 0].mean(), s[:, 1].mean(), yaw])
+def _mean_pose(s: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """Weighted mean pose of poses (N, 3): mean x, y and the circular mean yaw."""
+    w = np.ones(len(s)) if w is None else w
+    yaw = np.arctan2(np.sin(s[:, 2]) @ w, np.cos(s[:, 2]) @ w)
+    return np.array([s[:, 0] @ w / w.sum(), s[:, 1] @ w / w.sum(), yaw])
 
 
 class Estimator:
@@ -349,6 +361,30 @@ class Estimator:
                              "the denoiser (model_pose: denoiser) or a staged checkpoint")
         cand = np.asarray(code.poses[:LOOKUP_K], dtype=np.float64)
         return self._pose_of(*consensus(cand, LOOKUP_RADIUS), cand)
+
+    def fuse(self, estimate: PoseEstimate, code: FrameCode) -> PoseEstimate:
+        """The denoiser's estimate of a scan fused with the scan's own database neighbours: the
+        densest mode (:func:`cluster_pose`, FUSE_R_XY / FUSE_R_YAW wide) of the samples, each weighing
+        FUSE_SAMPLE_WEIGHT, and the LOOKUP_K nearest entries, each weighing 1. The samples of one
+        scan lie close together, and their mode alone is often one lane or a few metres off; the
+        entries around them average that out, and the samples pick between the entries' places.
+        covariance: the weighted spread of the mode's members (scaled, plus the floor); confidence:
+        their share of the weight; samples: the denoiser's own."""
+        if code.poses is None:
+            raise ValueError("this checkpoint has no feature database, so there is no fused pose; use "
+                             "the denoiser (model_pose: denoiser) or a staged checkpoint")
+        samples = np.asarray(estimate.samples, dtype=np.float64).reshape(-1, 3)
+        cand = np.concatenate([samples, np.asarray(code.poses[:LOOKUP_K], dtype=np.float64)])
+        w = np.concatenate([np.full(len(samples), FUSE_SAMPLE_WEIGHT), np.ones(len(cand) - len(samples))])
+        pose, members = cluster_pose(cand, FUSE_R_XY, FUSE_R_YAW, weights=w)
+        dev = cand[members] - pose
+        dev[:, 2] = _wrap(dev[:, 2])
+        wm = w[members] / w[members].sum()
+        cov = (dev.T * wm) @ dev * self.cov_scale + self.cov_floor
+        x, y, yaw = (float(v) for v in pose)
+        return PoseEstimate(x=x, y=y, yaw=float(_wrap(yaw)), covariance=cov,
+                            confidence=float(w[members].sum() / w.sum()), samples=estimate.samples,
+                            in_bounds=self.in_bounds(x, y))
 
     def guide_of(self, codes: Sequence[Sequence[FrameCode]]) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The denoiser's guidance inputs of tuples of frame codes (B tuples of T): (similarities

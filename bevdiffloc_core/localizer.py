@@ -338,7 +338,8 @@ class Localizer:
 
     def estimates(self, results: list[Result]) -> list:
         """The model's PoseEstimates of READY results (one call for the batch), or the ValueError
-        they raised: the database lookup of each newest scan, or the denoiser on the tuples."""
+        they raised: the database lookup of each newest scan, or the denoiser on the tuples (fused
+        with the newest scan's nearest entries under ``model_pose: fused``)."""
         if self.lookup_pose:
             out = []
             for r in results:
@@ -356,8 +357,14 @@ class Localizer:
         if len(results) == 1:  # the node's one-tuple call
             if guide is not None:
                 kw["neighbours"] = tuple(g[0] for g in guide)
-            return [self.estimator.localize(results[0].features, **kw)]
-        return self.estimator.localize_batch(torch.stack([r.features for r in results]), **kw)
+            ests = [self.estimator.localize(results[0].features, **kw)]
+        else:
+            ests = self.estimator.localize_batch(torch.stack([r.features for r in results]), **kw)
+        if self.params.model_pose == "fused" and callable(getattr(self.estimator, "fuse", None)):
+            # the samples with the newest scan's nearest entries (none: the denoiser's pose as it is)
+            ests = [self.estimator.fuse(e, r.codes[-1]) if r.codes is not None and r.codes[-1].poses is not None
+                    else e for e, r in zip(ests, results, strict=True)]
+        return ests
 
     def _guide(self, codes):
         guide_of = getattr(self.estimator, "guide_of", None)

@@ -36,7 +36,7 @@ QOS_CHOICES = ("sensor_data", "reliable")
 PRECISION_CHOICES = ("float32", "bfloat16")
 #: where the model's own pose comes from (no map): the paper's denoiser guided by the feature database,
 #: or the database lookup alone (the consensus of the scan's nearest entries)
-MODEL_POSE_CHOICES = ("denoiser", "lookup")
+MODEL_POSE_CHOICES = ("fused", "denoiser", "lookup")
 
 
 class ParamError(ValueError):
@@ -52,9 +52,11 @@ class LocalizerParams:
     map_frame: frame_id of the published pose. base_frame: the frame whose pose is published
     (documentation of ``base_to_sensor``; it appears in the log and diagnostics).
     steps: DDIM steps K. num_samples: pose samples S per scan (covariance and confidence).
-    model_pose: the model's own pose: "denoiser" (the paper's diffusion model, guided by the feature
-    database) or "lookup" (the database alone: the consensus of the scan's 8 nearest entries, no
-    denoiser). query_turns: 1 or 4 exact 90-degree turns of each scan looked up in the database.
+    model_pose: the model's own pose: "fused" (the densest mode of the denoiser's samples and the
+    scan's 8 nearest database entries, ``Estimator.fuse``; a checkpoint without a database gives the
+    denoiser's pose), "denoiser" (the paper's diffusion model alone, guided by the feature database:
+    the densest cluster of its samples) or "lookup" (the database alone: the consensus of the scan's 8
+    nearest entries, no denoiser). query_turns: 1 or 4 exact 90-degree turns of each scan looked up in the database.
     database_search: "coarse" (a pass over the keys' 64 principal components, then the 512 best
     exactly: about half the time) or "exact" (every key, the full width).
     tuple_spacing: seconds between the tuple's frames (0.2 s = 2 frames at 10 Hz, 4 at 20 Hz).
@@ -120,7 +122,7 @@ class LocalizerParams:
     base_frame: str = "base_link"
     steps: int = 2
     num_samples: int = 8
-    model_pose: str = "denoiser"
+    model_pose: str = "fused"
     query_turns: int = 4
     database_search: str = "coarse"
     tuple_spacing: float = 0.2
@@ -266,7 +268,8 @@ DESCRIPTIONS = {
     "base_frame": "frame whose pose is published (base_to_sensor is relative to it)",
     "steps": "DDIM denoising steps per sample (>= 1)",
     "num_samples": "pose samples per scan for pose, covariance and confidence (>= 1)",
-    "model_pose": "the model's own pose: denoiser (diffusion, database-guided) or lookup (database alone)",
+    "model_pose": "the model's own pose: fused (denoiser samples + nearest database entries), denoiser "
+                  "(diffusion, database-guided) or lookup (database alone)",
     "query_turns": "exact 90-degree turns of each scan looked up in the feature database (1 or 4)",
     "database_search": "feature-database search: coarse (two passes, about 2x faster) or exact",
     "tuple_spacing": "seconds between the 3 frames of a tuple",

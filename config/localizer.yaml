@@ -13,7 +13,7 @@
     base_frame: base_link           # frame whose pose is published
     steps: 2                        # DDIM steps per sample (the model alone: 2 scored as 10, 5x cheaper)
     num_samples: 8                  # pose samples per scan (pose = densest cluster; covariance from it)
-    model_pose: denoiser            # the model's own pose: denoiser (diffusion) or lookup (database alone)
+    model_pose: fused               # the model's own pose: fused (samples + nearest entries), denoiser or lookup
     query_turns: 4                  # exact 90-degree turns of each scan looked up in the feature database
     database_search: coarse         # coarse (64 principal components, then the 512 best exactly) or exact
     tuple_spacing: 0.2              # s between the tuple's 3 frames (past only: t-0.4, t-0.2, t)

@@ -227,6 +227,15 @@ def test_the_localizer_looks_each_scan_up_once_and_poses_by_lookup_or_denoiser(t
     ref = est.localize(torch.stack([c.feature for c in codes]), num_samples=4, steps=3, seed=0,
                        neighbours=tuple(g[0] for g in est.guide_of([codes])))
     assert out[11].estimate.x == pytest.approx(ref.x) and out[11].estimate.yaw == pytest.approx(ref.yaw)
+    # the default, fused: the same denoiser estimate fused with the newest scan's nearest entries
+    calls.clear()
+    fus = Localizer(est, LocalizerParams(tuple_spacing_frames=1, map="none", steps=3, num_samples=4))
+    assert fus.params.model_pose == "fused"
+    got = [fus.feed(f) for f in frames]
+    assert len(calls) == 12 and all(r.ok for r in got[2:])
+    want = est.fuse(ref, codes[-1])
+    assert got[11].estimate.x == pytest.approx(want.x) and got[11].estimate.yaw == pytest.approx(want.yaw)
+    np.testing.assert_allclose(got[11].estimate.samples, ref.samples)  # the denoiser's samples kept
 
 
 def test_lookup_pose_is_refused_up_front_for_a_checkpoint_without_a_database(tmp_path):
@@ -248,7 +257,18 @@ def test_lookup_pose_is_refused_up_front_for_a_checkpoint_without_a_database(tmp
     loc = Localizer(est, LocalizerParams(map="none"))
     with pytest.raises(ParamError, match="model_pose"):
         loc.set_params(LocalizerParams(model_pose="lookup", map="none"))
-    assert loc.params.model_pose == "denoiser"  # nothing changed
+    assert loc.params.model_pose == "fused"  # nothing changed
+    # the default fused pose needs entries to fuse: without a database it is the denoiser's own
+    from bevdiffloc_core.bags import Frame
+
+    rng = np.random.default_rng(3)
+    frames = [Frame(stamp_ns=10**9 + k * 10**8, points=rng.uniform(-6, 6, (300, 3)).astype(np.float32),
+                    pose=None, frame_id="lidar", index=k) for k in range(3)]
+    fused = Localizer(est, LocalizerParams(map="none", tuple_spacing_frames=1, steps=2, num_samples=4))
+    plain = Localizer(est, LocalizerParams(map="none", tuple_spacing_frames=1, steps=2, num_samples=4,
+                                           model_pose="denoiser"))
+    a, b = [fused.feed(f) for f in frames][-1], [plain.feed(f) for f in frames][-1]
+    assert a.ok and b.ok and np.allclose(a.pose, b.pose)
 
 
 def test_coarse_search_finds_the_exact_neighbours_and_stays_exact_where_it_must():

@@ -69,6 +69,33 @@ def test_cluster_pose_picks_the_densest_mode():
     np.testing.assert_allclose(pose[:2], a[:, :2].mean(0), atol=1e-12)
 
 
+def test_cluster_pose_weights_count_and_weigh_in_the_mean():
+    a = np.array([[0.0, 0.0, 0.1], [0.2, 0.0, 0.1], [0.4, 0.0, 0.1]])  # three light samples
+    b = np.array([[10.0, 0.0, 0.2], [11.0, 0.0, 0.2]])  # two heavy ones
+    pose, members = cluster_pose(np.r_[a, b])
+    assert members.tolist() == [True] * 3 + [False] * 2  # unweighted: the larger cluster
+    pose, members = cluster_pose(np.r_[a, b], weights=[0.5, 0.5, 0.5, 1.0, 3.0])
+    assert members.tolist() == [False] * 3 + [True] * 2
+    np.testing.assert_allclose(pose, [10.75, 0.0, 0.2], atol=1e-12)  # the weighted mean
+
+
+def test_fuse_takes_the_mode_of_samples_and_entries(est):
+    from bevdiffloc_core.estimator import FUSE_SAMPLE_WEIGHT, LOOKUP_K, FrameCode
+
+    samples = np.tile([[100.0, 50.0, 1.0]], (8, 1))
+    den = est._estimate(samples)
+    entries = np.array([[101.0, 50.0, 1.0]] * 4 + [[99.0, 52.0, 1.05]] * 2 + [[300.0, 0.0, -2.0]] * 3)
+    f = est.fuse(den, FrameCode(torch.zeros(4), poses=entries))
+    near = np.r_[samples, entries[:6]]
+    w = np.r_[np.full(8, FUSE_SAMPLE_WEIGHT), np.ones(6)]
+    np.testing.assert_allclose([f.x, f.y], near[:, :2].T @ w / w.sum(), atol=1e-9)
+    assert f.confidence == pytest.approx(w.sum() / (8 * FUSE_SAMPLE_WEIGHT + LOOKUP_K))  # the first LOOKUP_K entries only
+    assert np.all(np.linalg.eigvalsh(f.covariance) > 0) and f.covariance[0, 0] > den.covariance[0, 0]
+    np.testing.assert_array_equal(f.samples, samples)
+    with pytest.raises(ValueError, match="no fused pose"):
+        est.fuse(den, FrameCode(torch.zeros(4)))
+
+
 def test_cluster_yaw_is_circular():
     s = np.array([[0.0, 0.0, np.pi - 0.02], [0.1, 0.0, -np.pi + 0.02], [0.0, 0.1, np.pi - 0.01],
                   [5.0, 5.0, 0.0]])

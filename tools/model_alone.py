@@ -7,15 +7,18 @@ i - s, i) by index (``--spacing``, 2 = the node's 0.2 s at 10 Hz). Then, on the 
 
 * **lookup**: the consensus of each scan's 8 nearest entries (``model_pose: lookup``);
 * **denoiser, steps x samples**: the guided diffusion model on the tuples (``model_pose: denoiser``);
+* **fused**: the densest mode of the denoiser's samples (2 steps x 8) and the scan's 8 nearest
+  entries (``model_pose: fused``, the default: ``Estimator.fuse``);
 * **hypotheses**: whether any of the scan's 24 nearest entries over 4 turns is right (2 m / 5°), and
   whether any of the denoiser's 8 samples (10 steps) is right when none of those entries is: what
   the samples add to the map verifier's hypotheses beyond the neighbours.
 
 * **covariance** (``--fit``): the node's parameters ``model_covariance_scale`` and
-  ``model_covariance_floor`` fitted to the errors of the default pose (2 steps x 8 samples) and of the
-  lookup, so that the 25, 50 and 75 % regions of the predicted covariance hold about those shares of
-  the errors, with the share inside the 95 % region the fit gives (fit on validation drives, report on
-  others: ``--covariance SCALE_XY SCALE_YAW FLOOR_XY FLOOR_YAW`` scores given values).
+  ``model_covariance_floor`` fitted to the errors of the fused pose (the default), of the
+  denoiser's own (2 steps x 8 samples) and of the lookup, so that the 25, 50 and 75 % regions of the
+  predicted covariance hold about those shares of the errors, with the share inside the 95 % region
+  the fit gives (fit on validation drives, report on others: ``--covariance SCALE_XY SCALE_YAW
+  FLOOR_XY FLOOR_YAW`` scores given values).
 
 Prints Markdown tables (SR at 2 m / 5°, same / opposite direction with ``--benchmark``, median e_t,
 within 5 m, within 10°, ms per scan on this CPU, one torch thread). From the repository root::
@@ -161,7 +164,7 @@ def main(argv=None) -> int:
     p.add_argument("--covariance", type=float, nargs=4, metavar=("SCALE_XY", "SCALE_YAW", "FLOOR_XY", "FLOOR_YAW"),
                    help="score these covariance settings (default: the node's)")
     args = p.parse_args(argv)
-    from bevdiffloc_core.estimator import Estimator
+    from bevdiffloc_core.estimator import LOOKUP_K, Estimator
     from bevdiffloc_core.params import checkpoint_path
 
     torch.set_num_threads(1)
@@ -210,28 +213,32 @@ def main(argv=None) -> int:
     top1 = np.array([codes[i].poses[0] for i in newest])
     print(f"| lookup, top-1 entry | {_scores(top1, gt_t, opp_t)} | - |", flush=True)
     grid = [(s, m) for s in GRID_STEPS for m in GRID_SAMPLES] if args.grid else [(10, 8)]
-    if calib and (2, 8) not in grid:
+    if (2, 8) not in grid:  # the node's default, and the fused pose's samples
         grid.insert(0, (2, 8))
     samples_right = None
     for steps, samples in grid:
-        poses, right, covs = [], [], []
+        ests = []
         t0 = time.perf_counter()
         for a in range(0, n, args.batch):
             chunk = tups[a:a + args.batch]
             feats = torch.stack([torch.stack([codes[i].feature for i in t]) for t in chunk])
             guide = est.guide_of([[codes[i] for i in t] for t in chunk])
-            for e in est.localize_batch(feats, num_samples=samples, steps=steps, seed=0, neighbours=guide):
-                poses.append(e.pose)
-                right.append(e.samples)
-                covs.append(e.covariance)
+            ests += est.localize_batch(feats, num_samples=samples, steps=steps, seed=0, neighbours=guide)
         ms = 1000 * (time.perf_counter() - t0) / n
-        poses = np.array(poses)
+        poses = np.array([e.pose for e in ests])
         print(f"| denoiser, {steps} steps x {samples} samples | {_scores(poses, gt_t, opp_t)} | {ms:.1f} |",
               flush=True)
         if (steps, samples) == (10, 8):
-            samples_right = right
+            samples_right = [e.samples for e in ests]
         if (steps, samples) == (2, 8):
-            spreads["denoiser"] = (np.array(covs), poses)
+            spreads["denoiser"] = (np.array([e.covariance for e in ests]), poses)
+            t0 = time.perf_counter()
+            fused = [est.fuse(e, codes[i]) for e, i in zip(ests, newest, strict=True)]
+            ms += 1000 * (time.perf_counter() - t0) / n
+            poses = np.array([e.pose for e in fused])
+            print(f"| fused: denoiser {steps} x {samples} + {LOOKUP_K} nearest entries (default) | "
+                  f"{_scores(poses, gt_t, opp_t)} | {ms:.1f} |", flush=True)
+            spreads["fused"] = (np.array([e.covariance for e in fused]), poses)
     if samples_right is not None:
         from bevdiffloc_core.evaluate import pose_errors
 
