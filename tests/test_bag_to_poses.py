@@ -681,6 +681,7 @@ def test_sample_bag_round_trip(tmp_path, sample_checkpoint, capsys):
         guide = est.guide_of([[codes[i] for i in r.tuple]])
         ref = est.localize(feats[list(r.tuple)], num_samples=8, steps=LocalizerParams().steps, seed=3,
                            neighbours=tuple(g[0] for g in guide))
+        ref = est.fuse(ref, codes[r.tuple[-1]])  # the default model_pose: fused
         assert (r.estimate.x, r.estimate.y, r.estimate.yaw) == pytest.approx((ref.x, ref.y, ref.yaw), 1e-4)
         np.testing.assert_allclose(r.estimate.samples, ref.samples, atol=1e-4)
 
