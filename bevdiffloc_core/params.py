@@ -108,10 +108,11 @@ class LocalizerParams:
     (the error the map's voxels leave whatever the Hessian says). Both fitted on validation drives
     (``python -m tools.map_eval BAGS --fit``) so that about 95 % of the errors lie in the 95 % region.
     model_covariance_scale / model_covariance_floor: the same for the model's own pose (no map, or
-    unverified): [xy, yaw] factors of the spread of the samples (the database entries for
-    ``model_pose: lookup``) and [xy (m), yaw (rad)] standard deviations added to it; fitted on
-    validation drives (``python -m tools.model_alone BAGS --fit``) so that the 25, 50 and 75 % regions
-    hold about those shares of the errors. The gross errors (a wrong place) are beyond any Gaussian:
+    unverified): [xy, yaw] factors of the spread of the pose's members (the fused mode's samples and
+    entries; the samples for ``model_pose: denoiser``, the entries for ``lookup``) and [xy (m), yaw
+    (rad)] standard deviations added to it; fitted on validation drives for the default
+    ``model_pose`` (``python -m tools.model_alone BAGS --fit``, which also prints the fit of the other
+    two) so that the 25, 50 and 75 % regions hold about those shares of the errors. The gross errors (a wrong place) are beyond any Gaussian:
     they are what the confidence flag and the map are for.
     """
 
@@ -160,8 +161,8 @@ class LocalizerParams:
     turn_hypotheses: int = 24
     registration_covariance_scale: list[float] = field(default_factory=lambda: [30.0, 3.3])
     registration_covariance_floor: list[float] = field(default_factory=lambda: [0.05, 0.0017])
-    model_covariance_scale: list[float] = field(default_factory=lambda: [562.0, 147.0])
-    model_covariance_floor: list[float] = field(default_factory=lambda: [1.23, 0.0001])
+    model_covariance_scale: list[float] = field(default_factory=lambda: [0.825, 1.47])
+    model_covariance_floor: list[float] = field(default_factory=lambda: [0.654, 0.00073])
 
     @classmethod
     def names(cls) -> list[str]:
@@ -307,7 +308,7 @@ DESCRIPTIONS = {
     "turn_hypotheses": "neighbours of each 90-degree turn of the scan tried as hypotheses (0 = none)",
     "registration_covariance_scale": "[xy, yaw] factors of the registration covariance (fitted)",
     "registration_covariance_floor": "[xy m, yaw rad] standard deviations added to it (fitted)",
-    "model_covariance_scale": "[xy, yaw] factors of the model pose's sample spread (fitted)",
+    "model_covariance_scale": "[xy, yaw] factors of the model pose's spread (fitted)",
     "model_covariance_floor": "[xy m, yaw rad] standard deviations added to the model's covariance (fitted)",
 }
 

@@ -51,5 +51,5 @@
     turn_hypotheses: 24             # neighbours of each 90-degree turn of the scan, yaw turned back
     registration_covariance_scale: [30.0, 3.3]  # [xy, yaw] factors of the inverse-Hessian covariance, fitted on test_09..11
     registration_covariance_floor: [0.05, 0.0017]  # [xy m, yaw rad] standard deviations added to it, fitted likewise
-    model_covariance_scale: [562.0, 147.0]  # [xy, yaw] factors of the model pose's sample spread, fitted on test_09..11 (tools/model_alone.py --fit)
-    model_covariance_floor: [1.23, 0.0001]  # [xy m, yaw rad] standard deviations added to it, fitted likewise
+    model_covariance_scale: [0.825, 1.47]  # [xy, yaw] factors of the fused pose's spread, fitted on test_09..11 (tools/model_alone.py --fit)
+    model_covariance_floor: [0.654, 0.00073]  # [xy m, yaw rad] standard deviations added to it, fitted likewise

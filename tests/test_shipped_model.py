@@ -1,11 +1,11 @@
 """The shipped checkpoint still localises the committed sample bag.
 
 `bevdiffloc_core/models/bevdiffloc_small_synth.pt` (the staged recipe with the plain-CNN encoder:
-`config/train_small_cnn.yaml`, then `config/train_small_cnn_long.yaml`; report in
-`docs/results/synth_small_cnn/`) on `bags/sample_test` (150
-scans of the benchmark's test_00) through the batch path (Localizer + Estimator with the default
-parameters: the denoiser guided by the feature database, 4 query turns, past-only tuples i-4, i-2,
-i, 8 samples, 2 DDIM steps, seed 0). A change to the simulator, the BEV, the model, the database,
+`config/train_small_cnn.yaml`, `config/train_small_cnn_long.yaml`, then
+`config/train_small_cnn_long2.yaml`; report in `docs/results/synth_small_cnn/`) on
+`bags/sample_test` (150 scans of the benchmark's test_00) through the batch path (Localizer +
+Estimator with the default parameters: the denoiser guided by the feature database, fused with the
+scan's nearest entries, 4 query turns, past-only tuples i-4, i-2, i, 8 samples, 2 DDIM steps, seed 0). A change to the simulator, the BEV, the model, the database,
 the retrieval guidance or the sampler that breaks localisation fails here.
 
 Thresholds: the SR measured on this bag when the checkpoint was committed minus 5 points (or 80 %,
@@ -28,9 +28,9 @@ from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "bags" / "sample_test"
 # measured when the checkpoint was committed (docs/results/synth_small_cnn/report.md, "Sample bag")
-SR_MEASURED = 82.9  # percent
-MEDIAN_T_MEASURED = 0.74  # metres
-MEDIAN_Y_MEASURED = 0.72  # degrees
+SR_MEASURED = 87.0  # percent
+MEDIAN_T_MEASURED = 0.81  # metres
+MEDIAN_Y_MEASURED = 0.45  # degrees
 SR_THRESHOLD = min(SR_MEASURED - 5.0, 80.0)
 
 

@@ -149,6 +149,13 @@ def test_shipped_configs_load_for_their_recipes():
     assert long.encoder.init_state == f"{first.out_dir}/encoder_state.pt" and long.out_dir != first.out_dir
     assert long.database == first.database and long.database.wide_copies == 15
     assert long.bank == first.bank and long.model == first.model and long.denoiser == first.denoiser
+    # the third command (the shipped model) continues the second one's encoder the same way
+    third = load_staged_config(read_config(repo / "config" / "train_small_cnn_long2.yaml"))
+    assert third.encoder.init_state == f"{long.out_dir}/encoder_state.pt" and third.out_dir not in (
+        first.out_dir, long.out_dir)
+    assert third.encoder.seed not in (first.encoder.seed, long.encoder.seed)
+    assert (third.database, third.bank, third.model, third.denoiser) == (long.database, long.bank, long.model,
+                                                                         long.denoiser)
     for name in ("train_e2e_small.yaml", "finetune_small.yaml", "train_paper.yaml"):
         assert read_config(repo / "config" / name).get("recipe", "end_to_end") == "end_to_end"
         load_config(repo / "config" / name)
