@@ -21,8 +21,8 @@ from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.posecode import PoseCodec
 
 __all__ = ["Estimator", "PoseEstimate", "FrameCode", "cluster_pose", "PRECISIONS", "THREAD_POLICIES",
-           "HEAVY_OP_MACS", "LOOKUP_K", "LOOKUP_RADIUS", "DATABASE_SEARCHES", "FUSE_SAMPLE_WEIGHT", "FUSE_R_XY",
-           "FUSE_R_YAW"]
+           "HEAVY_OP_MACS", "LOOKUP_K", "LOOKUP_RADIUS", "DATABASE_SEARCHES", "FUSE_SAMPLE_WEIGHT",
+           "FUSE_R_XY", "FUSE_R_YAW"]
 
 #: the database lookup's pose: the consensus of the LOOKUP_K best entries within LOOKUP_RADIUS metres
 #: of the best (REFERENCE §12b)
@@ -376,15 +376,8 @@ class Estimator:
         samples = np.asarray(estimate.samples, dtype=np.float64).reshape(-1, 3)
         cand = np.concatenate([samples, np.asarray(code.poses[:LOOKUP_K], dtype=np.float64)])
         w = np.concatenate([np.full(len(samples), FUSE_SAMPLE_WEIGHT), np.ones(len(cand) - len(samples))])
-        pose, members = cluster_pose(cand, FUSE_R_XY, FUSE_R_YAW, weights=w)
-        dev = cand[members] - pose
-        dev[:, 2] = _wrap(dev[:, 2])
-        wm = w[members] / w[members].sum()
-        cov = (dev.T * wm) @ dev * self.cov_scale + self.cov_floor
-        x, y, yaw = (float(v) for v in pose)
-        return PoseEstimate(x=x, y=y, yaw=float(_wrap(yaw)), covariance=cov,
-                            confidence=float(w[members].sum() / w.sum()), samples=estimate.samples,
-                            in_bounds=self.in_bounds(x, y))
+        return self._pose_of(*cluster_pose(cand, FUSE_R_XY, FUSE_R_YAW, weights=w), cand, w,
+                             shown=estimate.samples)
 
     def guide_of(self, codes: Sequence[Sequence[FrameCode]]) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The denoiser's guidance inputs of tuples of frame codes (B tuples of T): (similarities
@@ -448,16 +441,21 @@ class Estimator:
     def _estimate(self, samples: np.ndarray) -> PoseEstimate:
         return self._pose_of(*cluster_pose(samples, self.r_xy, self.r_yaw), samples)
 
-    def _pose_of(self, pose: np.ndarray, members: np.ndarray, samples: np.ndarray) -> PoseEstimate:
-        """PoseEstimate of ``pose`` whose covariance is the spread of ``samples[members]`` (scaled,
-        plus the floor: :meth:`set_covariance`) and whose confidence is their share of the samples."""
+    def _pose_of(self, pose: np.ndarray, members: np.ndarray, samples: np.ndarray,
+                 weights: np.ndarray | None = None, shown: np.ndarray | None = None) -> PoseEstimate:
+        """PoseEstimate of ``pose`` whose covariance is the (``weights``-weighted) spread of
+        ``samples[members]`` (scaled, plus the floor: :meth:`set_covariance`) and whose confidence is
+        their share of the samples (of the weight); ``shown``: the estimate's ``samples`` when they
+        are not ``samples``."""
+        w = np.ones(len(samples)) if weights is None else weights
         dev = samples[members] - pose
         dev[:, 2] = _wrap(dev[:, 2])
-        cov = (dev.T @ dev / len(dev)) * self.cov_scale + self.cov_floor
+        wm = w[members] / w[members].sum()
+        cov = ((dev.T * wm) @ dev) * self.cov_scale + self.cov_floor
         x, y, yaw = (float(v) for v in pose)
         return PoseEstimate(x=x, y=y, yaw=float(_wrap(yaw)), covariance=cov,
-                            confidence=float(members.sum()) / len(samples), samples=samples,
-                            in_bounds=self.in_bounds(x, y))
+                            confidence=float(w[members].sum() / w.sum()),
+                            samples=samples if shown is None else shown, in_bounds=self.in_bounds(x, y))
 
     def _clip_range(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """(lo, hi) of the pose code inside the trained area (``map_info['bounds']``), cos/sin in

@@ -362,8 +362,8 @@ class Localizer:
             ests = self.estimator.localize_batch(torch.stack([r.features for r in results]), **kw)
         if self.params.model_pose == "fused" and callable(getattr(self.estimator, "fuse", None)):
             # the samples with the newest scan's nearest entries (none: the denoiser's pose as it is)
-            ests = [self.estimator.fuse(e, r.codes[-1]) if r.codes is not None and r.codes[-1].poses is not None
-                    else e for e, r in zip(ests, results, strict=True)]
+            ests = [self.estimator.fuse(e, r.codes[-1]) if r.codes and r.codes[-1].poses is not None else e
+                    for e, r in zip(ests, results, strict=True)]
         return ests
 
     def _guide(self, codes):

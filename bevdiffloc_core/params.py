@@ -35,7 +35,7 @@ __all__ = [
 QOS_CHOICES = ("sensor_data", "reliable")
 PRECISION_CHOICES = ("float32", "bfloat16")
 #: where the model's own pose comes from (no map): the paper's denoiser guided by the feature database,
-#: or the database lookup alone (the consensus of the scan's nearest entries)
+#: fused with the scan's nearest entries (the default) or alone, or the database lookup alone
 MODEL_POSE_CHOICES = ("fused", "denoiser", "lookup")
 
 
@@ -56,7 +56,8 @@ class LocalizerParams:
     scan's 8 nearest database entries, ``Estimator.fuse``; a checkpoint without a database gives the
     denoiser's pose), "denoiser" (the paper's diffusion model alone, guided by the feature database:
     the densest cluster of its samples) or "lookup" (the database alone: the consensus of the scan's 8
-    nearest entries, no denoiser). query_turns: 1 or 4 exact 90-degree turns of each scan looked up in the database.
+    nearest entries, no denoiser). query_turns: 1 or 4 exact 90-degree turns of each scan looked up in
+    the database.
     database_search: "coarse" (a pass over the keys' 64 principal components, then the 512 best
     exactly: about half the time) or "exact" (every key, the full width).
     tuple_spacing: seconds between the tuple's frames (0.2 s = 2 frames at 10 Hz, 4 at 20 Hz).
@@ -112,8 +113,8 @@ class LocalizerParams:
     entries; the samples for ``model_pose: denoiser``, the entries for ``lookup``) and [xy (m), yaw
     (rad)] standard deviations added to it; fitted on validation drives for the default
     ``model_pose`` (``python -m tools.model_alone BAGS --fit``, which also prints the fit of the other
-    two) so that the 25, 50 and 75 % regions hold about those shares of the errors. The gross errors (a wrong place) are beyond any Gaussian:
-    they are what the confidence flag and the map are for.
+    two) so that the 25, 50 and 75 % regions hold about those shares of the errors. The gross errors
+    (a wrong place) are beyond any Gaussian: they are what the confidence flag and the map are for.
     """
 
     checkpoint: str = ""

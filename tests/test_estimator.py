@@ -89,7 +89,8 @@ def test_fuse_takes_the_mode_of_samples_and_entries(est):
     near = np.r_[samples, entries[:6]]
     w = np.r_[np.full(8, FUSE_SAMPLE_WEIGHT), np.ones(6)]
     np.testing.assert_allclose([f.x, f.y], near[:, :2].T @ w / w.sum(), atol=1e-9)
-    assert f.confidence == pytest.approx(w.sum() / (8 * FUSE_SAMPLE_WEIGHT + LOOKUP_K))  # the first LOOKUP_K entries only
+    # the confidence: the members' share of the weight of the samples and the first LOOKUP_K entries
+    assert f.confidence == pytest.approx(w.sum() / (8 * FUSE_SAMPLE_WEIGHT + LOOKUP_K))
     assert np.all(np.linalg.eigvalsh(f.covariance) > 0) and f.covariance[0, 0] > den.covariance[0, 0]
     np.testing.assert_array_equal(f.samples, samples)
     with pytest.raises(ValueError, match="no fused pose"):

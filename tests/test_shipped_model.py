@@ -5,15 +5,17 @@
 `config/train_small_cnn_long2.yaml`; report in `docs/results/synth_small_cnn/`) on
 `bags/sample_test` (150 scans of the benchmark's test_00) through the batch path (Localizer +
 Estimator with the default parameters: the denoiser guided by the feature database, fused with the
-scan's nearest entries, 4 query turns, past-only tuples i-4, i-2, i, 8 samples, 2 DDIM steps, seed 0). A change to the simulator, the BEV, the model, the database,
-the retrieval guidance or the sampler that breaks localisation fails here.
+scan's nearest entries, 4 query turns, past-only tuples i-4, i-2, i, 8 samples, 2 DDIM steps, seed
+0). A change to the simulator, the BEV, the model, the database, the retrieval guidance, the sampler
+or the fused pose that breaks localisation fails here.
 
 Thresholds: the SR measured on this bag when the checkpoint was committed minus 5 points (or 80 %,
 whichever is lower), the median position error at 1.5 x and the median yaw error at 2 x the
-measured values. The checkpoint this one replaced (the same encoder 3,600 steps shorter, the database
-without its wide entries) scored SR 61.0 %, 1.51 m / 0.54 deg here, the ViT-encoder one before it
-35.6 %, 3.37 m / 1.37 deg (10 DDIM steps), the end-to-end one before that 0.0 %, 19.7 m / 6.15 deg. Set the *_MEASURED
-values anew whenever a better checkpoint is committed.
+measured values. The checkpoints this one replaced scored here: the encoder's second cycle (the
+denoiser's pose) SR 82.9 %, 0.74 m / 0.72 deg; its first cycle, without the wide entries, 61.0 %,
+1.51 m / 0.54 deg; the ViT-encoder one 35.6 %, 3.37 m / 1.37 deg (10 DDIM steps); the end-to-end
+one 0.0 %, 19.7 m / 6.15 deg. Set the *_MEASURED values anew whenever a better checkpoint is
+committed.
 """
 
 from __future__ import annotations

@@ -224,9 +224,14 @@ def test_turned_neighbours_find_a_heading_no_training_view_had(shipped, frames):
         assert est.query_k == 24 and code.turn_idx.shape == (4, 24)
         queries = []
         query = est.database.query
-        est.database.query = lambda f, k, *a, **kw: (queries.append(k), query(f, k, *a, **kw))[1]
+        def counted(f, k, *a, _log=queries, _q=query, **kw):
+            _log.append(k)
+            return _q(f, k, *a, **kw)
+
+        est.database.query = counted
         try:
-            again = loc._neighbours(code.feature, pts, VerifierConfig(neighbours=24, turn_neighbours=24), code)
+            cfg = VerifierConfig(neighbours=24, turn_neighbours=24)
+            again = loc._neighbours(code.feature, pts, cfg, code)
         finally:
             est.database.query = query
         assert queries == []

@@ -43,7 +43,8 @@ def run_bag(localizer, bag, global_every: int = 0, progress: bool = True) -> lis
     with BagReader(bag) as reader:
         for k, frame in enumerate(tqdm(reader, total=len(reader), desc=Path(bag).name, disable=not progress)):
             if global_every and k % global_every:  # only into the tuple buffer
-                if localizer.check(frame) is None:  # its frame code, neighbours included, as the node keeps it
+                # its frame code, neighbours included, as the node keeps it
+                if localizer.check(frame) is None:
                     localizer.add(frame, localizer.encode_batch([np.asarray(frame.points, np.float32)])[0])
                 continue
             if global_every:

@@ -161,7 +161,8 @@ def main(argv=None) -> int:
     p.add_argument("--query-turns", type=int, default=4, choices=(1, 4), help="turns looked up (default 4)")
     p.add_argument("--fit", action="store_true",
                    help="fit model_covariance_scale / model_covariance_floor (validation drives only)")
-    p.add_argument("--covariance", type=float, nargs=4, metavar=("SCALE_XY", "SCALE_YAW", "FLOOR_XY", "FLOOR_YAW"),
+    p.add_argument("--covariance", type=float, nargs=4,
+                   metavar=("SCALE_XY", "SCALE_YAW", "FLOOR_XY", "FLOOR_YAW"),
                    help="score these covariance settings (default: the node's)")
     args = p.parse_args(argv)
     from bevdiffloc_core.estimator import LOOKUP_K, Estimator
@@ -265,7 +266,8 @@ def _covariance_report(spreads: dict, gt: np.ndarray, args) -> None:
     node = LocalizerParams()
     given = tuple(args.covariance) if args.covariance is not None else (
         *node.model_covariance_scale, *node.model_covariance_floor)
-    print("\n| model pose | covariance (scale xy, scale yaw, floor xy m, floor yaw rad) | inside 25 / 50 / 75 / 95 % "
+    print("\n| model pose | covariance (scale xy, scale yaw, floor xy m, floor yaw rad) | "
+          "inside 25 / 50 / 75 / 95 % "
           "xy | inside 25 / 50 / 75 / 95 % yaw |\n|---|---|---:|---:|")
     for name, (spread, pred) in spreads.items():
         err = np.asarray(pred, float) - gt
