@@ -18,6 +18,7 @@ EXECUTABLES = {
     "live_demo": "bevdiffloc_ros.demo:main",
     "convert_oxford": "bevdiffloc_core.cli.convert_oxford:main",
     "convert_nclt": "bevdiffloc_core.cli.convert_nclt:main",
+    "convert_kitti": "bevdiffloc_core.cli.convert_kitti:main",
     "robot_to_bag": "bevdiffloc_core.cli.robot_to_bag:main",
     "make_benchmark": "bevdiffloc_core.cli.make_benchmark:main",
     "view_bags": "bevdiffloc_core.cli.view_bags:main",

@@ -269,7 +269,7 @@ class Localizer:
         if not params.tracking:
             self.tracker.reset()
         if self.verifier is not None:
-            self.verifier.config = verifier_config(params, self.verifier.config)
+            self.verifier.config = verifier_config(params, self.verifier.config, self.verifier.matcher.map)
             self._set_query_k()
 
     def _set_covariance(self, params: LocalizerParams) -> None:

@@ -99,15 +99,18 @@ class LocalizerParams:
     model_check_period: while tracking, the model's global step also runs when this many seconds
     passed since its last run (0 = every scan), so a wrong track cannot survive.
     verify_ratio: a registered pose is verified when at least this share of the scan's points lie
-    within 1 m of the map. early_accept_ratio: the global step stops at the first hypothesis with
-    this ratio. max_hypotheses: most hypotheses registered per global step.
+    within 1 m of the map; 0 = the map's own threshold, calibrated by ``build_map`` on its training
+    scans (0.9, fitted on the simulated town, for a map without calibration). early_accept_ratio:
+    the global step stops at the first hypothesis with this ratio. max_hypotheses: most hypotheses
+    registered per global step.
     neighbour_hypotheses: nearest feature-database entries added as hypotheses (0 = none).
     turn_hypotheses: nearest entries of each of the scan's three 90-degree turns, their yaw turned back
     (0 = none; each turn costs one more encoder pass per global step).
     registration_covariance_scale: [xy, yaw] factors of the registration's covariance (the inverse
     Hessian); registration_covariance_floor: [xy (m), yaw (rad)] standard deviations added to it
-    (the error the map's voxels leave whatever the Hessian says). Both fitted on validation drives
-    (``python -m tools.map_eval BAGS --fit``) so that about 95 % of the errors lie in the 95 % region.
+    (the error the map's voxels leave whatever the Hessian says). A scale of 0 takes the map's
+    calibration (``build_map`` fits it on its training scans so that 95 % of the errors lie in the
+    95 % region; [30, 3.3], fitted on the simulated town's validation drives, for a map without one).
     model_covariance_scale / model_covariance_floor: the same for the model's own pose (no map, or
     unverified): [xy, yaw] factors of the spread of the pose's members (the fused mode's samples and
     entries; the samples for ``model_pose: denoiser``, the entries for ``lookup``) and [xy (m), yaw
@@ -155,12 +158,12 @@ class LocalizerParams:
     hypothesis_steps: int = 4
     tracking: bool = True
     model_check_period: float = 1.0
-    verify_ratio: float = 0.9
+    verify_ratio: float = 0.0
     early_accept_ratio: float = 0.95
     max_hypotheses: int = 8
     neighbour_hypotheses: int = 24
     turn_hypotheses: int = 24
-    registration_covariance_scale: list[float] = field(default_factory=lambda: [30.0, 3.3])
+    registration_covariance_scale: list[float] = field(default_factory=lambda: [0.0, 0.0])
     registration_covariance_floor: list[float] = field(default_factory=lambda: [0.05, 0.0017])
     model_covariance_scale: list[float] = field(default_factory=lambda: [0.825, 1.47])
     model_covariance_floor: list[float] = field(default_factory=lambda: [0.654, 0.00073])
@@ -234,16 +237,20 @@ class LocalizerParams:
         need(isinstance(self.tracking, bool), "tracking", "must be true or false")
         need(_finite(self.model_check_period) and self.model_check_period >= 0, "model_check_period",
              "must be a finite number >= 0 (seconds; 0 = every scan)")
-        for name in ("verify_ratio", "early_accept_ratio"):
-            need(_finite(getattr(self, name)) and 0 < getattr(self, name) <= 1, name, "must be in (0, 1]")
+        need(_finite(self.verify_ratio) and 0 <= self.verify_ratio <= 1, "verify_ratio",
+             "must be in [0, 1] (0 = the map's calibrated threshold)")
+        need(_finite(self.early_accept_ratio) and 0 < self.early_accept_ratio <= 1, "early_accept_ratio",
+             "must be in (0, 1]")
         need(isinstance(self.max_hypotheses, int) and not isinstance(self.max_hypotheses, bool)
              and self.max_hypotheses >= 1, "max_hypotheses", "must be an integer >= 1")
         for name in ("neighbour_hypotheses", "turn_hypotheses"):
             value = getattr(self, name)
             need(isinstance(value, int) and not isinstance(value, bool) and value >= 0, name,
                  "must be an integer >= 0")
-        for name in ("registration_covariance_scale", "registration_covariance_floor",
-                     "model_covariance_scale", "model_covariance_floor"):
+        scale = list(self.registration_covariance_scale)
+        need(len(scale) == 2 and all(_finite(v) and v >= 0 for v in scale), "registration_covariance_scale",
+             "must be 2 numbers >= 0 [xy, yaw] (0 = the map's calibrated scale)")
+        for name in ("registration_covariance_floor", "model_covariance_scale", "model_covariance_floor"):
             vals = list(getattr(self, name))
             need(len(vals) == 2 and all(_finite(v) and v > 0 for v in vals), name,
                  "must be 2 numbers > 0 [xy, yaw]")
@@ -302,12 +309,14 @@ DESCRIPTIONS = {
     "hypothesis_steps": "DDIM steps per sample when the map checks the model's poses (steps: model alone)",
     "tracking": "with a map: track from the last verified pose (false = every tuple on its own)",
     "model_check_period": "s between the model's global checks while tracking (0 = every scan)",
-    "verify_ratio": "least inlier ratio (points within 1 m of the map) of a verified pose",
+    "verify_ratio": "least inlier ratio (points within 1 m of the map) of a verified pose; "
+                    "0 = the map's calibrated one",
     "early_accept_ratio": "the global step stops at the first hypothesis with this inlier ratio",
     "max_hypotheses": "most hypotheses registered per global step (>= 1)",
     "neighbour_hypotheses": "feature-database neighbours tried as hypotheses (0 = none)",
     "turn_hypotheses": "neighbours of each 90-degree turn of the scan tried as hypotheses (0 = none)",
-    "registration_covariance_scale": "[xy, yaw] factors of the registration covariance (fitted)",
+    "registration_covariance_scale": "[xy, yaw] factors of the registration covariance; "
+                                     "0 = the map's calibrated ones",
     "registration_covariance_floor": "[xy m, yaw rad] standard deviations added to it (fitted)",
     "model_covariance_scale": "[xy, yaw] factors of the model pose's spread (fitted)",
     "model_covariance_floor": "[xy m, yaw rad] standard deviations added to the model's covariance (fitted)",

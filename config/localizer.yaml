@@ -44,12 +44,12 @@
     hypothesis_steps: 4             # DDIM steps when the map checks the model's poses (steps: the model alone)
     tracking: true                  # track from the last verified pose; false = every tuple on its own
     model_check_period: 1.0         # s between the model's global checks while tracking (0 = every scan)
-    verify_ratio: 0.9               # least share of scan points within 1 m of the map for a verified pose
+    verify_ratio: 0.0               # least share of scan points within 1 m of the map for a verified pose; 0 = the map's (build_map calibrates it; 0.9 without)
     early_accept_ratio: 0.95        # the global step stops at the first hypothesis this good
     max_hypotheses: 8               # most hypotheses registered per global step
     neighbour_hypotheses: 24        # feature-database neighbours tried as hypotheses
     turn_hypotheses: 24             # neighbours of each 90-degree turn of the scan, yaw turned back
-    registration_covariance_scale: [30.0, 3.3]  # [xy, yaw] factors of the inverse-Hessian covariance, fitted on test_09..11
+    registration_covariance_scale: [0.0, 0.0]  # [xy, yaw] factors of the inverse-Hessian covariance; 0 = the map's calibrated ones ([30, 3.3] without)
     registration_covariance_floor: [0.05, 0.0017]  # [xy m, yaw rad] standard deviations added to it, fitted likewise
     model_covariance_scale: [0.825, 1.47]  # [xy, yaw] factors of the fused pose's spread, fitted on test_09..11 (tools/model_alone.py --fit)
     model_covariance_floor: [0.654, 0.00073]  # [xy m, yaw rad] standard deviations added to it, fitted likewise

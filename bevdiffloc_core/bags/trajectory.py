@@ -15,10 +15,17 @@ class Trajectory:
     stamps_ns (M,) int nanoseconds, strictly increasing; positions (M, 3) metres; quats (M, 4)
     xyzw. ``at(t)`` returns the pose with stamp t, else the interpolation (linear position, slerp
     rotation, ``geometry.interpolate_poses``) between the two bracketing poses when they are at most
-    ``max_gap_ns`` apart (None: any gap), else None (outside the range or across a gap).
+    ``max_gap_ns`` apart (None: any gap), else None (outside the range or across a gap). A stamp at
+    most ``end_tolerance_ns`` (default 1 ms) before the first or after the last pose gets that pose:
+    trajectory files written with float seconds (``%.9f`` of a float64, microsecond precision) put
+    the last pose a few hundred nanoseconds before the scan it belongs to.
     """
 
-    def __init__(self, stamps_ns, positions, quats, max_gap_ns: int | None = None) -> None:
+    #: stamps this close outside the range take the end pose (1 ms: 2 cm at 20 m/s)
+    END_TOLERANCE_NS = 1_000_000
+
+    def __init__(self, stamps_ns, positions, quats, max_gap_ns: int | None = None,
+                 end_tolerance_ns: int | None = None) -> None:
         self.stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
         self.positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         self.quats = np.asarray(quats, dtype=np.float64).reshape(-1, 4)
@@ -28,6 +35,7 @@ class Trajectory:
         if np.any(np.diff(self.stamps) <= 0):
             raise ValueError("Trajectory: stamps must be strictly increasing")
         self.max_gap_ns = max_gap_ns
+        self.end_tolerance_ns = self.END_TOLERANCE_NS if end_tolerance_ns is None else int(end_tolerance_ns)
 
     @classmethod
     def from_matrices(cls, stamps_ns, T, max_gap_ns: int | None = None) -> Trajectory:
@@ -47,6 +55,9 @@ class Trajectory:
         if i < len(st) and st[i] == stamp_ns:
             return se3(quat_to_matrix(self.quats[i]), self.positions[i])
         if i == 0 or i == len(st):
+            j = 0 if i == 0 else len(st) - 1
+            if abs(int(st[j]) - int(stamp_ns)) <= self.end_tolerance_ns:
+                return se3(quat_to_matrix(self.quats[j]), self.positions[j])
             return None
         if self.max_gap_ns is not None and st[i] - st[i - 1] > self.max_gap_ns:
             return None

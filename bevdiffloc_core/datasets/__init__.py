@@ -42,12 +42,15 @@ def write_bag(
     storage: str = "mcap",
     overwrite: bool = False,
     desc: str = "frames",
+    progress: bool = True,
 ) -> int:
     """Write ``frames`` into a bag at ``out`` (atomically: nothing complete-looking on error).
 
-    Returns the number of frames written. Shows a tqdm progress bar over ``total`` candidates.
+    Returns the number of frames written. Shows a tqdm progress bar over ``total`` candidates
+    (``progress`` False: none).
     """
     with BagWriter(out, map_info=map_info, storage=storage, overwrite=overwrite) as writer:
-        for frame in tqdm(frames, total=total, desc=desc, unit="scan", dynamic_ncols=True):
+        bar = tqdm(frames, total=total, desc=desc, unit="scan", dynamic_ncols=True, disable=not progress)
+        for frame in bar:
             writer.write(frame)
         return writer.count

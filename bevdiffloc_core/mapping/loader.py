@@ -16,17 +16,37 @@ from bevdiffloc_core.mapping.pointmap import PointMap, map_path_for
 from bevdiffloc_core.mapping.verifier import MapVerifier, VerifierConfig
 from bevdiffloc_core.params import LocalizerParams, checkpoint_path
 
-__all__ = ["map_file", "load_verifier", "verifier_config"]
+__all__ = ["map_file", "load_verifier", "verifier_config", "calibrated"]
 
 
-def verifier_config(params: LocalizerParams, base: VerifierConfig | None = None) -> VerifierConfig:
-    """The verifier's settings from the localizer parameters (the rest from ``base``)."""
-    return replace(base or VerifierConfig(), accept_ratio=params.verify_ratio,
-                   early_accept_ratio=max(params.early_accept_ratio, params.verify_ratio),
+#: what a map without calibration is verified with (fitted on the simulated town's validation drives)
+UNCALIBRATED_VERIFY_RATIO = 0.9
+UNCALIBRATED_COVARIANCE_SCALE = (30.0, 3.3)
+
+
+def calibrated(params: LocalizerParams, point_map: PointMap | None) -> tuple[float, list[float]]:
+    """The verification threshold and registration covariance scales [xy, yaw] in effect: the
+    parameters where they are > 0, else the map's calibration (``build_map --calibrate``), else the
+    uncalibrated defaults (0.9, [30, 3.3])."""
+    cal = (point_map.info.get("calibration") if point_map is not None else None) or {}
+    ratio = params.verify_ratio or float(cal.get("verify_ratio") or UNCALIBRATED_VERIFY_RATIO)
+    fitted = cal.get("registration_covariance_scale") or UNCALIBRATED_COVARIANCE_SCALE
+    scale = [float(v) if v > 0 else float(f) for v, f in zip(params.registration_covariance_scale, fitted,
+                                                            strict=True)]
+    return ratio, scale
+
+
+def verifier_config(params: LocalizerParams, base: VerifierConfig | None = None,
+                    point_map: PointMap | None = None) -> VerifierConfig:
+    """The verifier's settings from the localizer parameters (the rest from ``base``); a parameter
+    left at 0 takes ``point_map``'s calibration (:func:`calibrated`)."""
+    ratio, scale = calibrated(params, point_map)
+    return replace(base or VerifierConfig(), accept_ratio=ratio,
+                   early_accept_ratio=max(params.early_accept_ratio, ratio),
                    max_hypotheses=params.max_hypotheses, neighbours=params.neighbour_hypotheses,
                    turn_neighbours=params.turn_hypotheses,
-                   cov_scale_xy=params.registration_covariance_scale[0],
-                   cov_scale_yaw=params.registration_covariance_scale[1],
+                   cov_scale_xy=scale[0],
+                   cov_scale_yaw=scale[1],
                    cov_floor_xy=params.registration_covariance_floor[0],
                    cov_floor_yaw=params.registration_covariance_floor[1])
 
@@ -46,7 +66,7 @@ def load_verifier(params: LocalizerParams, estimator,
         return None
     point_map = PointMap.load(path)
     point_map.check_against(getattr(estimator, "map_info", None), checkpoint_name)
-    return MapVerifier(MapMatcher(point_map), verifier_config(params))
+    return MapVerifier(MapMatcher(point_map), verifier_config(params, point_map=point_map))
 
 
 def map_file(params: LocalizerParams) -> Path | None:

@@ -78,7 +78,7 @@ class StagedConfig:
 
     train_bags: list[str] = field(default_factory=list)
     out_dir: str = "runs/staged"
-    cache_dir: str = "data/cache"
+    cache_dir: str = ""
     preset: str = "small"
     model: dict = field(default_factory=dict)
     spacing: int = 2
@@ -98,6 +98,8 @@ class StagedConfig:
         if isinstance(self.encoder, dict):
             self.encoder = EncoderStageConfig.from_dict(self.encoder)
         self.train_bags = [str(b) for b in self.train_bags]
+        if not self.cache_dir:  # a run needs nothing but its bags: the caches go under its folder
+            self.cache_dir = str(Path(self.out_dir) / "cache")
         if not self.train_bags:
             raise ValueError("staged training needs train_bags (the training drives' bags)")
 
