@@ -10,11 +10,13 @@ map of key frames 3.5 m apart with INS poses scores about 0.95, and a wrong one 
   counts are taken back out of the accumulated map, and its pose out of the map's poses), so it sees
   the map a new scan of the same place would see;
 * **right** registrations start near its true pose: a tracking step from 0.3 m / 1 degree off (fine
-  stage) and a global one from 2 m sideways and 3 degrees off (coarse + fine); converged within
-  0.5 m and 1 degree of the truth, they are right;
+  stage) and global ones from 2 m sideways and 3 degrees off and from 4 m and 5 degrees the other
+  way (coarse + fine); converged within 0.5 m and 1 degree of the truth, they are right;
 * **wrong** candidates start at least 10 m or 30 degrees off: at two other training poses 10-60 m
-  away, at the true position turned by 30-180 degrees, and at a random place 10-40 m away; a
-  registration ending more than 2 m or 5 degrees from the truth is wrong (the SR criterion);
+  away, at the true position turned by 30-180 degrees, and at a random place 10-40 m away; any
+  registration ending more than 2 m or 5 degrees from the truth is wrong (the SR criterion), a
+  near start that stopped a few metres short included (on a straight street that is the wrong
+  pose that scores highest);
 * the threshold is the larger of the worst wrong ratio plus ``margin`` and the middle between the
   worst wrong ratio and the 5th percentile of the right ones: with about a hundred positives no
   figure can show 99.5 % precision, so a margin above the worst wrong case is what protects the
@@ -24,7 +26,9 @@ map of key frames 3.5 m apart with INS poses scores about 0.95, and a wrong one 
 
 The result goes into the map's ``info["calibration"]``; the localizer uses it when its
 ``verify_ratio`` / ``registration_covariance_scale`` parameters are 0 (the shipped defaults).
-Everything is seeded: the same map and scans give the same calibration.
+Everything is seeded: the same map and scans give the same calibration (``seconds`` apart). The
+scales are fitted with the floor the localizer adds (``registration_covariance_floor``, stored
+beside them): a different floor parameter leaves them slightly off.
 """
 
 from __future__ import annotations
@@ -100,7 +104,8 @@ def _start(truth: np.ndarray, dx: float, dy: float, dyaw: float) -> np.ndarray:
 
 def _left_out(keys, sums, counts, hits, held: HeldScan, min_hits: int, centre: np.ndarray,
               radius: float) -> np.ndarray:
-    """Points of the map without ``held``'s contribution, within ``radius`` (x-y) of ``centre``."""
+    """Points of the map without ``held``'s contribution, in the square of half-side ``radius`` (x-y)
+    around ``centre``."""
     pos = sums / np.maximum(counts, 1)[:, None]
     near = np.flatnonzero((np.abs(pos[:, 0] - centre[0]) < radius) & (np.abs(pos[:, 1] - centre[1]) < radius))
     h, s, c = hits[near].copy(), sums[near].copy(), counts[near].astype(np.float64)
@@ -147,7 +152,8 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
         side = rng.choice([-1.0, 1.0])
         jitter = rng.normal(0, 0.3 / math.sqrt(2), 2)
         trials = [("track", _start(T, *jitter, math.radians(rng.uniform(-1, 1)))),
-                  ("global", _start(T, rng.uniform(-0.5, 0.5), 2.0 * side, math.radians(3.0) * side))]
+                  ("global", _start(T, rng.uniform(-0.5, 0.5), 2.0 * side, math.radians(3.0) * side)),
+                  ("global", _start(T, rng.uniform(-1.0, 1.0), -4.0 * side, -math.radians(5.0) * side))]
         d = np.hypot(*(xy_all[others] - T[:2, 3]).T)
         far = others[(d >= 10.0) & (d <= 60.0)]
         for k in rng.choice(far, size=min(2, len(far)), replace=False) if len(far) else []:
@@ -173,11 +179,9 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
                 if kind != "wrong":
                     errors.append(e)
                     covs.append(v.cov3)
-            elif e_t > WRONG_M or e_y > WRONG_DEG:
-                if kind == "wrong":
-                    wrong.append(v.inlier_ratio)
-                else:
-                    lost += 1
+            elif e_t > WRONG_M or e_y > WRONG_DEG:  # a near start that stopped short is wrong too
+                wrong.append(v.inlier_ratio)
+                lost += kind != "wrong"
     right_a, wrong_a = np.asarray(right), np.asarray(wrong)
     thr = threshold_of(right_a, wrong_a, margin)
     out = {"verify_ratio": round(thr, 4), "margin": margin, "scans": len(held), "seed": seed,

@@ -144,6 +144,30 @@ def _same_config(saved: dict, cfg: EncoderStageConfig) -> bool:
     return all(saved.get(k, default[k]) == v for k, v in now.items()) and set(saved) <= set(now)
 
 
+def _init_path(init_state: str) -> Path:
+    """``init_state`` as a file: ``shipped`` names the package's shipped model."""
+    if init_state == "shipped":
+        from ...checkpoint import DEFAULT_CHECKPOINT
+
+        return Path(DEFAULT_CHECKPOINT)
+    return Path(init_state)
+
+
+def _encoder_from_checkpoint(model: BEVDiffLoc, path: Path) -> None:
+    """Copy the encoder (``mfa`` + ``vit``) of the model checkpoint ``path`` into ``model``; ValueError
+    naming the file when its encoder is another architecture (the place heads are always fresh: they
+    belong to the area a model was trained for)."""
+    from ...checkpoint import load_checkpoint
+
+    src, _ = load_checkpoint(path)
+    try:
+        model.mfa.load_state_dict(src.mfa.state_dict())
+        model.vit.load_state_dict(src.vit.state_dict())
+    except RuntimeError as exc:
+        raise ValueError(f"encoder.init_state {path}: its encoder does not fit this run's model settings "
+                         f"(model.*: rotations, CNN widths and blocks, pooling must match): {exc}") from exc
+
+
 def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real: ViewSet, bank: ViewSet,
                   cfg: EncoderStageConfig, out: Path, *, progress: bool = True, log=print) -> EncoderHeads:
     """Train ``model.mfa`` + ``model.vit`` (+ heads) in place; state in ``out/encoder_state.pt``
@@ -159,14 +183,18 @@ def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real
                     partial=frozenset({"heads"}))  # a state from before the offset head
     start = None
     if not loop.state_path.is_file() and cfg.init_state:
-        init = Path(cfg.init_state)
+        init = _init_path(cfg.init_state)
         if not init.is_file():
             raise ValueError(f"encoder.init_state {init} does not exist; give an encoder_state.pt of a "
-                             f"finished encoder stage")
+                             f"finished encoder stage, a model checkpoint (.pt) or 'shipped'")
         st = torch.load(init, map_location="cpu", weights_only=True)
-        model.load_state_dict(st["model"])
-        heads.load_state_dict(st["heads"], strict=False)  # heads added since then start afresh
-        log(f"encoder stage: weights from {init} (step {st['step']}), fresh optimiser and schedule")
+        if isinstance(st, dict) and st.get("format") == "bevdiffloc":  # a whole model: its encoder only
+            _encoder_from_checkpoint(model, init)
+            log(f"encoder stage: encoder weights from the model {init}, fresh heads, optimiser and schedule")
+        else:
+            model.load_state_dict(st["model"])
+            heads.load_state_dict(st["heads"], strict=False)  # heads added since then start afresh
+            log(f"encoder stage: weights from {init} (step {st['step']}), fresh optimiser and schedule")
         start = 0
     cen = torch.as_tensor(centres, dtype=torch.float32)
     res = model.config.bev.resolution
