@@ -6,7 +6,10 @@
 # Differences from config/train_small_cnn.yaml (the synthetic town, 4 drives of 1 km):
 # - local maps of the bank from neighbouring key frames (map_stride 2, not 20 frames at 10 Hz);
 # - views within the drive's own lane (lateral +-2.5 m), both directions;
-# - fewer place cells (32) for a few hundred metres, and shorter stages, so that a CPU core trains
+# - the encoder starts from the shipped model's (encoder.init_state: shipped; fresh place heads):
+#   on the validation split it placed views far better after the same 400 steps than one trained
+#   from scratch (cell accuracy 0.34-0.47 against 0.16-0.25 in the last 100 steps);
+# - fewer place cells (32) for a few hundred metres, and shorter stages, so that one CPU core trains
 #   it in minutes.
 recipe: staged
 out_dir: runs/real
@@ -34,7 +37,8 @@ bank:
   holdout: 0.25
   seed: 0
 encoder:
-  steps: 800
+  init_state: shipped     # the shipped model's encoder (bevdiffloc_core/models/bevdiffloc_small_synth.pt)
+  steps: 400
   batch_size: 64
   lr: 1.0e-3
   weight_decay: 0.01

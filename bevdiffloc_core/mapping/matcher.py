@@ -115,9 +115,10 @@ class MapMatcher:
     def _voxel_cloud(self, pts: np.ndarray, voxel: float, cap: int):
         """small_gicp cloud of ``pts`` at ``voxel`` with covariances, at most ``cap`` points."""
         n = self.config.neighbours
-        cloud = self._sg.voxelgrid_sampling(pts, voxel, num_threads=1)  # cheap: only to count
-        if cloud.size() <= cap:
-            return self._sg.preprocess_points(pts, voxel, num_neighbors=n, num_threads=1)[0]
+        cloud = self._sg.preprocess_points(pts, voxel, num_neighbors=n, num_threads=1)[0]
+        if cloud.size() <= cap:  # the usual case: one voxelisation (a 120 k-point sweep: 15 ms)
+            return cloud
+        cloud = self._sg.voxelgrid_sampling(pts, voxel, num_threads=1)
         kept = np.asarray(cloud.points())[:: -(-cloud.size() // cap), :3]
         cloud = self._sg.PointCloud(np.ascontiguousarray(kept))
         self._sg.estimate_covariances(cloud, num_neighbors=n, num_threads=1)
