@@ -46,14 +46,20 @@ class MatcherConfig:
     fine_points: int = 4000
 
 
-@dataclass
 class Scan:
     """A scan prepared once for any number of registrations: small_gicp clouds at the two source voxels
-    (with covariances) and the fine cloud's points (n, 3) float64 in the sensor frame."""
+    (with covariances) and the fine cloud's points (n, 3) float64 in the sensor frame. The coarse
+    cloud is built on first use (a tracking step never needs it: 15 ms saved on a 120 k-point sweep)."""
 
-    coarse: object
-    fine: object
-    fine_points: np.ndarray
+    def __init__(self, fine, fine_points: np.ndarray, coarse=None, make_coarse=None) -> None:
+        self.fine, self.fine_points = fine, fine_points
+        self._coarse, self._make_coarse = coarse, make_coarse
+
+    @property
+    def coarse(self):
+        if self._coarse is None and self._make_coarse is not None:
+            self._coarse, self._make_coarse = self._make_coarse(), None
+        return self._coarse
 
     def __len__(self) -> int:
         return len(self.fine_points)
@@ -108,9 +114,9 @@ class MapMatcher:
         c = self.config
         pts = np.asarray(points, dtype=np.float64)[:, :3]
         pts = pts[np.einsum("ij,ij->i", pts, pts) <= c.max_range ** 2]
-        coarse = self._voxel_cloud(pts, c.coarse_source, c.coarse_points)
         fine = self._voxel_cloud(pts, c.fine_source, c.fine_points)
-        return Scan(coarse=coarse, fine=fine, fine_points=np.asarray(fine.points())[:, :3].copy())
+        return Scan(fine=fine, fine_points=np.asarray(fine.points())[:, :3].copy(),
+                    make_coarse=lambda: self._voxel_cloud(pts, c.coarse_source, c.coarse_points))
 
     def _voxel_cloud(self, pts: np.ndarray, voxel: float, cap: int):
         """small_gicp cloud of ``pts`` at ``voxel`` with covariances, at most ``cap`` points."""
