@@ -7,8 +7,9 @@
 # - local maps of the bank from neighbouring key frames (map_stride 2, not 20 frames at 10 Hz);
 # - views within the drive's own lane (lateral +-2.5 m), both directions;
 # - the encoder starts from the shipped model's (encoder.init_state: shipped; fresh place heads):
-#   on the validation split it placed views far better after the same 400 steps than one trained
-#   from scratch (cell accuracy 0.34-0.47 against 0.16-0.25 in the last 100 steps);
+#   on the validation split the model alone after 400 steps reached SR 47.2 % and 81.1 % within 5 m,
+#   against 22.6 % and 50.9 % for an encoder trained from scratch; 700 steps gave 49.1 / 88.7 %,
+#   500 (and 250 denoiser steps) is what fits the 20 minutes of one core with the map;
 # - fewer place cells (32) for a few hundred metres, and shorter stages, so that one CPU core trains
 #   it in minutes.
 recipe: staged
@@ -38,7 +39,7 @@ bank:
   seed: 0
 encoder:
   init_state: shipped     # the shipped model's encoder (bevdiffloc_core/models/bevdiffloc_small_synth.pt)
-  steps: 400
+  steps: 500
   batch_size: 64
   lr: 1.0e-3
   weight_decay: 0.01
@@ -63,7 +64,7 @@ database:
 denoiser:
   guide_k: 8
   class_guidance: false
-  steps: 300
+  steps: 250
   batch_size: 128
   draws: 4
   lr: 1.0e-3

@@ -166,3 +166,25 @@ def test_most_test_scans_come_back_and_no_wrong_pose_is_verified(kitti, verifier
     assert len(ok) == 57
     assert np.mean(ok) >= MIN_SHARE, f"{sum(ok)} of {len(ok)} registered back and verified"
     assert not wrong_verified  # the SR criterion: a verified pose is within 2 m and 5 degrees
+
+
+def test_a_track_that_lags_in_a_sharp_turn_is_recovered_by_the_turn_search(kitti, kitti_map, verifier):
+    """Key frame 75 lies in a turn of 18 degrees between test scans: a constant-rate prediction lags
+    by about 12 degrees there, outside the fine stage's basin. The turn search finds it again; without
+    it the track is lost."""
+    from dataclasses import replace
+
+    from bevdiffloc_core.mapping.verifier import MapVerifier
+
+    i = kitti.index(75)
+    scan = verifier.matcher.prepare(kitti.points(i))
+    a = math.radians(12.0)
+    turn = np.eye(4)
+    turn[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
+    predicted = kitti.T[i] @ turn
+    found = verifier.track(scan, predicted)
+    e_t, e_y = _error(found.T, kitti.T[i])
+    assert found.verified and e_t < 0.3 and e_y < 1.0, (e_t, e_y, found.inlier_ratio)
+    assert found.tried >= 2
+    plain = MapVerifier(verifier.matcher, replace(verifier.config, track_search=0)).track(scan, predicted)
+    assert not plain.verified and plain.tried == 1

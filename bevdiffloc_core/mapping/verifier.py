@@ -18,7 +18,13 @@ otherwise the best of at most ``max_hypotheses``. The winner is **verified** whe
 result does not depend on the host's speed.
 
 **Tracking** (:meth:`MapVerifier.track`, :class:`Tracker`): the last verified pose moved by the last
-motion, fine stage only, held to the same inlier test. The **model check** while a track holds is a
+motion, fine stage only, held to the same inlier test. When that fails, a **turn search** follows
+before the track is given up: the prediction turned by ``track_search_deg`` (±5 ... ±30 degrees)
+is scored cheaply and the ``track_search`` best starts are registered (coarse + fine). The fine
+stage's yaw basin is about ±5 degrees; in a sharp turn a constant-rate prediction lags by more (KITTI
+key frames 3.5 m apart turn by up to 35 degrees from one scan to the next), and the global step's
+hypotheses carry the yaw of training scans that were taken elsewhere in the turn. The **model
+check** while a track holds is a
 global step over the hypotheses away from the track (a hypothesis near it would only converge to it),
 of at most ``check_hypotheses`` registrations, so that it stays short.
 
@@ -66,6 +72,9 @@ class VerifierConfig:
     cov_scale_yaw: float = 3.3
     cov_floor_xy: float = 0.05
     cov_floor_yaw: float = 0.0017
+    track_search: int = 2
+    track_search_deg: tuple[float, ...] = (5.0, -5.0, 10.0, -10.0, 15.0, -15.0, 20.0, -20.0, 25.0, -25.0,
+                                           30.0, -30.0)
 
 
 @dataclass
@@ -210,9 +219,29 @@ class MapVerifier:
         return self._verdict(best[0], best[1], hyps, tried, seconds)
 
     def track(self, scan: Scan, T_pred: np.ndarray, threads: int = 1) -> Verdict:
-        """Fine stage from the predicted pose; verified by the same inlier test."""
+        """Fine stage from the predicted pose; verified by the same inlier test; when it is not, the
+        turn search of the module docstring (at most ``track_search`` more registrations)."""
+        c = self.config
         reg = self.matcher.register(scan, T_pred, coarse=False, threads=threads)
-        return self._verdict(reg, "track", pose2d_of(T_pred)[None], 1, reg.seconds)
+        tried, seconds, starts = 1, reg.seconds, [np.asarray(T_pred, dtype=np.float64)]
+        if reg.inlier_ratio < c.accept_ratio and c.track_search > 0:
+            turned = []
+            for deg in c.track_search_deg:
+                a = math.radians(deg)
+                R = np.eye(4)
+                R[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
+                turned.append(starts[0] @ R)
+            scores = [self.matcher.inlier_ratio(scan, T, max_points=c.score_points) for T in turned]
+            for k in sorted(range(len(turned)), key=lambda i: -scores[i])[:c.track_search]:
+                r = self.matcher.register(scan, turned[k], coarse=True, threads=threads)
+                tried, seconds = tried + 1, seconds + r.seconds
+                starts.append(turned[k])
+                if r.inlier_ratio > reg.inlier_ratio:
+                    reg = r
+                if reg.inlier_ratio >= c.accept_ratio:
+                    break
+        hyps = np.array([pose2d_of(T) for T in starts]).reshape(-1, 3)
+        return self._verdict(reg, "track", hyps, tried, seconds)
 
 
 class Tracker:
