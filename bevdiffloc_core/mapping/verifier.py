@@ -20,7 +20,10 @@ result does not depend on the host's speed.
 **Tracking** (:meth:`MapVerifier.track`, :class:`Tracker`): the last verified pose moved by the last
 motion, fine stage only, held to the same inlier test. When that fails, a **turn search** follows
 before the track is given up: the prediction turned by ``track_search_deg`` (±5 ... ±30 degrees)
-is scored cheaply and the ``track_search`` best starts are registered (coarse + fine). The fine
+is scored cheaply and the ``track_search`` best starts are registered (coarse + fine), those that
+fit the map better than the fine stage's end only: a turn that lags scores 0.85-0.97 on real KITTI
+scans where the failed fine stage ended at 0.55-0.69, while after a jump (a lost track, a looped
+bag) every turned start scores below it and the search costs no registration. The fine
 stage's yaw basin is about ±5 degrees; in a sharp turn a constant-rate prediction lags by more (KITTI
 key frames 3.5 m apart turn by up to 35 degrees from one scan to the next), and the global step's
 hypotheses carry the yaw of training scans that were taken elsewhere in the turn. The **model
@@ -232,7 +235,10 @@ class MapVerifier:
                 R[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
                 turned.append(starts[0] @ R)
             scores = [self.matcher.inlier_ratio(scan, T, max_points=c.score_points) for T in turned]
+            fine_ratio = reg.inlier_ratio
             for k in sorted(range(len(turned)), key=lambda i: -scores[i])[:c.track_search]:
+                if scores[k] <= fine_ratio:  # no turn fits better than where the fine stage ended
+                    break
                 r = self.matcher.register(scan, turned[k], coarse=True, threads=threads)
                 tried, seconds = tried + 1, seconds + r.seconds
                 starts.append(turned[k])
