@@ -137,7 +137,9 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
-    raw = VerifierConfig(cov_scale_xy=1.0, cov_scale_yaw=1.0, cov_floor_xy=0.0, cov_floor_yaw=0.0)
+    # unscaled covariances; the tracking trial is the fine stage alone (it starts 1 degree off)
+    raw = VerifierConfig(cov_scale_xy=1.0, cov_scale_yaw=1.0, cov_floor_xy=0.0, cov_floor_yaw=0.0,
+                         track_search=0)
     right, wrong, errors, covs, lost = [], [], [], [], 0
     xy_all = np.asarray(poses, np.float64)[:, :2]
     for h in tqdm(held, desc="calibrate", unit="scan", disable=not progress):
