@@ -24,8 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+from bevdiffloc_core.evaluate import inside_ellipse
+from bevdiffloc_core.mapping.calibrate import CHI2_2D_95
+
 MODES = {"tracking": [], "global": ["--tracking", "false"], "model alone": ["--map", "none"]}
-CHI2_2D_95 = 5.991464547107979
 
 
 def read_rows(csv_path: Path) -> list[dict]:
@@ -46,19 +48,11 @@ def scored(rows: list[dict]) -> dict:
     posed = np.isfinite(e_t)
     ok = posed & (np.nan_to_num(e_t, nan=1e9) < 2.0) & (np.nan_to_num(e_y, nan=1e9) < 5.0)
     ver = np.array([r["verified"] == "true" for r in rows])
-    inside, semi = [], []
-    for r, p in zip(rows, posed, strict=True):
-        if not p:
-            inside.append(False)
-            continue
-        C = np.array([[_f(r["cov_x_x"]), _f(r["cov_x_y"])], [_f(r["cov_y_x"]), _f(r["cov_y_y"])]])
-        e = np.array([_f(r["x"]) - _f(r["gt_x"]), _f(r["y"]) - _f(r["gt_y"])])
-        try:
-            inside.append(float(e @ np.linalg.solve(C, e)) <= CHI2_2D_95)
-        except np.linalg.LinAlgError:
-            inside.append(False)
-        if r["verified"] == "true":
-            semi.append(math.sqrt(CHI2_2D_95 * max(np.linalg.eigvalsh(C))))
+    pred = np.array([[_f(r["x"]), _f(r["y"]), _f(r["yaw"])] for r in rows])
+    gt = np.array([[_f(r["gt_x"]), _f(r["gt_y"]), _f(r["gt_yaw"])] for r in rows])
+    cov = np.array([[[_f(r[f"cov_{a}_{b}"]) for b in "xy"] for a in "xy"] for r in rows]).reshape(-1, 2, 2)
+    inside = posed & inside_ellipse(np.nan_to_num(pred), gt, np.nan_to_num(cov))
+    semi = [math.sqrt(CHI2_2D_95 * np.linalg.eigvalsh(C).max()) for C, v in zip(cov, ver, strict=True) if v]
     return {
         "scans": n,
         "posed": int(posed.sum()),
@@ -181,7 +175,7 @@ def main(argv=None) -> int:
         table[mode] = dict(scored(rows), ms=1000 * wall / max(1, len(rows)))
         plot(
             rows,
-            map_path if mode != "model alone" else map_path,
+            map_path,
             args.out / f"trajectory_{mode.replace(' ', '_')}.png",
             f"{args.bag.name}: {mode}, SR {table[mode]['sr']:.1f} %",
         )

@@ -179,26 +179,11 @@ def _map_row(ver, ok, track, in_xy, in_yaw) -> dict:
             "inside95_xy": float(100 * in_xy.mean()), "inside95_yaw": float(100 * in_yaw.mean())}
 
 
-def _verify_ratio(params) -> str:
-    """The threshold in effect, as text (the parameter, else the map's calibration)."""
-    if params.verify_ratio > 0:
-        return f"{params.verify_ratio:g}"
-    from bevdiffloc_core.mapping.loader import calibrated, map_file
-    from bevdiffloc_core.mapping.pointmap import MapError, PointMap
-
-    path = map_file(params)
-    try:
-        point_map = PointMap.load(path) if path is not None else None
-    except MapError:
-        point_map = None
-    return f"{calibrated(params, point_map)[0]:g} (the map's)"
-
-
-def _map_section(res: dict, params) -> list[str]:
+def _map_section(res: dict, params, verify_ratio: float) -> list[str]:
     rows = _map_stats(res)
     lines = ["## Verification against the map", "",
              f"map {params.map or '(the checkpoint’s)'}, tracking {'on' if params.tracking else 'off'}, "
-             f"verified at inlier ratio >= {_verify_ratio(params)}", "",
+             f"verified at inlier ratio >= {verify_ratio:g}", "",
              "| sequence | frames | verified | right when verified | wrong verified | tracking "
              "| inside 95 % (x, y) | inside 95 % (yaw) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for name, r in rows.items():
@@ -350,7 +335,7 @@ def _run(args) -> int:
     for method, per in methods.items():
         text += [f"## {method}: all metrics", "", ev.detail_table(per)]
     if with_map:
-        text += _map_section(res, params)
+        text += _map_section(res, params, localizer.verifier.config.accept_ratio)
         summary["map"] = _map_stats(res)
     skipped = {n: int(r["skipped"]) for n, r in res.items()}
     text.append(

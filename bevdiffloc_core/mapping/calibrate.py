@@ -137,9 +137,7 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
-    # unscaled covariances; the tracking trial is the fine stage alone (it starts 1 degree off)
-    raw = VerifierConfig(cov_scale_xy=1.0, cov_scale_yaw=1.0, cov_floor_xy=0.0, cov_floor_yaw=0.0,
-                         track_search=0)
+    raw = VerifierConfig(cov_scale_xy=1.0, cov_scale_yaw=1.0, cov_floor_xy=0.0, cov_floor_yaw=0.0)  # unscaled
     right, wrong, errors, covs, lost = [], [], [], [], 0
     xy_all = np.asarray(poses, np.float64)[:, :2]
     for h in tqdm(held, desc="calibrate", unit="scan", disable=not progress):
@@ -168,21 +166,18 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
         trials.append(("wrong", _start(T, r * math.cos(a), r * math.sin(a), rng.uniform(-math.pi, math.pi))))
         for kind, start in trials:
             T0 = verifier.initial_T(start)
-            if kind == "track":
+            if kind == "track":  # the tracking step: the fine stage alone, from the true height
                 T0[2, 3] = T[2, 3]
-                v = verifier.track(scan, T0)
-            else:
-                reg = verifier.matcher.register(scan, T0, coarse=True)
-                v = verifier._verdict(reg, kind, start[None], 1, reg.seconds)
-            e = _error(v.T, T)
+            reg = verifier.matcher.register(scan, T0, coarse=kind != "track")
+            e = _error(reg.T, T)
             e_t, e_y = math.hypot(e[0], e[1]), math.degrees(abs(e[2]))
             if e_t < RIGHT_M and e_y < RIGHT_DEG:
-                right.append(v.inlier_ratio)
+                right.append(reg.inlier_ratio)
                 if kind != "wrong":
                     errors.append(e)
-                    covs.append(v.cov3)
+                    covs.append(verifier.covariance(reg))
             elif e_t > WRONG_M or e_y > WRONG_DEG:  # a near start that stopped short is wrong too
-                wrong.append(v.inlier_ratio)
+                wrong.append(reg.inlier_ratio)
                 lost += kind != "wrong"
     right_a, wrong_a = np.asarray(right), np.asarray(wrong)
     thr = threshold_of(right_a, wrong_a, margin)
