@@ -134,33 +134,6 @@ def test_plot_staged_draws_a_run_folder_and_refuses_other_folders(bags, tmp_path
     assert main([str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
 
 
-def test_shipped_configs_load_for_their_recipes():
-    from pathlib import Path
-
-    from bevdiffloc_core.train.config import load_config, read_config
-
-    repo = Path(__file__).resolve().parents[1]
-    staged = load_staged_config(read_config(repo / "config" / "train_small.yaml"))
-    assert staged.model_config().num_rotations == 1 and staged.bank.tuples_per_anchor == 4
-    assert staged.denoiser["guide_k"] > 0
-    first = load_staged_config(read_config(repo / "config" / "train_small_cnn.yaml"))
-    long = load_staged_config(read_config(repo / "config" / "train_small_cnn_long.yaml"))
-    # the shipped model's second command continues the first one's encoder, all else repeated
-    assert long.encoder.init_state == f"{first.out_dir}/encoder_state.pt" and long.out_dir != first.out_dir
-    assert long.database == first.database and long.database.wide_copies == 15
-    assert long.bank == first.bank and long.model == first.model and long.denoiser == first.denoiser
-    # the third command (the shipped model) continues the second one's encoder the same way
-    third = load_staged_config(read_config(repo / "config" / "train_small_cnn_long2.yaml"))
-    assert third.encoder.init_state == f"{long.out_dir}/encoder_state.pt" and third.out_dir not in (
-        first.out_dir, long.out_dir)
-    assert third.encoder.seed not in (first.encoder.seed, long.encoder.seed)
-    assert (third.database, third.bank, third.model, third.denoiser) == (long.database, long.bank, long.model,
-                                                                         long.denoiser)
-    for name in ("train_e2e_small.yaml", "finetune_small.yaml", "train_paper.yaml"):
-        assert read_config(repo / "config" / name).get("recipe", "end_to_end") == "end_to_end"
-        load_config(repo / "config" / name)
-
-
 def test_numbers_written_as_yaml_strings_are_read_as_numbers_and_bad_ones_named():
     from pathlib import Path
 

@@ -129,16 +129,15 @@ def main(argv=None) -> int:
                         "<hash>); a staged run folder reuses the run's own (same encoder)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    import yaml
-
     from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
     from bevdiffloc_core.database import FeatureDatabase
+    from bevdiffloc_core.train.config import read_config
     from bevdiffloc_core.train.staged import load_staged_config
 
     torch.set_num_threads(1)
     ckpt = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
     model, _ = load_checkpoint(ckpt)
-    cfg = load_staged_config(yaml.safe_load(args.config.read_text()))
+    cfg = load_staged_config(read_config(args.config))
     cfg.progress = not args.no_progress
     tag = hashlib.sha1(ckpt.read_bytes()).hexdigest()[:12]
     cache = args.cache or Path("out/lookup_ablation") / f"{ckpt.stem}-{tag}"

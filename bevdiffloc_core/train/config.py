@@ -2,7 +2,9 @@
 
 ``load_config(yaml, ["key=value", ...])`` reads a YAML mapping whose keys are the field names of
 :class:`TrainConfig` (``augment:`` and ``model:`` nested), applies dotted overrides and validates;
-every problem raises :class:`TrainError` naming the key or the file. ``lr_factor`` is the
+every problem raises :class:`TrainError` naming the key or the file. A file may derive from another
+(``base: train_small_cnn.yaml``, relative to its own folder): :func:`read_yaml_with_base` merges it over
+its base, and every config reader goes through it. ``lr_factor`` is the
 learning-rate multiplier per optimiser step (warm-up, then cosine), ``epoch_order`` the seeded data
 order of one epoch (a function of (seed, epoch) only, so a resumed or split run draws the same).
 """
@@ -21,8 +23,8 @@ import numpy as np
 from ..model.presets import ModelConfig, get_preset
 from .augment import AugmentConfig
 
-__all__ = ["TrainConfig", "TrainError", "load_config", "read_config", "strict_from_dict", "lr_factor",
-           "epoch_order"]
+__all__ = ["TrainConfig", "TrainError", "load_config", "read_config", "read_yaml_with_base", "merge_config",
+           "strict_from_dict", "lr_factor", "epoch_order"]
 
 
 class TrainError(ValueError):
@@ -199,20 +201,11 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[str] | No
 
 
 def read_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None) -> dict:
-    """The mapping of a YAML config file with `key=value` overrides applied (dotted keys, YAML values)."""
+    """The mapping of a YAML config file (merged over its ``base:``, see :func:`read_yaml_with_base`) with
+    `key=value` overrides applied (dotted keys, YAML values)."""
     import yaml
 
-    d: dict = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise TrainError(f"config file {p} not found")
-        try:
-            d = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise TrainError(f"config file {p} is not valid YAML: {exc}") from exc
-        if not isinstance(d, dict):
-            raise TrainError(f"config file {p} must hold a mapping of train settings")
+    d: dict = read_yaml_with_base(path) if path is not None else {}
     for item in overrides or []:
         if "=" not in item:
             raise TrainError(
@@ -221,6 +214,49 @@ def read_config(path: str | os.PathLike | None = None, overrides: list[str] | No
         k, v = item.split("=", 1)
         _set_dotted(d, k.strip(), yaml.safe_load(v))
     return d
+
+
+def merge_config(base: dict, over: dict) -> dict:
+    """``over`` merged over ``base``: mappings present in both are merged key by key (recursively); any
+    other value of ``over`` (a list, a scalar, null) replaces the base's. Neither argument is changed."""
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge_config(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def read_yaml_with_base(path: str | os.PathLike, _chain: tuple[Path, ...] = ()) -> dict:
+    """The mapping of a YAML config file. A top-level ``base: FILE`` (relative to this file's folder) is
+    read first, the same way (so bases chain), and this file's keys are merged over it by
+    :func:`merge_config`; ``base`` itself is not in the result. A missing base, a base that is not a
+    mapping, or a cycle of bases raises :class:`TrainError` naming the files."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise TrainError(f"config file {p} not found")
+    try:
+        d = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+    except yaml.YAMLError as exc:
+        raise TrainError(f"config file {p} is not valid YAML: {exc}") from exc
+    if not isinstance(d, dict):
+        raise TrainError(f"config file {p} must hold a mapping of train settings")
+    if "base" not in d:
+        return d
+    ref = d.pop("base")
+    if not isinstance(ref, str) or not ref:
+        raise TrainError(f"config file {p}: base must be a file name (relative to {p.parent}), got {ref!r}")
+    chain = (*_chain, p.resolve())
+    base = p.parent / ref
+    if base.resolve() in chain:
+        names = " -> ".join(str(c) for c in (*chain, base.resolve()))
+        raise TrainError(f"config file {p}: base {ref} makes a cycle of bases ({names})")
+    if not base.is_file():
+        raise TrainError(f"config file {p}: its base {ref} ({base}) not found")
+    return merge_config(read_yaml_with_base(base, chain), d)
 
 
 def lr_factor(step: int, warmup_steps: int, total_steps: int, min_ratio: float = 0.0) -> float:
