@@ -1,172 +1,250 @@
-"""The localizer's parameters, declared in one place for the node and the offline tools.
+"""The localizer's parameters, declared once (:data:`PARAMS`) for the node, the offline tools and the file.
 
-Every field of :class:`LocalizerParams` is a ROS parameter of the ``localizer`` node with the same
-name, type and default (``config/localizer.yaml`` lists them all); ``bag_to_poses`` and
-``evaluate`` read the same file (``--params-file``, :func:`load_params_file`) and take the same
-names as flags (:func:`add_param_flags`, flags override the file). ``validate()`` raises
-:class:`ParamError` naming the parameter and the allowed values; the node calls it at start (a bad
-value stops the node with that message) and for every runtime update (``ros2 param set``), which is
-rejected with the same reason. Fields in :data:`READ_ONLY` are fixed once the node runs (model,
-device, topics, QoS). :func:`checkpoint_path` is the one place where "no checkpoint given" becomes
-the shipped model. No rclpy here.
+Each :class:`Param` of :data:`PARAMS` is a ROS parameter of the ``localizer`` node: name, type, default,
+one-line doc, choices, validity rule, read-only (fixed once the node runs: model, device, topics, QoS)
+and offline (changes what a scan's pose is, so ``bag_to_poses`` and ``evaluate`` take it as a flag).
+:class:`LocalizerParams`, :data:`DESCRIPTIONS`, :data:`READ_ONLY`, :data:`OFFLINE_PARAMS`, the choice
+tuples and ``config/localizer.yaml`` (``python -m bevdiffloc_core.params --write-yaml
+config/localizer.yaml``) are derived from it. The offline tools read the same file (``--params-file``,
+:func:`load_params_file`) and take the same names as flags (:func:`add_param_flags`, flags override the
+file). ``validate()`` raises :class:`ParamError` naming the parameter and the allowed values; the node
+calls it at start (a bad value stops the node with that message) and for every runtime update (``ros2
+param set``), which is rejected with the same reason. :func:`checkpoint_path` is the one place where "no
+checkpoint given" becomes the shipped model. Units: metres, radians, seconds. No rclpy here.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import sys
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 __all__ = [
-    "LocalizerParams",
-    "ParamError",
-    "READ_ONLY",
-    "DESCRIPTIONS",
-    "QOS_CHOICES",
-    "PRECISION_CHOICES",
-    "OFFLINE_PARAMS",
-    "checkpoint_path",
-    "load_params_file",
-    "add_param_flags",
+    "Param", "PARAMS", "LocalizerParams", "ParamError", "READ_ONLY", "DESCRIPTIONS", "default_of",
+    "OFFLINE_PARAMS", "QOS_CHOICES", "PRECISION_CHOICES", "MODEL_POSE_CHOICES", "DATABASE_SEARCH_CHOICES",
+    "QUERY_TURNS_CHOICES", "params_yaml", "checkpoint_path", "load_params_file", "add_param_flags",
     "params_from_args",
 ]
-
-QOS_CHOICES = ("sensor_data", "reliable")
-PRECISION_CHOICES = ("float32", "bfloat16")
-#: where the model's own pose comes from (no map): the paper's denoiser guided by the feature database,
-#: fused with the scan's nearest entries (the default) or alone, or the database lookup alone
-MODEL_POSE_CHOICES = ("fused", "denoiser", "lookup")
 
 
 class ParamError(ValueError):
     """An invalid parameter value; the message names the parameter and what is allowed."""
 
 
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 @dataclass(frozen=True)
+class Param:
+    """One parameter. ``type``: str, int, float (an int value passes :meth:`accepts`), bool or list (of
+    float, as long as ``default``, kept as a tuple). Rule: ``choices``, ``low`` (exclusive with
+    ``open_low``; of each element for a list) and ``high``, or a ``check`` predicate whose message is
+    ``rule``; without ``check``, ``rule`` is appended to the generated message. ``read_only``: fixed
+    while the node runs; ``offline``: changes a scan's pose (a flag of the offline tools)."""
+
+    name: str
+    type: type
+    default: Any
+    doc: str
+    choices: tuple = ()
+    low: float | None = None
+    high: float | None = None
+    open_low: bool = False
+    check: Callable[[Any], bool] | None = None
+    rule: str = ""
+    read_only: bool = False
+    offline: bool = False
+
+    def __post_init__(self) -> None:
+        if self.type is list:
+            object.__setattr__(self, "default", tuple(float(v) for v in self.default))
+
+    def accepts(self, value) -> bool:
+        if self.type is list:
+            try:
+                items = list(value)
+            except TypeError:
+                return False
+            return len(items) == len(self.default) and all(_finite(v) and self._in_range(v) for v in items)
+        if self.type is float:
+            ok = _finite(value)
+        elif self.type is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        else:
+            ok = isinstance(value, self.type)
+        return (ok and self._in_range(value) and (not self.choices or value in self.choices)
+                and (self.check is None or self.check(value)))
+
+    def _in_range(self, v) -> bool:
+        return ((self.low is None or (v > self.low if self.open_low else v >= self.low))
+                and (self.high is None or v <= self.high))
+
+    def allowed(self) -> str:
+        """What is allowed, e.g. "an integer >= 1" (the error message says "must be" it)."""
+        if self.check is not None:
+            return self.rule
+        if self.choices:
+            words = [str(c) for c in self.choices]
+            text = " or ".join(words) if len(words) == 2 else "one of " + ", ".join(words)
+        elif self.type in (bool, str):
+            text = "true or false" if self.type is bool else "a string"
+        else:
+            what = {int: "an integer", float: "a finite number"}.get(self.type)
+            what = what or f"{len(self.default)} finite numbers"
+            if self.low is not None and self.high is not None:
+                text = f"in {'(' if self.open_low else '['}{self.low:g}, {self.high:g}]"
+            elif self.low is not None:
+                text = f"{what} {'>' if self.open_low else '>='} {self.low:g}"
+            else:
+                text = what
+        return text + (f" {self.rule}" if self.rule else "")
+
+
+_NAME = {"check": lambda v: v.strip() != "" and " " not in v, "rule": "a non-empty name without spaces"}
+_RO, _OFF, _ROFF = {"read_only": True}, {"offline": True}, {"read_only": True, "offline": True}
+_POS, _XY_YAW = {"low": 0, "open_low": True}, "[xy, yaw]"
+
+#: Every parameter of the localizer node, in declaration (and file) order.
+PARAMS: tuple[Param, ...] = (
+    Param("checkpoint", str, "", 'model .pt; "" = the shipped '
+          "bevdiffloc_core/models/bevdiffloc_small_synth.pt", rule="('' = the shipped model)", **_ROFF),
+    Param("input_topic", str, "points", "sensor_msgs/PointCloud2 in (remap with -r points:=/velodyne_points)",
+          **_NAME, **_RO),
+    Param("output_topic", str, "pose", "geometry_msgs/PoseWithCovarianceStamped out", **_NAME, **_RO),
+    Param("map_frame", str, "map", "frame_id of the published pose", **_NAME, **_OFF),
+    Param("base_frame", str, "base_link", "frame whose pose is published (base_to_sensor is relative to it)",
+          **_NAME),
+    Param("steps", int, 2, "DDIM steps per sample, the model alone (2 scored as 10, 5x cheaper)", low=1,
+          **_OFF),
+    Param("num_samples", int, 8, "pose samples per scan (pose = densest cluster; covariance and confidence "
+          "from it)", low=1, **_OFF),
+    Param("model_pose", str, "fused", "the model's own pose: fused (denoiser samples + nearest database "
+          "entries), denoiser or lookup (database alone)", choices=("fused", "denoiser", "lookup"), **_OFF),
+    Param("query_turns", int, 4, "exact 90-degree turns of each scan looked up in the feature database",
+          choices=(1, 4), **_ROFF),
+    Param("database_search", str, "coarse", "coarse (64 principal components, then the 512 best exactly; "
+          "about 2x faster) or exact", choices=("coarse", "exact"), **_ROFF),
+    Param("tuple_spacing", float, 0.2, "s between the tuple's 3 frames (past only: t-0.4, t-0.2, t)", **_POS,
+          **_OFF),
+    Param("tuple_spacing_frames", int, 0, "0 = tuples by stamp; N = by frame index i-2N, i-N, i instead "
+          "(exact only)", low=0, **_OFF),
+    Param("tuple_tolerance", float, 0.05, "s a cached scan may be off a wanted stamp", **_POS,
+          rule="and < tuple_spacing", **_OFF),
+    Param("tuple_fallback_tolerance", float, 0.1, "s a stand-in may be off when the wanted scan was "
+          "skipped; 0 = off", low=0, rule="(0 = off, else in [tuple_tolerance, tuple_spacing))", **_OFF),
+    Param("device", str, "cpu", "torch device: cpu, cuda, cuda:N or mps", rule="'cpu', 'cuda', 'cuda:N' or "
+          "'mps'", check=lambda v: v in ("cpu", "mps") or v.startswith("cuda"), **_ROFF),
+    Param("threads", int, 0, "most torch CPU threads per stage, 0 = all cores (light stages use 1)", low=0,
+          **_ROFF),
+    Param("precision", str, "float32", "float32 or bfloat16 (CPU autocast)", choices=("float32", "bfloat16"),
+          **_ROFF),
+    Param("seed", int, 0, "sampler seed per scan; -1 = running generator (fixed: the offline tool's poses)",
+          low=-1, rule="(-1 = unseeded)", **_OFF),
+    Param("min_points", int, 100, "scans with fewer finite points are skipped", low=1, **_OFF),
+    Param("max_points", int, 1_000_000, "clouds with more points are skipped before decoding",
+          rule=">= min_points", **_OFF),
+    Param("qos", str, "sensor_data", "input QoS: sensor_data (best effort, what LiDAR drivers publish) or "
+          "reliable", choices=("sensor_data", "reliable"), **_RO),
+    Param("base_to_sensor", list, [0.0] * 6, "sensor pose in base_frame: x y z (m) roll pitch yaw (rad); "
+          "zeros = the sensor is base_frame", rule="[x, y, z, roll, pitch, yaw] (metres, radians)", **_OFF),
+    Param("confidence_threshold", float, 0.5, "estimates with lower confidence (or out of the trained area) "
+          "are flagged", low=0, high=1, **_OFF),
+    Param("flag_covariance_scale", float, 100.0, "covariance factor for flagged (low-confidence / "
+          "out-of-area) poses", low=1, **_OFF),
+    Param("unknown_variance", float, 1.0e6, "variance of z, roll, pitch (not estimated)", **_POS, **_OFF),
+    Param("publish_initialpose", bool, False, "also publish every pose on initialpose_topic"),
+    Param("initialpose_topic", str, "/initialpose", "where the relocalize service publishes (amcl's seed "
+          "topic)", **_NAME, **_RO),
+    Param("relocalize_samples", int, 32, "samples for the relocalize service (std_srvs/Trigger)", low=1),
+    Param("relocalize_timeout", float, 5.0, "s the relocalize service waits for the next localised scan",
+          **_POS),
+    Param("warmup", bool, True, "run the model once at start so the first scan is not slow", **_RO),
+    Param("pipelined", bool, True, "encode the next scan while the previous one is denoised (two threads)",
+          **_RO),
+    Param("diagnostics_period", float, 1.0, "s between /diagnostics messages", **_POS, **_RO),
+    Param("log_period", float, 10.0, "s between status log lines", **_POS, **_RO),
+    Param("warn_period", float, 5.0, "s between repeated warnings of one kind", **_POS),
+    Param("map", str, "", 'point map (.map.npz) poses are verified against; "" = the checkpoint\'s map, '
+          "none = the model alone", rule="('' = the checkpoint's map, none = no map)", **_ROFF),
+    Param("hypothesis_steps", int, 4, "DDIM steps per sample when the map checks the model's poses (steps: "
+          "the model alone)", low=1, **_OFF),
+    Param("tracking", bool, True, "with a map: track from the last verified pose; false = every tuple on "
+          "its own", **_OFF),
+    Param("model_check_period", float, 1.0, "s between the model's global checks while tracking (0 = "
+          "every scan)", low=0, rule="(seconds; 0 = every scan)", **_OFF),
+    Param("verify_ratio", float, 0.0, "least share of scan points within 1 m of the map for a verified "
+          "pose; 0 = the map's calibrated one (0.9 without)", low=0, high=1,
+          rule="(0 = the map's calibrated threshold)", **_OFF),
+    Param("early_accept_ratio", float, 0.95, "the global step stops at the first hypothesis with this "
+          "inlier ratio", high=1, **_POS, **_OFF),
+    Param("max_hypotheses", int, 8, "most hypotheses registered per global step", low=1, **_OFF),
+    Param("neighbour_hypotheses", int, 24, "feature-database neighbours tried as hypotheses (0 = none)",
+          low=0, **_OFF),
+    Param("turn_hypotheses", int, 24, "neighbours of each 90-degree turn of the scan, yaw turned back "
+          "(0 = none)", low=0, **_OFF),
+    Param("registration_covariance_scale", list, [0.0, 0.0], "[xy, yaw] factors of the inverse-Hessian "
+          "covariance; 0 = the map's calibrated ones ([30, 3.3] without)", low=0,
+          rule=f"{_XY_YAW} (0 = the map's calibrated scale)", **_OFF),
+    Param("registration_covariance_floor", list, [0.05, 0.0017], "[xy m, yaw rad] standard deviations "
+          "added to the registration covariance (the map's voxels' error)", **_POS, rule=_XY_YAW, **_OFF),
+    Param("model_covariance_scale", list, [0.825, 1.47], "[xy, yaw] factors of the model pose's spread, "
+          "fitted on validation drives (tools/model_alone.py --fit)", **_POS, rule=_XY_YAW, **_OFF),
+    Param("model_covariance_floor", list, [0.654, 0.00073], "[xy m, yaw rad] standard deviations added to "
+          "the model pose's covariance, fitted likewise", **_POS, rule=_XY_YAW, **_OFF),
+)
+
+_BY_NAME = {p.name: p for p in PARAMS}
+
+
+def default_of(name: str):
+    """The default of parameter ``name`` (a fresh list for a list parameter); ParamError if unknown."""
+    if name not in _BY_NAME:
+        raise ParamError(f"unknown parameter {name}; known: {', '.join(_BY_NAME)}")
+    default = _BY_NAME[name].default
+    return list(default) if isinstance(default, tuple) else default
+
+
+#: Parameters that cannot change while the node runs (the model, device, topics and QoS are set up once).
+READ_ONLY = frozenset(p.name for p in PARAMS if p.read_only)
+#: The parameters that change what a scan's pose is (the offline tools take these from the file and
+#: as flags; topics, QoS, diagnostics and the relocalize service are the node's alone).
+OFFLINE_PARAMS = tuple(p.name for p in PARAMS if p.offline)
+#: One-line descriptions (ROS parameter descriptors, `ros2 param describe`, flag help, the file's comments).
+DESCRIPTIONS = {p.name: p.doc for p in PARAMS}
+QOS_CHOICES = _BY_NAME["qos"].choices
+PRECISION_CHOICES = _BY_NAME["precision"].choices
+#: where the model's own pose comes from (no map): the denoiser's samples fused with the scan's nearest
+#: database entries (the default), the denoiser alone, or the database lookup alone
+MODEL_POSE_CHOICES = _BY_NAME["model_pose"].choices
+DATABASE_SEARCH_CHOICES = _BY_NAME["database_search"].choices
+QUERY_TURNS_CHOICES = _BY_NAME["query_turns"].choices
+
+
+def _declared(cls):
+    """``cls`` made the frozen dataclass of :data:`PARAMS`: one field per entry, same name, type, default."""
+    cls.__annotations__ = {p.name: list[float] if p.type is list else p.type for p in PARAMS}
+    for p in PARAMS:
+        setattr(cls, p.name, field(default_factory=partial(list, p.default)) if p.type is list else p.default)
+    cls.__doc__ += "".join(f"\n    {p.name}: {p.doc}" for p in PARAMS) + "\n"
+    return dataclass(frozen=True)(cls)
+
+
+@_declared
 class LocalizerParams:
-    """Parameters of the ``localizer`` node (units: metres, radians, seconds).
-
-    checkpoint: model file; "" = the shipped model (``checkpoint.DEFAULT_CHECKPOINT``).
-    input_topic / output_topic: PointCloud2 in, PoseWithCovarianceStamped out (relative names).
-    map_frame: frame_id of the published pose. base_frame: the frame whose pose is published
-    (documentation of ``base_to_sensor``; it appears in the log and diagnostics).
-    steps: DDIM steps K. num_samples: pose samples S per scan (covariance and confidence).
-    model_pose: the model's own pose: "fused" (the densest mode of the denoiser's samples and the
-    scan's 8 nearest database entries, ``Estimator.fuse``; a checkpoint without a database gives the
-    denoiser's pose), "denoiser" (the paper's diffusion model alone, guided by the feature database:
-    the densest cluster of its samples) or "lookup" (the database alone: the consensus of the scan's 8
-    nearest entries, no denoiser). query_turns: 1 or 4 exact 90-degree turns of each scan looked up in
-    the database.
-    database_search: "coarse" (a pass over the keys' 64 principal components, then the 512 best
-    exactly: about half the time) or "exact" (every key, the full width).
-    tuple_spacing: seconds between the tuple's frames (0.2 s = 2 frames at 10 Hz, 4 at 20 Hz).
-    tuple_spacing_frames: 0 = tuples by stamp (tuple_spacing); N >= 1 = by frame index instead,
-    frames i - 2N, i - N, i (the training tuples; exact only, no stand-ins).
-    tuple_tolerance: how far a cached scan may be from a wanted stamp (< tuple_spacing).
-    tuple_fallback_tolerance: when the node skipped a scan a later tuple wants, the nearest cached
-    scan at most this far away stands in (counted as ``substituted``); 0 = exact tuples only.
-    device: torch device ("cpu", "cuda", "cuda:0"). threads: the most torch CPU threads a
-    stage may use, 0 = torch's default (all cores); stages too light to gain from a second thread run
-    on one (``Estimator`` thread policy "auto").
-    precision: "float32" or "bfloat16" (CPU autocast). seed: sampler seed per scan (-1 = a running
-    generator; a fixed seed makes the node's poses equal the offline tool's).
-    min_points: scans with fewer finite points are skipped. max_points: larger clouds are skipped
-    before they are decoded (a 2-million-point message is refused, not processed).
-    qos: "sensor_data" (best effort, what LiDAR drivers publish) or "reliable".
-    base_to_sensor: [x, y, z, roll, pitch, yaw], the pose of the sensor in base_frame (the static
-    transform base_link -> sensor of a URDF); the pose published is T_map_base =
-    T_map_sensor * inverse(T_base_sensor). All zeros = the sensor frame is base_link.
-    confidence_threshold: estimates with a lower confidence are flagged; out-of-bounds ones too
-    (outside the checkpoint's trained area). flag_covariance_scale: flagged estimates' covariance
-    is multiplied by it (>= 1). unknown_variance: variance of z, roll, pitch (not estimated).
-    publish_initialpose: also publish every pose on initialpose_topic. relocalize_samples: samples
-    used by the ``relocalize`` service (its pose always goes to initialpose_topic).
-    relocalize_timeout: how long the service waits for the next localised scan, s.
-    warmup: run the model once at start so the first scan is not slow.
-    pipelined: encode a scan in one thread while the previous scan's tuple is denoised in another
-    (paper preset on 2 cores: 1.3-1.7x the saturated rate, measured; the latency of a scan stays
-    encode + denoise).
-    diagnostics_period / log_period: seconds between /diagnostics messages / status log lines.
-    warn_period: a repeated warning of one kind is printed at most once per warn_period seconds.
-    map: the point map poses are verified and refined against: a ``.map.npz`` path; "" = the map
-    that belongs to the checkpoint (``model.map.npz`` beside ``model.pt``; the shipped map for the
-    shipped model; the model alone when the checkpoint has none); ``none`` = the model alone.
-    hypothesis_steps: DDIM steps per sample when a map checks the model's poses (``steps`` is for the
-    model alone): with the map, 4 steps gave the global step the SR of 10 on the validation drives.
-    tracking: with a map, start each scan from the last verified pose moved by the last motion (fine
-    registration only); false = every tuple localised on its own (the paper's protocol).
-    model_check_period: while tracking, the model's global step also runs when this many seconds
-    passed since its last run (0 = every scan), so a wrong track cannot survive.
-    verify_ratio: a registered pose is verified when at least this share of the scan's points lie
-    within 1 m of the map; 0 = the map's own threshold, calibrated by ``build_map`` on its training
-    scans (0.9, fitted on the simulated town, for a map without calibration). early_accept_ratio:
-    the global step stops at the first hypothesis with this ratio. max_hypotheses: most hypotheses
-    registered per global step.
-    neighbour_hypotheses: nearest feature-database entries added as hypotheses (0 = none).
-    turn_hypotheses: nearest entries of each of the scan's three 90-degree turns, their yaw turned back
-    (0 = none; each turn costs one more encoder pass per global step).
-    registration_covariance_scale: [xy, yaw] factors of the registration's covariance (the inverse
-    Hessian); registration_covariance_floor: [xy (m), yaw (rad)] standard deviations added to it
-    (the error the map's voxels leave whatever the Hessian says). A scale of 0 takes the map's
-    calibration (``build_map`` fits it on its training scans so that 95 % of the errors lie in the
-    95 % region; [30, 3.3], fitted on the simulated town's validation drives, for a map without one).
-    model_covariance_scale / model_covariance_floor: the same for the model's own pose (no map, or
-    unverified): [xy, yaw] factors of the spread of the pose's members (the fused mode's samples and
-    entries; the samples for ``model_pose: denoiser``, the entries for ``lookup``) and [xy (m), yaw
-    (rad)] standard deviations added to it; fitted on validation drives for the default
-    ``model_pose`` (``python -m tools.model_alone BAGS --fit``, which also prints the fit of the other
-    two) so that the 25, 50 and 75 % regions hold about those shares of the errors. The gross errors
-    (a wrong place) are beyond any Gaussian: they are what the confidence flag and the map are for.
+    """Parameters of the ``localizer`` node, one field per :data:`PARAMS` entry (units: metres, radians,
+    seconds). model_pose "fused": the densest mode of the denoiser's samples and the scan's 8 nearest
+    database entries (``Estimator.fuse``). base_to_sensor: the pose published is T_map_base = T_map_sensor
+    * inverse(T_base_sensor). Covariance scales and floors are fitted (``build_map``; ``python -m
+    tools.model_alone BAGS --fit``) so that the 95 % region (the model's: 25, 50, 75 %) holds that share
+    of the errors; gross errors (a wrong place) are what the confidence flag and the map are for. Fields:
     """
-
-    checkpoint: str = ""
-    input_topic: str = "points"
-    output_topic: str = "pose"
-    map_frame: str = "map"
-    base_frame: str = "base_link"
-    steps: int = 2
-    num_samples: int = 8
-    model_pose: str = "fused"
-    query_turns: int = 4
-    database_search: str = "coarse"
-    tuple_spacing: float = 0.2
-    tuple_spacing_frames: int = 0
-    tuple_tolerance: float = 0.05
-    tuple_fallback_tolerance: float = 0.1
-    device: str = "cpu"
-    threads: int = 0
-    precision: str = "float32"
-    seed: int = 0
-    min_points: int = 100
-    max_points: int = 1_000_000
-    qos: str = "sensor_data"
-    base_to_sensor: list[float] = field(default_factory=lambda: [0.0] * 6)
-    confidence_threshold: float = 0.5
-    flag_covariance_scale: float = 100.0
-    unknown_variance: float = 1.0e6
-    publish_initialpose: bool = False
-    initialpose_topic: str = "/initialpose"
-    relocalize_samples: int = 32
-    relocalize_timeout: float = 5.0
-    warmup: bool = True
-    pipelined: bool = True
-    diagnostics_period: float = 1.0
-    log_period: float = 10.0
-    warn_period: float = 5.0
-    map: str = ""
-    hypothesis_steps: int = 4
-    tracking: bool = True
-    model_check_period: float = 1.0
-    verify_ratio: float = 0.0
-    early_accept_ratio: float = 0.95
-    max_hypotheses: int = 8
-    neighbour_hypotheses: int = 24
-    turn_hypotheses: int = 24
-    registration_covariance_scale: list[float] = field(default_factory=lambda: [0.0, 0.0])
-    registration_covariance_floor: list[float] = field(default_factory=lambda: [0.05, 0.0017])
-    model_covariance_scale: list[float] = field(default_factory=lambda: [0.825, 1.47])
-    model_covariance_floor: list[float] = field(default_factory=lambda: [0.654, 0.00073])
 
     @classmethod
     def names(cls) -> list[str]:
@@ -186,156 +264,21 @@ class LocalizerParams:
         return new
 
     def validate(self) -> None:
-        """Raise ParamError naming the first invalid parameter."""
+        """Raise ParamError naming the first invalid parameter (each one's rule, then those between them)."""
         def need(cond: bool, name: str, allowed: str) -> None:
             if not cond:
                 raise ParamError(f"parameter {name} = {getattr(self, name)!r} is invalid: {allowed}")
 
-        for name in ("input_topic", "output_topic", "map_frame", "base_frame", "initialpose_topic"):
-            value = getattr(self, name)
-            need(isinstance(value, str) and value.strip() != "" and " " not in value, name,
-                 "must be a non-empty name without spaces")
-        need(isinstance(self.checkpoint, str), "checkpoint", "must be a path string ('' = shipped model)")
-        for name, low in (("steps", 1), ("hypothesis_steps", 1), ("num_samples", 1), ("min_points", 1),
-                          ("relocalize_samples", 1),
-                          ("threads", 0), ("tuple_spacing_frames", 0)):
-            value = getattr(self, name)
-            need(isinstance(value, int) and not isinstance(value, bool) and value >= low, name,
-                 f"must be an integer >= {low}")
-        need(isinstance(self.seed, int) and self.seed >= -1, "seed",
-             "must be an integer >= -1 (-1 = unseeded)")
-        need(isinstance(self.max_points, int) and self.max_points >= self.min_points, "max_points",
+        for p in PARAMS:
+            need(p.accepts(getattr(self, p.name)), p.name, f"must be {p.allowed()}")
+        need(self.max_points >= self.min_points, "max_points",
              f"must be an integer >= min_points ({self.min_points})")
-        for name in ("tuple_spacing", "relocalize_timeout", "diagnostics_period", "log_period", "warn_period",
-                     "unknown_variance"):
-            value = getattr(self, name)
-            need(_finite(value) and value > 0, name, "must be a finite number > 0")
-        need(_finite(self.tuple_tolerance) and 0 < self.tuple_tolerance < self.tuple_spacing,
-             "tuple_tolerance", f"must be > 0 and < tuple_spacing ({self.tuple_spacing})")
+        need(self.tuple_tolerance < self.tuple_spacing, "tuple_tolerance",
+             f"must be > 0 and < tuple_spacing ({self.tuple_spacing})")
         fb = self.tuple_fallback_tolerance
-        need(_finite(fb) and (fb == 0 or self.tuple_tolerance <= fb < self.tuple_spacing),
-             "tuple_fallback_tolerance",
+        need(fb == 0 or self.tuple_tolerance <= fb < self.tuple_spacing, "tuple_fallback_tolerance",
              f"must be 0 (off) or in [tuple_tolerance ({self.tuple_tolerance}), tuple_spacing "
              f"({self.tuple_spacing}))")
-        need(_finite(self.confidence_threshold) and 0 <= self.confidence_threshold <= 1,
-             "confidence_threshold", "must be in [0, 1]")
-        need(_finite(self.flag_covariance_scale) and self.flag_covariance_scale >= 1,
-             "flag_covariance_scale", "must be a finite number >= 1")
-        need(self.qos in QOS_CHOICES, "qos", f"must be one of {', '.join(QOS_CHOICES)}")
-        need(self.model_pose in MODEL_POSE_CHOICES, "model_pose",
-             f"must be one of {', '.join(MODEL_POSE_CHOICES)}")
-        need(self.query_turns in (1, 4) and not isinstance(self.query_turns, bool), "query_turns",
-             "must be 1 or 4")
-        need(self.database_search in ("coarse", "exact"), "database_search", "must be coarse or exact")
-        need(self.precision in PRECISION_CHOICES, "precision",
-             f"must be one of {', '.join(PRECISION_CHOICES)}")
-        need(isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")
-                                               or self.device == "mps"),
-             "device", "must be 'cpu', 'cuda', 'cuda:N' or 'mps'")
-        need(isinstance(self.map, str), "map",
-             "must be a path string ('' = the checkpoint's map, none = no map)")
-        need(isinstance(self.tracking, bool), "tracking", "must be true or false")
-        need(_finite(self.model_check_period) and self.model_check_period >= 0, "model_check_period",
-             "must be a finite number >= 0 (seconds; 0 = every scan)")
-        need(_finite(self.verify_ratio) and 0 <= self.verify_ratio <= 1, "verify_ratio",
-             "must be in [0, 1] (0 = the map's calibrated threshold)")
-        need(_finite(self.early_accept_ratio) and 0 < self.early_accept_ratio <= 1, "early_accept_ratio",
-             "must be in (0, 1]")
-        need(isinstance(self.max_hypotheses, int) and not isinstance(self.max_hypotheses, bool)
-             and self.max_hypotheses >= 1, "max_hypotheses", "must be an integer >= 1")
-        for name in ("neighbour_hypotheses", "turn_hypotheses"):
-            value = getattr(self, name)
-            need(isinstance(value, int) and not isinstance(value, bool) and value >= 0, name,
-                 "must be an integer >= 0")
-        scale = list(self.registration_covariance_scale)
-        need(len(scale) == 2 and all(_finite(v) and v >= 0 for v in scale), "registration_covariance_scale",
-             "must be 2 numbers >= 0 [xy, yaw] (0 = the map's calibrated scale)")
-        for name in ("registration_covariance_floor", "model_covariance_scale", "model_covariance_floor"):
-            vals = list(getattr(self, name))
-            need(len(vals) == 2 and all(_finite(v) and v > 0 for v in vals), name,
-                 "must be 2 numbers > 0 [xy, yaw]")
-        ext = list(self.base_to_sensor)
-        need(len(ext) == 6 and all(_finite(v) for v in ext), "base_to_sensor",
-             "must be 6 finite numbers [x, y, z, roll, pitch, yaw] (metres, radians)")
-
-
-def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-#: Parameters that cannot change while the node runs (the model, device, topics and QoS are set up once).
-READ_ONLY = frozenset({"checkpoint", "map", "query_turns", "database_search",
-                       "input_topic", "output_topic", "device", "threads", "precision",
-                       "qos", "initialpose_topic", "warmup", "pipelined", "diagnostics_period", "log_period"})
-
-#: One-line descriptions (ROS parameter descriptors, `ros2 param describe`).
-DESCRIPTIONS = {
-    "checkpoint": "model checkpoint (.pt); empty = the shipped model",
-    "input_topic": "sensor_msgs/PointCloud2 input topic",
-    "output_topic": "geometry_msgs/PoseWithCovarianceStamped output topic",
-    "map_frame": "frame_id of the published pose",
-    "base_frame": "frame whose pose is published (base_to_sensor is relative to it)",
-    "steps": "DDIM denoising steps per sample (>= 1)",
-    "num_samples": "pose samples per scan for pose, covariance and confidence (>= 1)",
-    "model_pose": "the model's own pose: fused (denoiser samples + nearest database entries), denoiser "
-                  "(diffusion, database-guided) or lookup (database alone)",
-    "query_turns": "exact 90-degree turns of each scan looked up in the feature database (1 or 4)",
-    "database_search": "feature-database search: coarse (two passes, about 2x faster) or exact",
-    "tuple_spacing": "seconds between the 3 frames of a tuple",
-    "tuple_spacing_frames": "0 = tuples by stamp (tuple_spacing); N = by frame index i-2N, i-N, i",
-    "tuple_tolerance": "largest stamp offset of a cached scan from a wanted tuple stamp, s",
-    "tuple_fallback_tolerance": "stand-in distance for a skipped tuple scan, s (0 = exact tuples only)",
-    "device": "torch device: cpu, cuda, cuda:N",
-    "threads": "most torch CPU threads per stage (0 = all cores; light stages use one)",
-    "precision": "float32 or bfloat16",
-    "seed": "sampler seed per scan (-1 = running generator)",
-    "min_points": "scans with fewer finite points are skipped",
-    "max_points": "clouds with more points are skipped without decoding",
-    "qos": "input QoS: sensor_data (best effort) or reliable",
-    "base_to_sensor": "sensor pose in base_frame [x y z roll pitch yaw] (m, rad)",
-    "confidence_threshold": "estimates with lower confidence are flagged (warning, inflated covariance)",
-    "flag_covariance_scale": "covariance factor for flagged estimates (>= 1)",
-    "unknown_variance": "variance reported for z, roll, pitch (not estimated)",
-    "publish_initialpose": "also publish every pose on initialpose_topic",
-    "initialpose_topic": "topic for relocalisation poses (amcl's initialpose)",
-    "relocalize_samples": "samples used by the relocalize service",
-    "relocalize_timeout": "seconds the relocalize service waits for a localised scan",
-    "warmup": "run the model once at start",
-    "pipelined": "encode the next scan while the previous one is denoised (two threads)",
-    "diagnostics_period": "seconds between /diagnostics messages",
-    "log_period": "seconds between status log lines",
-    "warn_period": "a repeated warning is printed at most once per warn_period seconds",
-    "map": "point map (.map.npz) to verify poses against; empty = the checkpoint's map, none = no map",
-    "hypothesis_steps": "DDIM steps per sample when the map checks the model's poses (steps: model alone)",
-    "tracking": "with a map: track from the last verified pose (false = every tuple on its own)",
-    "model_check_period": "s between the model's global checks while tracking (0 = every scan)",
-    "verify_ratio": "least inlier ratio (points within 1 m of the map) of a verified pose; "
-                    "0 = the map's calibrated one",
-    "early_accept_ratio": "the global step stops at the first hypothesis with this inlier ratio",
-    "max_hypotheses": "most hypotheses registered per global step (>= 1)",
-    "neighbour_hypotheses": "feature-database neighbours tried as hypotheses (0 = none)",
-    "turn_hypotheses": "neighbours of each 90-degree turn of the scan tried as hypotheses (0 = none)",
-    "registration_covariance_scale": "[xy, yaw] factors of the registration covariance; "
-                                     "0 = the map's calibrated ones",
-    "registration_covariance_floor": "[xy m, yaw rad] standard deviations added to it (fitted)",
-    "model_covariance_scale": "[xy, yaw] factors of the model pose's spread (fitted)",
-    "model_covariance_floor": "[xy m, yaw rad] standard deviations added to the model's covariance (fitted)",
-}
-
-
-#: The parameters that change what a scan's pose is (the offline tools take these from the file and
-#: as flags; topics, QoS, diagnostics and the relocalize service are the node's alone).
-OFFLINE_PARAMS = ("checkpoint", "map_frame", "steps", "num_samples", "model_pose", "query_turns",
-                  "database_search",
-                  "tuple_spacing", "tuple_spacing_frames",
-                  "tuple_tolerance", "tuple_fallback_tolerance", "device", "threads", "precision", "seed",
-                  "min_points", "max_points", "base_to_sensor", "confidence_threshold",
-                  "flag_covariance_scale", "unknown_variance", "map", "hypothesis_steps", "tracking",
-                  "model_check_period",
-                  "verify_ratio", "early_accept_ratio", "max_hypotheses", "neighbour_hypotheses",
-                  "turn_hypotheses",
-                  "registration_covariance_scale", "registration_covariance_floor",
-                  "model_covariance_scale", "model_covariance_floor")
 
 
 def checkpoint_path(checkpoint: str | Path | None) -> Path:
@@ -385,7 +328,6 @@ def load_params_file(path: str | Path, node_name: str = "localizer") -> dict:
     if not isinstance(doc, dict):
         raise ParamError(f"parameter file {path} is not a mapping; expected '/**: ros__parameters: ...'")
     values: dict = {}
-    defaults = LocalizerParams()
     for key, section in doc.items():
         if str(key).strip("/") not in ("**", node_name):
             continue
@@ -393,10 +335,9 @@ def load_params_file(path: str | Path, node_name: str = "localizer") -> dict:
         if not isinstance(params, dict):
             raise ParamError(f"parameter file {path}: section {key!r} has no 'ros__parameters' mapping")
         for name, value in params.items():
-            if name not in LocalizerParams.names():
-                known = ", ".join(LocalizerParams.names())
-                raise ParamError(f"unknown parameter {name} in {path}; known: {known}")
-            values[name] = _check_type(name, value, getattr(defaults, name), str(path))
+            if name not in _BY_NAME:
+                raise ParamError(f"unknown parameter {name} in {path}; known: {', '.join(_BY_NAME)}")
+            values[name] = _check_type(name, value, default_of(name), str(path))
     return values
 
 
@@ -411,17 +352,17 @@ def add_param_flags(parser: argparse.ArgumentParser, names=OFFLINE_PARAMS) -> No
         "the node's parameters (config/localizer.yaml); a flag overrides --params-file")
     group.add_argument("--params-file", type=Path, default=None,
                        help="ROS 2 parameter file of the localizer node, e.g. config/localizer.yaml")
-    defaults = LocalizerParams()
     for name in names:
-        default = getattr(defaults, name)
+        p, default = _BY_NAME[name], default_of(name)
         flag = "--" + name.replace("_", "-")
-        text = f"{DESCRIPTIONS.get(name, name)} (default {default!r})"
-        if isinstance(default, bool):
+        text = f"{p.doc} (default {default!r})"
+        if p.type is bool:
             group.add_argument(flag, type=_parse_bool, default=None, metavar="true|false", help=text)
-        elif isinstance(default, list):
+        elif p.type is list:
             group.add_argument(flag, type=float, nargs=len(default), default=None, metavar="V", help=text)
         else:
-            group.add_argument(flag, type=type(default), default=None, help=text)
+            metavar = "{" + ",".join(map(str, p.choices)) + "}" if p.choices else None
+            group.add_argument(flag, type=p.type, default=None, metavar=metavar, help=text)
 
 
 def _parse_bool(text: str) -> bool:
@@ -440,3 +381,67 @@ def params_from_args(args: argparse.Namespace, names=OFFLINE_PARAMS) -> Localize
     params = LocalizerParams(**values)
     params.validate()
     return params
+
+
+_YAML_HEADER = """\
+# Default parameters of the bevdiffloc localizer node, generated from PARAMS in bevdiffloc_core/params.py:
+# edit the table there, then run  python -m bevdiffloc_core.params --write-yaml config/localizer.yaml
+# Use:  ros2 run bevdiffloc_ros localizer --ros-args --params-file config/localizer.yaml
+#       ros2 launch bevdiffloc_ros localizer.launch.py   (this file, installed)
+#       bag_to_poses BAG --out DIR --params-file config/localizer.yaml   (the same poses offline)
+# "/**" applies to the node whatever its name or namespace. Floats must be written with a decimal point
+# (ROS parameters are typed: `tuple_spacing: 1` would be an integer and is refused). Units: m, rad, s.
+/**:
+  ros__parameters:
+"""
+
+
+def _yaml_value(value) -> str:
+    import yaml
+
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        mantissa, e, exponent = repr(value).partition("e")  # YAML 1.1 floats need a point: 1.0e-05
+        return mantissa + ("" if "." in mantissa else ".0") + e + exponent
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_yaml_value(float(v)) for v in value) + "]"
+    if isinstance(value, str) and (value == "" or yaml.safe_load(value) != value or ": " in value):
+        return json.dumps(value)
+    return str(value)
+
+
+def params_yaml() -> str:
+    """The text of ``config/localizer.yaml``: every parameter with its default, its doc as the comment."""
+    lines = ((f"    {p.name}: {_yaml_value(p.default)}", p.doc) for p in PARAMS)
+    return _YAML_HEADER + "".join(f"{line.ljust(36) if len(line) < 36 else line + '  '}# {doc}\n"
+                                  for line, doc in lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bevdiffloc_core.params",
+                                     description="Print or write the localizer's parameter file (PARAMS).")
+    parser.add_argument("--write-yaml", type=Path, metavar="PATH",
+                        help="write the ROS 2 parameter file there, e.g. config/localizer.yaml")
+    parser.add_argument("--check", action="store_true",
+                        help="with --write-yaml: write nothing, exit 1 when PATH differs from PARAMS")
+    args = parser.parse_args(argv)
+    text, path = params_yaml(), args.write_yaml
+    if path is None:
+        if args.check:
+            parser.error("--check needs --write-yaml PATH")
+        sys.stdout.write(text)
+    elif args.check:
+        if (path.read_text(encoding="utf-8") if path.is_file() else None) != text:
+            print(f"{path} differs from PARAMS; run: python -m bevdiffloc_core.params --write-yaml {path}",
+                  file=sys.stderr)
+            return 1
+        print(f"{path} is up to date")
+    else:
+        path.write_text(text, encoding="utf-8")
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,15 +1,16 @@
-"""The node's ROS parameters, built from the core's one declaration (``bevdiffloc_core.params``).
+"""The node's ROS parameters, built from the core's one declaration (``bevdiffloc_core.params.PARAMS``).
 
-Every field of ``LocalizerParams`` is declared with its default, its one-line description and
-``read_only`` for the names in ``READ_ONLY``; the values the node starts with (``-p``,
-``--params-file``) are validated together, and an update is validated before it applies.
+Every entry of ``PARAMS`` is declared with its default, its one-line doc as the description, what it
+allows as ``additional_constraints`` (``ros2 param describe``) and its ``read_only`` flag; the values the
+node starts with (``-p``, ``--params-file``) are validated together, and an update is validated before it
+applies (``LocalizerParams.validate``: the same rules and messages as the offline tools).
 """
 
 from __future__ import annotations
 
 from rclpy.node import Node
 
-from bevdiffloc_core.params import DESCRIPTIONS, READ_ONLY, LocalizerParams
+from bevdiffloc_core.params import PARAMS, LocalizerParams, default_of
 
 __all__ = ["declare_parameters", "plain", "changes_of"]
 
@@ -22,17 +23,17 @@ def plain(value):
 
 
 def declare_parameters(node: Node) -> LocalizerParams:
-    """Declare every LocalizerParams field on ``node``; returns the validated values it started with.
+    """Declare every parameter of ``PARAMS`` on ``node``; returns the validated values it started with.
 
     Raises ParamError (a value is invalid) or rclpy's InvalidParameterTypeException (wrong type).
     """
     from rcl_interfaces.msg import ParameterDescriptor
 
-    defaults = LocalizerParams()
     values = {}
-    for name in LocalizerParams.names():
-        desc = ParameterDescriptor(description=DESCRIPTIONS.get(name, ""), read_only=name in READ_ONLY)
-        values[name] = plain(node.declare_parameter(name, getattr(defaults, name), desc).value)
+    for p in PARAMS:
+        desc = ParameterDescriptor(description=p.doc, additional_constraints=f"must be {p.allowed()}",
+                                   read_only=p.read_only)
+        values[p.name] = plain(node.declare_parameter(p.name, default_of(p.name), desc).value)
     params = LocalizerParams(**values)
     params.validate()
     return params

@@ -10,13 +10,24 @@ from pathlib import Path
 import pytest
 
 from bevdiffloc_core.params import (
+    DATABASE_SEARCH_CHOICES,
+    DESCRIPTIONS,
+    MODEL_POSE_CHOICES,
     OFFLINE_PARAMS,
+    PARAMS,
+    PRECISION_CHOICES,
+    QOS_CHOICES,
+    QUERY_TURNS_CHOICES,
+    READ_ONLY,
     LocalizerParams,
     ParamError,
     add_param_flags,
     checkpoint_path,
+    default_of,
     load_params_file,
+    main,
     params_from_args,
+    params_yaml,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -117,3 +128,55 @@ def test_no_checkpoint_means_the_shipped_model():
 
     assert checkpoint_path("") == checkpoint_path(None) == Path(DEFAULT_CHECKPOINT)
     assert checkpoint_path("runs/x/model.pt") == Path("runs/x/model.pt")
+
+
+def test_the_committed_parameter_file_is_the_generated_one():
+    committed = (ROOT / "config" / "localizer.yaml").read_text(encoding="utf-8")
+    assert committed == params_yaml(), (
+        "config/localizer.yaml is not what PARAMS in bevdiffloc_core/params.py gives (a parameter, default "
+        "or doc changed); regenerate it: python -m bevdiffloc_core.params --write-yaml config/localizer.yaml")
+
+
+def test_write_yaml_and_check(tmp_path, capsys):
+    out = tmp_path / "localizer.yaml"
+    assert main(["--write-yaml", str(out)]) == 0
+    assert out.read_text(encoding="utf-8") == params_yaml()
+    assert load_params_file(out) == LocalizerParams().to_dict()
+    assert main(["--write-yaml", str(out), "--check"]) == 0
+    out.write_text(params_yaml().replace("    steps: 2 ", "    steps: 3 "), encoding="utf-8")
+    assert main(["--write-yaml", str(out), "--check"]) == 1
+    assert f"--write-yaml {out}" in capsys.readouterr().err
+
+
+def test_everything_is_derived_from_the_one_table():
+    names = [p.name for p in PARAMS]
+    assert LocalizerParams.names() == names == list(DESCRIPTIONS)
+    assert all(p.doc and "\n" not in p.doc for p in PARAMS)
+    assert READ_ONLY == {p.name for p in PARAMS if p.read_only} and "device" in READ_ONLY
+    assert OFFLINE_PARAMS == tuple(p.name for p in PARAMS if p.offline) and "qos" not in OFFLINE_PARAMS
+    assert (QOS_CHOICES, PRECISION_CHOICES, MODEL_POSE_CHOICES) == (
+        ("sensor_data", "reliable"), ("float32", "bfloat16"), ("fused", "denoiser", "lookup"))
+    assert (DATABASE_SEARCH_CHOICES, QUERY_TURNS_CHOICES) == (("coarse", "exact"), (1, 4))
+    p = LocalizerParams()
+    assert all(default_of(n) == getattr(p, n) and type(default_of(n)) is type(getattr(p, n)) for n in names)
+    default_of("base_to_sensor").append(1.0)  # a fresh list: the default is unchanged
+    assert default_of("base_to_sensor") == [0.0] * 6 == LocalizerParams().base_to_sensor
+    with pytest.raises(ParamError, match="unknown parameter stepz"):
+        default_of("stepz")
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"database_search": "fast"}, "must be coarse or exact"),
+    ({"query_turns": 2}, "must be 1 or 4"),
+    ({"model_pose": "best"}, "must be one of fused, denoiser, lookup"),
+    ({"early_accept_ratio": 0.0}, r"must be in \(0, 1\]"),
+    ({"tuple_tolerance": 0.0}, "must be a finite number > 0"),
+    ({"tuple_fallback_tolerance": 0.01}, r"must be 0 \(off\) or in \[tuple_tolerance"),
+    ({"warmup": 1}, "must be true or false"),
+    ({"model_covariance_floor": 0.5}, r"must be 2 finite numbers > 0 \[xy, yaw\]"),
+    ({"map": None}, r"must be a string \(.*none = no map\)"),
+])
+def test_rules_from_the_table_say_what_is_allowed(change, message):
+    name = next(iter(change))
+    with pytest.raises(ParamError, match=f"parameter {name} = .* is invalid: {message}"):
+        LocalizerParams().replace(**change)
