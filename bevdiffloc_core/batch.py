@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from bevdiffloc_core.localizer import READY, Result
+from bevdiffloc_core.result import Pending, Result
 
 if TYPE_CHECKING:
     from bevdiffloc_core.bags import Frame
@@ -81,9 +81,8 @@ class _Scheduler:
 
     def __init__(self, localizer: Localizer, options: BatchOptions, on_batch) -> None:
         self.loc, self.opt, self.on_batch = localizer, options, on_batch
-        est = localizer.estimator
-        hint = getattr(est, "encode_batch_hint", None)
-        self.encode_size = options.encode_batch_size or (int(hint()) if callable(hint) else 16)
+        model = localizer.model
+        self.encode_size = options.encode_batch_size or int(model.encode_batch_hint())
         if localizer.sequential:  # tracking: one scan at a time, exactly the node's computation
             self.encode_size = 1
         self.pending: list[tuple[_Slot, Frame, Result | None]] = []  # read, not yet in the buffer
@@ -92,8 +91,8 @@ class _Scheduler:
         self.rows: deque[_Slot] = deque()  # every slot not yet yielded, in input order
         self.pool = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="denoiser") if options.pipelined
                      else None)
-        if self.pool is not None and callable(getattr(est, "share", None)):
-            est.share()  # two threads use the estimator: one torch thread each, never changed again
+        if self.pool is not None:
+            model.share()  # two threads use the estimator: one torch thread each, never changed again
         self.jobs: deque[tuple[list[_Slot], Future]] = deque()  # submitted batches, oldest first
 
     def read(self, frame: Frame) -> None:
@@ -119,10 +118,10 @@ class _Scheduler:
                 continue
             slot.result = self.loc.add(frame, feats[k])
             k += 1
-            if slot.result.kind == READY and self.loc.sequential:  # tracking: in order, as the node does
+            if isinstance(slot.result, Pending) and self.loc.sequential:  # tracking: in order, as the node
                 slot.result = self.loc.finish(slot.result)
                 slot.done = True
-            elif slot.result.kind == READY:
+            elif isinstance(slot.result, Pending):
                 self.waiting.append(slot)
             else:
                 slot.done = True

@@ -29,7 +29,7 @@ from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["BEVConfig", "bev_image", "voxel_centres"]
+__all__ = ["BEVConfig", "bev_image", "voxel_centres", "turned_images"]
 
 
 @dataclass(frozen=True)
@@ -250,3 +250,9 @@ def voxel_centres(
     nx, ny, nz = (int(d) for d in grid.dims)
     idx = np.stack([keys // (ny * nz), (keys // nz) % ny, keys % nz], axis=1) + grid.lo
     return ((idx + 0.5) * float(leaf)).astype(np.float32)
+
+
+def turned_images(images: np.ndarray, turns) -> np.ndarray:
+    """BEV images (B, H, W) -> (B, R, H, W), turn r = the images turned by ``turns[r]`` x 90 degrees
+    (``np.rot90``): the images of the clouds turned by as much about z (module docstring)."""
+    return np.stack([np.rot90(images, int(t), axes=(1, 2)) for t in turns], 1)

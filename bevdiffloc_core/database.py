@@ -17,7 +17,7 @@ model-alone pose (:meth:`lookup`: the consensus of the nearest entries of the sc
 and the map verifier's hypotheses (:meth:`neighbours`). Features are compared by cosine, optionally
 after standardising each dimension over the database (``standardise``). Keys are stored unit-norm as
 int8 (x 127) next to the weights, in the checkpoint (``database`` entry), so adding a drive means
-adding entries (:meth:`concat`), never a new model configuration.
+adding entries (:meth:`extend`), never a new model configuration.
 """
 
 from __future__ import annotations
@@ -28,15 +28,21 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["FeatureDatabase", "KINDS", "consensus"]
+from bevdiffloc_core.geometry import wrap_angle
+
+__all__ = ["FeatureDatabase", "KINDS", "consensus", "LOOKUP_K", "LOOKUP_RADIUS"]
 
 #: entry kinds (``FeatureDatabase.kinds`` holds their index)
 KINDS = ("real", "augmented", "bank")
+#: the lookup's pose: the consensus of the LOOKUP_K best entries within LOOKUP_RADIUS metres of the
+#: best (REFERENCE §12b)
+LOOKUP_K = 8
+LOOKUP_RADIUS = 4.0
 #: how many more entries than k a query with exclusion ranks before it skips the near-copies
 EXCLUDE_ROOM = 256
 
 
-def consensus(poses: np.ndarray, radius: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+def consensus(poses: np.ndarray, radius: float = LOOKUP_RADIUS) -> tuple[np.ndarray, np.ndarray]:
     """The poses (K, 3) within ``radius`` metres of the first -> (their mean pose (3,) with a circular
     mean yaw, the member mask (K,))."""
     poses = np.asarray(poses, dtype=np.float64)
@@ -246,8 +252,34 @@ class FeatureDatabase:
         idx = np.asarray(idx)
         return self._turned(idx, np.arange(idx.shape[0])[:, None])
 
-    def lookup(self, turn_features: torch.Tensor, k: int = 8,
-               radius: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    def hypotheses(self, feature: torch.Tensor, k: int, turn_k: int, turn_idx: np.ndarray | None = None,
+                   turn_features=None) -> np.ndarray:
+        """A scan's pose hypotheses (K, 3), each an entry's pose as the scan's own: the ``k`` nearest
+        entries of its feature, then, for each exact turn r = 1..3 of its BEV image (``turn_k`` > 0),
+        the ``turn_k`` nearest entries of the turned image's feature with r x 90° added to their yaw
+        (a heading that no training view had is then found from the views of the same place at
+        another one). ``turn_idx`` (R, Q): the scan's per-turn nearest entries from its one query, used
+        when they hold enough (no second query); else the feature is queried, and ``turn_features()``
+        gives the turns' features (3, D) (or None: no turn hypotheses)."""
+        idx = turn_idx
+        if idx is not None and idx.shape[1] >= max(k, turn_k) and (idx.shape[0] == 4 or not turn_k):
+            turned = self.turn_poses(idx)
+            poses = [turned[0, :k]]
+            if turn_k:
+                poses += [turned[r, :turn_k] for r in (1, 2, 3)]
+            return np.concatenate(poses)
+        poses = [self.neighbours(feature, k)[0]]
+        turned = turn_features() if turn_k and turn_features is not None else None
+        if turned is not None:
+            idx = self.query(turned, turn_k)[1].numpy()
+            for r in (1, 2, 3):
+                p = self.poses[idx[r - 1]].copy()
+                p[:, 2] = wrap_angle(p[:, 2] + r * math.pi / 2)
+                poses.append(p)
+        return np.concatenate(poses)
+
+    def lookup(self, turn_features: torch.Tensor, k: int = LOOKUP_K,
+               radius: float = LOOKUP_RADIUS) -> tuple[np.ndarray, np.ndarray]:
         """The database's pose of each scan: (B, R, D) turn features -> (poses (B, 3), best similarity
         (B,)): the consensus (:func:`consensus`) of the k best entries over all turns."""
         poses, sims = self.turned_neighbours(turn_features, k)

@@ -8,26 +8,24 @@ cluster of samples, with covariance, confidence and the samples themselves.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from bevdiffloc_core.bev import turned_images
 from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT, CheckpointError, load_checkpoint
-from bevdiffloc_core.database import consensus
+from bevdiffloc_core.database import LOOKUP_K, LOOKUP_RADIUS, consensus
+from bevdiffloc_core.estimates import FrameCode, PoseEstimate, cluster_pose
 from bevdiffloc_core.geometry import wrap_angle as _wrap
 from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.posecode import PoseCodec
+from bevdiffloc_core.params import DATABASE_SEARCH_CHOICES, PRECISION_CHOICES, QUERY_TURNS_CHOICES, default_of
 
 __all__ = ["Estimator", "PoseEstimate", "FrameCode", "cluster_pose", "PRECISIONS", "THREAD_POLICIES",
            "HEAVY_OP_MACS", "LOOKUP_K", "LOOKUP_RADIUS", "DATABASE_SEARCHES", "FUSE_SAMPLE_WEIGHT",
            "FUSE_R_XY", "FUSE_R_YAW"]
 
-#: the database lookup's pose: the consensus of the LOOKUP_K best entries within LOOKUP_RADIUS metres
-#: of the best (REFERENCE §12b)
-LOOKUP_K = 8
-LOOKUP_RADIUS = 4.0
 #: the fused pose (``Estimator.fuse``): the densest mode of the denoiser's samples, each weighing
 #: FUSE_SAMPLE_WEIGHT, and the scan's LOOKUP_K nearest entries, each weighing 1, with modes FUSE_R_XY
 #: metres and FUSE_R_YAW radians wide (validation drives: SR +2.2 points over the samples' own mode,
@@ -36,13 +34,16 @@ FUSE_SAMPLE_WEIGHT = 0.5
 FUSE_R_XY = 6.0
 FUSE_R_YAW = float(np.deg2rad(20.0))
 
-PRECISIONS = ("float32", "bfloat16")
+PRECISIONS = PRECISION_CHOICES
 #: how the database is searched at inference (``FeatureDatabase.use_coarse``): the coarse pass ranks
 #: by COARSE_DIMS principal components, the exact pass the COARSE_CANDIDATES best of those
-DATABASE_SEARCHES = ("coarse", "exact")
+DATABASE_SEARCHES = DATABASE_SEARCH_CHOICES
 COARSE_DIMS = 64
 COARSE_CANDIDATES = 512
 THREAD_POLICIES = ("auto", "fixed")
+#: the model pose's covariance model unless set (the node's model_covariance_* defaults)
+_COV_SCALE = default_of("model_covariance_scale")
+_COV_FLOOR = default_of("model_covariance_floor")
 # A stage whose typical operation (one conv of the first CNN layer, one transformer projection)
 # has fewer multiply-accumulates than this runs on one thread under the "auto" policy. Measured on
 # a 2-core AVX512/AMX CPU (OMP_WAIT_POLICY=PASSIVE): a second thread costs more in fork/join and
@@ -58,113 +59,18 @@ def _set_threads(n: int | None) -> None:
         torch.set_num_threads(n)
 
 
-@dataclass
-class FrameCode:
-    """One scan as the model sees it, computed once and kept in the tuple buffer: its feature F_P
-    (D,), and, when the model has a feature database, its ``neighbours`` nearest entries over the
-    scan's exact 90° turns (``FeatureDatabase.turned_neighbours``): their poses (K, 3) in the map
-    frame with the turn added, and similarities (K,), best first; ``turns`` the features of those
-    turns (R, D), turn r = the image turned r x 90° (row 0 is ``feature``); ``codes`` the poses as
-    the denoiser's pose codes (K, 4), computed once with the scan rather than for every tuple;
-    ``turn_idx`` the database indices of each turn's own nearest entries (R, Q), best first, from the
-    same query (``Estimator.query_k`` of them: the map verifier's hypotheses when it needs more than K)."""
-
-    feature: torch.Tensor
-    poses: np.ndarray | None = None
-    sims: np.ndarray | None = None
-    turns: torch.Tensor | None = None
-    codes: np.ndarray | None = None
-    turn_idx: np.ndarray | None = None
-
-
-@dataclass
-class PoseEstimate:
-    """Pose of the newest frame of a tuple in the map frame.
-
-    x, y (metres), yaw (radians, wrapped like ``geometry.wrap_angle``); covariance (3, 3) of (x, y, yaw)
-    over the cluster's samples (yaw deviations on the circle), floored so it is positive definite;
-    confidence in [0, 1] = share of samples in the densest cluster; samples (S, 3) all sampled poses;
-    in_bounds = the pose lies inside the checkpoint's trained area (``map_info['bounds']``; True when
-    unknown).
-    """
-
-    x: float
-    y: float
-    yaw: float
-    covariance: np.ndarray
-    confidence: float
-    samples: np.ndarray
-    in_bounds: bool
-
-    @property
-    def pose(self) -> np.ndarray:
-        """(3,) [x, y, yaw]."""
-        return np.array([self.x, self.y, self.yaw])
-
-
-def cluster_pose(samples: np.ndarray, r_xy: float = 2.0, r_yaw: float = np.deg2rad(10.0),
-                 iterations: int = 3, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Densest cluster of pose samples (S, 3) [x, y, yaw] -> (pose (3,), member mask (S,)).
-
-    Each sample counts the samples within r_xy metres and r_yaw radians (yaw on the circle); the
-    densest one seeds the cluster (ties: the one with the smallest summed distance to its members);
-    then a few flat-kernel mean-shift iterations: members = samples within the radii of the cluster
-    pose, pose = their mean (circular mean for yaw). Multi-modal samples thus give one mode's pose,
-    never the midpoint. Non-finite samples are never members; all non-finite raises ValueError.
-    weights (S,) > 0: each sample counts, and weighs in the means, this much (None: 1 each).
-    """
-    s = np.asarray(samples, dtype=np.float64)
-    if s.ndim != 2 or s.shape[1] != 3 or len(s) == 0:
-        raise ValueError(f"cluster_pose expects samples (S, 3), got shape {s.shape}")
-    w = np.ones(len(s)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(len(s))
-    finite = np.all(np.isfinite(s), axis=1)
-    if not finite.any():
-        raise ValueError("all pose samples are non-finite (NaN/inf): the model or its input is broken")
-    dxy = np.linalg.norm(s[:, None, :2] - s[None, :, :2], axis=-1)
-    dyaw = np.abs(_wrap(s[:, None, 2] - s[None, :, 2]))
-    nb = (dxy <= r_xy) & (dyaw <= r_yaw) & finite[None, :] & finite[:, None]
-    counts = nb @ w
-    spread = np.where(nb, dxy / r_xy + dyaw / r_yaw, 0.0).sum(1)
-    cand = np.flatnonzero(counts == counts.max())
-    seed = cand[np.argmin(spread[cand])]
-    members = nb[seed]
-    pose = _mean_pose(s[members], w[members])
-    for _ in range(iterations):
-        m = finite & (np.linalg.norm(s[:, :2] - pose[:2], axis=1) <= r_xy) & \
-            (np.abs(_wrap(s[:, 2] - pose[2])) <= r_yaw)
-        if not m.any() or np.array_equal(m, members):
-            break
-        members, pose = m, _mean_pose(s[m], w[m])
-    return pose, members
-
-
-def _mean_pose(s: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
-    """Weighted mean pose of poses (N, 3): mean x, y and the circular mean yaw."""
-    w = np.ones(len(s)) if w is None else w
-    yaw = np.arctan2(np.sin(s[:, 2]) @ w, np.cos(s[:, 2]) @ w)
-    return np.array([s[:, 0] @ w / w.sum(), s[:, 1] @ w / w.sum(), yaw])
-
-
 class Estimator:
     """Points -> per-frame features -> pose with covariance.
 
-    Threads: inference only reads the model, so two threads may share one estimator (the pipelined
-    node: encode in one, denoise in the other) under the "fixed" thread policy, where torch's
-    process-wide thread count is set once and never changed afterwards (:meth:`share`). Under "auto"
-    each stage sets the count it wants, which another thread's stage would then run with: use it from
-    one thread only.
+    Threads: two threads may share one estimator (the pipelined node) under the "fixed" policy
+    (:meth:`share`); under "auto" each stage sets torch's process-wide count: use it from one thread.
 
     Args:
         model: a trained :class:`BEVDiffLoc`; meta: the checkpoint meta (``codec``, ``map_info``).
-        device: torch device. threads: the most CPU threads a stage may use (None: torch's default
-            at construction). thread_policy "auto" (default): each stage of a call (CNN, ViT,
-            denoiser) runs on ``threads`` threads if its typical operation is heavy (at least
-            ``HEAVY_OP_MACS`` multiply-accumulates), else on one: small matrices lose more to thread
-            fork/join than they gain. Under "auto" the estimator sets ``torch.set_num_threads``
-            before each stage and leaves it there (restoring it after every stage would cost more
-            than the choice saves at batch 1): give other torch work in the same process its own
-            count, or use "fixed": every stage on ``threads``, set once at construction (nothing is
-            set when ``threads`` is None).
+        device: torch device. threads: the most CPU threads a stage may use (None: torch's default).
+            thread_policy "auto": each stage (CNN, ViT, denoiser) runs on ``threads`` threads if its
+            typical operation has at least ``HEAVY_OP_MACS`` multiply-accumulates, else on one, and
+            leaves torch's count there; "fixed": every stage on ``threads``, set once.
         precision: "float32" or "bfloat16" (bfloat16 weights for the CNN trunk and the denoiser, see
             :meth:`BEVDiffLoc.inference_copy`; the DDIM arithmetic and the returned features stay
             float32). denoiser_precision: override for the denoiser alone (None = ``precision``).
@@ -182,12 +88,13 @@ class Estimator:
     """
 
     def __init__(self, model: BEVDiffLoc, meta: dict, device: str | torch.device = "cpu",
-                 threads: int | None = None, precision: str = "float32", r_xy: float = 2.0,
-                 r_yaw: float = float(np.deg2rad(10.0)), cov_floor_xy: float = 0.05,
-                 cov_floor_yaw: float = float(np.deg2rad(0.5)), seed: int = 0,
+                 threads: int | None = None, precision: str = default_of("precision"), r_xy: float = 2.0,
+                 r_yaw: float = float(np.deg2rad(10.0)), cov_floor_xy: float = _COV_FLOOR[0],
+                 cov_floor_yaw: float = _COV_FLOOR[1], seed: int = 0,
                  denoiser_precision: str | None = None, thread_policy: str = "auto",
-                 query_turns: int = 4, cov_scale_xy: float = 1.0, cov_scale_yaw: float = 1.0,
-                 database_search: str = "coarse") -> None:
+                 query_turns: int = default_of("query_turns"), cov_scale_xy: float = _COV_SCALE[0],
+                 cov_scale_yaw: float = _COV_SCALE[1],
+                 database_search: str = default_of("database_search")) -> None:
         for p in (precision, denoiser_precision or precision):
             if p not in PRECISIONS:
                 raise ValueError(f"precision must be one of {PRECISIONS}, got {p!r}")
@@ -211,8 +118,8 @@ class Estimator:
         self.set_covariance(cov_scale_xy, cov_scale_yaw, cov_floor_xy, cov_floor_yaw)
         self._generator = torch.Generator(device=self.device).manual_seed(seed)
         self.clip_range = self._clip_range()
-        if int(query_turns) not in (1, 4):
-            raise ValueError(f"query_turns must be 1 or 4, got {query_turns!r}")
+        if int(query_turns) not in QUERY_TURNS_CHOICES:
+            raise ValueError(f"query_turns must be one of {QUERY_TURNS_CHOICES}, got {query_turns!r}")
         self.query_turns = int(query_turns)
         self.database = getattr(self.net, "database", None)
         if database_search not in DATABASE_SEARCHES:
@@ -261,6 +168,28 @@ class Estimator:
     def map_info(self) -> dict:
         return self.meta.get("map_info", {})
 
+    @property
+    def tuple_size(self) -> int:
+        """Frames per tuple (T)."""
+        return int(self.config.tuple_size)
+
+    @property
+    def has_database(self) -> bool:
+        """Whether the checkpoint has a feature database (``model_pose: lookup`` and the map's
+        neighbour hypotheses need one)."""
+        return self.database is not None
+
+    @property
+    def name(self) -> str:
+        """The checkpoint's file, for messages."""
+        return str(self.meta.get("path", "the checkpoint"))
+
+    def keep_neighbours(self, k: int) -> None:
+        """Keep at least ``k`` nearest entries per turn in each scan's one query (:meth:`code_batch`):
+        the map verifier's hypotheses, so that they need no second query."""
+        if self.database is not None:
+            self.query_k = max(int(self.neighbours_k), int(k))
+
     # ---- features ------------------------------------------------------------------------------
     def bev(self, points: np.ndarray) -> np.ndarray:
         """points (N, 3) float32, metres, sensor frame -> BEV image (H, W) float32 in [0, 1]."""
@@ -277,11 +206,7 @@ class Estimator:
             x = x.unsqueeze(0)
         x = x.unsqueeze(1).to(self.device)
         with torch.inference_mode():
-            self.net.check_images(x)
-            _set_threads(self.stage_threads("cnn", x.shape[0]))
-            m = self.net.mfa(x)
-            _set_threads(self.stage_threads("vit", x.shape[0]))
-            f = self.net.vit(m)
+            f = self.net.encode(x, before=lambda stage: _set_threads(self.stage_threads(stage, x.shape[0])))
         return f.float()
 
     ENCODE_BATCH_BYTES = 32 * 2 ** 20
@@ -319,7 +244,7 @@ class Estimator:
         return self.threads if macs >= HEAVY_OP_MACS else 1
 
     def encode(self, points: np.ndarray) -> torch.Tensor:
-        """One scan (N, 3) -> feature F_P (D,) float32 (cache it: each frame is encoded once)."""
+        """One scan (N, 3) -> feature F_P (D,) float32."""
         return self.encode_images(self.bev(points)[None])[0]
 
     def encode_batch(self, points_list) -> torch.Tensor:
@@ -335,9 +260,8 @@ class Estimator:
             raise ValueError("code_batch needs at least one scan")
         images = np.stack([self.bev(p) for p in points_list])
         r = self.query_turns if self.database is not None else 1
-        if r > 1:
-            turned = [np.rot90(images, t, axes=(1, 2)) for t in range(r)]
-            images = np.stack(turned, 1).reshape(-1, *images.shape[1:])  # scan b, turn t: row b r + t
+        if r > 1:  # scan b, turn t: row b r + t
+            images = turned_images(images, range(r)).reshape(-1, *images.shape[1:])
         f = self.encode_images(np.ascontiguousarray(images)).view(len(points_list), r, -1)
         if self.database is None:
             return [FrameCode(f[b, 0]) for b in range(len(f))]
@@ -378,6 +302,46 @@ class Estimator:
         w = np.concatenate([np.full(len(samples), FUSE_SAMPLE_WEIGHT), np.ones(len(cand) - len(samples))])
         return self._pose_of(*cluster_pose(cand, FUSE_R_XY, FUSE_R_YAW, weights=w), cand, w,
                              shown=estimate.samples)
+
+    def estimate(self, tuples: Sequence[Sequence[FrameCode]], num_samples: int, steps: int,
+                 seed: int | None = None, model_pose: str = "fused") -> list:
+        """The model's own pose of each tuple of frame codes (oldest -> newest), one call for the batch:
+        ``model_pose`` "lookup" = the database lookup of the newest scan (:meth:`lookup`; a scan it
+        cannot place gets its ValueError in its place), "denoiser" = the DDIM samples' densest mode
+        (:meth:`localize_batch`, guided by the frames' neighbours), "fused" = those samples fused with
+        the newest scan's nearest entries (:meth:`fuse`; a scan without entries keeps the denoiser's
+        pose). The denoiser raises ValueError for the whole batch (e.g. every sample non-finite)."""
+        if model_pose == "lookup":
+            out = []
+            for codes in tuples:
+                try:
+                    out.append(self.lookup(codes[-1]))
+                except ValueError as exc:
+                    out.append(exc)
+            return out
+        features = torch.stack([torch.stack([c.feature for c in codes]) for codes in tuples])
+        ests = self.localize_batch(features, num_samples, steps, seed, self.guide_of(tuples))
+        if model_pose == "fused":
+            ests = [self.fuse(e, codes[-1]) if codes[-1].poses is not None else e
+                    for e, codes in zip(ests, tuples, strict=True)]
+        return ests
+
+    def hypotheses(self, code: FrameCode, points, k: int, turn_k: int) -> np.ndarray | None:
+        """The database's pose hypotheses of a scan (``FeatureDatabase.hypotheses``): its ``k`` nearest
+        entries and ``turn_k`` of each exact 90° turn; None without a database (or k = 0). The turns'
+        features come from the scan's code, else its points are encoded turned (``query_turns`` 1)."""
+        if self.database is None or code is None or not k:
+            return None
+
+        def turns():
+            if code.turns is not None and len(code.turns) == 4:
+                return code.turns[1:4]
+            if points is None:
+                return None
+            images = turned_images(self.bev(points)[None], (1, 2, 3))[0]
+            return self.encode_images(np.ascontiguousarray(images))
+
+        return self.database.hypotheses(code.feature, k, turn_k, code.turn_idx, turns)
 
     def guide_of(self, codes: Sequence[Sequence[FrameCode]]) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The denoiser's guidance inputs of tuples of frame codes (B tuples of T): (similarities

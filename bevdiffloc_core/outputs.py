@@ -175,7 +175,7 @@ def process_bag(localizer: Localizer, bag: str | Path, out_root: str | Path,
     partial.mkdir(parents=True)
     try:
         with BagReader(bag, points_topic=points_topic) as reader:
-            check_map_compatible(getattr(localizer.estimator, "map_info", None), reader.map_info,
+            check_map_compatible(localizer.model.map_info, reader.map_info,
                                  str(checkpoint), str(bag))
             with_gt = len(reader.ground_truth_stamps) > 0
             summary = BagSummary(bag=str(bag), output=str(final), points_topic=reader.points_topic,

@@ -1,4 +1,5 @@
-"""Stamp-based 3-frame tuple buffer for the live node (pure logic: no ROS, no torch).
+"""Stamp-based 3-frame tuple buffer for the live node, and the scan path's tuple stage (pure logic: no
+ROS, no torch).
 
 The model localises the newest frame of a tuple of past frames, oldest -> newest, spaced by
 ``spacing_s`` seconds (ARCHITECTURE "Tuples": frames ``i - 2s, i - s, i``). Offline tools pick frames
@@ -24,14 +25,18 @@ input), so this buffer picks them by stamp:
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["TupleBuffer", "TupleEntry", "ADDED", "RESET_BACKWARDS", "RESET_GAP"]
+__all__ = ["TupleBuffer", "TupleEntry", "TupleStage", "Selection", "ADDED", "RESET_BACKWARDS", "RESET_GAP"]
 
 ADDED = "added"
 RESET_BACKWARDS = "reset_backwards"
 RESET_GAP = "reset_gap"
+#: why an accepted scan has no tuple (``result.REASONS``)
+NO_TUPLE_YET = "no_tuple_yet"
+TUPLE_FRAME_INVALID = "tuple_frame_invalid"
 
 _NS = 1_000_000_000
 
@@ -209,3 +214,89 @@ class TupleBuffer:
         """Features of ``select()``'s tuple, oldest -> newest, or None if incomplete."""
         sel = self.select()
         return None if sel is None else [e.feature for e in sel]
+
+
+#: the tuple parameters (``LocalizerParams``): a change of any empties the buffer
+TUPLE_PARAMS = ("tuple_spacing", "tuple_spacing_frames", "tuple_tolerance", "tuple_fallback_tolerance")
+
+
+@dataclass(frozen=True)
+class Selection:
+    """What adding a scan gave: the buffer ``event``, the tuple's cached items oldest -> newest
+    (``items``, None without a full tuple), whether every pick was exact, and, without a tuple, why
+    (``reason``: ``no_tuple_yet`` or ``tuple_frame_invalid``, with ``detail``)."""
+
+    event: str
+    items: tuple | None
+    exact: bool = True
+    reason: str = ""
+    detail: str = ""
+
+
+class TupleStage:
+    """The tuple buffer of one stream with its rejected-scan bookkeeping.
+
+    The pose of scan ``t`` comes from the past-only tuple ``t - 2s, t - s, t``, by stamp
+    (``tuple_spacing`` s, each within ``tuple_tolerance``; a skipped scan may be stood in for by its
+    neighbour within ``tuple_fallback_tolerance``) or, with ``tuple_spacing_frames`` N, by frame index
+    (``i - 2N, i - N, i``, exact). A stamp at or before the previous one, or a gap longer than the tuple
+    span, resets the buffer. Rejected scans are remembered over the tuple span, so that a tuple that
+    wants one says so (``tuple_frame_invalid``, naming the scan) instead of ``no_tuple_yet``.
+    """
+
+    def __init__(self, params, size: int) -> None:
+        self.size = int(size)
+        self._rejected: deque[tuple[int, int, str]] = deque()  # (key, index, reason), recent
+        self._values: tuple | None = None
+        self.configure(params)
+
+    def configure(self, params) -> None:
+        """Take the tuple parameters; new ones empty the buffer."""
+        values = tuple(getattr(params, k) for k in TUPLE_PARAMS)
+        if self._values == values:
+            return
+        self._values = values
+        self.by_frames = bool(params.tuple_spacing_frames)
+        if self.by_frames:  # by index: key = index seconds, exact picks only
+            self.buffer = TupleBuffer(spacing_s=float(params.tuple_spacing_frames), size=self.size,
+                                      tolerance_s=0.5)
+        else:
+            self.buffer = TupleBuffer(spacing_s=params.tuple_spacing, size=self.size,
+                                      tolerance_s=params.tuple_tolerance,
+                                      fallback_tolerance_s=params.tuple_fallback_tolerance)
+        self._rejected.clear()
+
+    def reset(self) -> None:
+        """Forget every cached and rejected scan."""
+        self.buffer.reset()
+        self._rejected.clear()
+
+    def key(self, index: int, stamp_ns: int) -> int:
+        """A scan's position for the buffer, ns: its stamp, or its index in seconds."""
+        return int(index) * _NS if self.by_frames else int(stamp_ns)
+
+    def reject(self, index: int, stamp_ns: int, reason: str) -> None:
+        """Remember a rejected scan (a later tuple that wants it says so)."""
+        self._rejected.append((self.key(index, stamp_ns), int(index), reason))
+
+    def add(self, index: int, stamp_ns: int, item: Any) -> Selection:
+        """Cache an accepted scan's ``item`` (its frame code) and select the tuple that ends at it."""
+        key = self.key(index, stamp_ns)
+        event = self.buffer.add(key, (int(index), item))
+        if event != ADDED:
+            self._rejected.clear()
+        horizon = key - self.buffer.span_ns - self.buffer.tolerance_ns
+        while self._rejected and self._rejected[0][0] < horizon:
+            self._rejected.popleft()
+        selected = self.buffer.select()
+        if selected is None:
+            return Selection(event, None, True, *self._why_no_tuple(key))
+        return Selection(event, tuple(e.feature for e in selected), self.buffer.last_exact)
+
+    def _why_no_tuple(self, key: int) -> tuple[str, str]:
+        wanted = self.buffer.wanted_stamps(key)[:-1]
+        tol = self.buffer.tolerance_ns
+        bad = [(i, r) for k, i, r in self._rejected if any(abs(k - w) < tol for w in wanted)]
+        if bad:
+            return TUPLE_FRAME_INVALID, "; ".join(f"scan {i}: {r}" for i, r in bad)
+        return NO_TUPLE_YET, "no full past tuple yet (buffer filling, or reset)"

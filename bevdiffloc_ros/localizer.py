@@ -3,13 +3,10 @@
     ros2 run bevdiffloc_ros localizer --ros-args -p checkpoint:=/path/model.pt -r points:=/velodyne_points
     ros2 run bevdiffloc_ros localizer --ros-args --params-file config/localizer.yaml
 
-Every scan's pose is the pose of ``base_frame`` in ``map_frame`` at the scan's stamp (the header
-carries the scan's stamp), computed from the past-only tuple of scans at ``t, t - s, t - 2s``
-(``tuple_spacing`` s, chosen by stamp). What a scan becomes is decided by the core's
-``bevdiffloc_core.localizer.Localizer``, the same object ``bag_to_poses`` and ``evaluate`` loop
-over (checks, tuple buffer, rejection reasons, ``base_to_sensor``, flags, covariance): this node
-only deserialises, feeds and publishes. Parameters: ``bevdiffloc_core.params.LocalizerParams``
-(validated at start and for every ``ros2 param set``; read-only ones are fixed at start).
+Every scan's pose is the pose of ``base_frame`` in ``map_frame`` at the scan's stamp. What a scan
+becomes is decided by the core's ``bevdiffloc_core.localizer.Localizer``, the object ``bag_to_poses``
+and ``evaluate`` use: this node only deserialises, feeds and publishes. Parameters:
+``bevdiffloc_core.params`` (validated at start and for every ``ros2 param set``).
 
 Executor: ``executor.LocalizerExecutor`` runs the subscription, timers and parameter services in
 the spinning thread and only the ``relocalize`` service (which waits for the next scan) in a
@@ -17,31 +14,22 @@ thread of its own. Counters and ``/diagnostics``: ``diagnostics``. After the war
 heap (torch, rclpy, the model: about 200,000 objects) is moved out of the garbage collector's
 reach (``gc.freeze``); a full collection over it took 94-195 ms, long enough to stall a scan.
 
-Threads: the subscription only stores the message (raw bytes, not even deserialised) in a queue
-of at most ``MAX_PENDING`` (2) scans (``MAX_PENDING_TRACKING``, 8, while tracking against a map, where a
-scan is cheap and only the model check is long) and wakes a worker thread; the worker decodes, encodes and
-localises them in stamp order. Two slots absorb delivery jitter (two scans arriving within one
-inference time) without losing either; when inference is slower than the input for longer, the
-oldest unprocessed scan is dropped (``skipped``, never decoded or encoded): the queue never grows.
-With ``pipelined`` (default) the worker only decodes and encodes; a second worker denoises the
-ready tuple, so scan k + 1 is encoded while scan k is denoised (torch releases the GIL in both).
-While a tuple still waits for the denoiser the encoder takes no new scan (back-pressure): scans
-wait in the queue and, past its two slots, are skipped before any work is spent on them, instead of
-being encoded into tuples that a newer one would replace before the denoiser got to them.
-A later tuple that wants a skipped scan uses its nearest neighbour
-within ``tuple_fallback_tolerance`` (``substituted``); every other pose comes from exactly the tuple
-the offline tools use. Bad input (an undecodable message, an empty, all-NaN or oversized
-cloud, a missing coordinate field, an inconsistent point_step, stamps going backwards) gives a
-rate-limited warning naming the problem; the scan is skipped and the node goes on.
+Threads: the subscription only stores the raw message in a queue of at most ``MAX_PENDING`` (2) scans
+(``MAX_PENDING_TRACKING``, 8, while tracking, where a scan is cheap and only the model check is long)
+and wakes a worker; when inference is slower than the input, the oldest unprocessed scan is dropped
+(``skipped``, never decoded): the queue never grows. With ``pipelined`` (default) the worker decodes
+and codes (``Localizer.prepare``) and a second worker places the ready scan (``Localizer.finish``), so
+scan k + 1 is coded while scan k is denoised or registered; while a scan waits for the second worker
+the first takes no new one (back-pressure). A later tuple that wants a skipped scan uses its nearest
+neighbour within ``tuple_fallback_tolerance`` (``substituted``). Bad input gets a rate-limited warning
+naming the problem; the scan is skipped and the node goes on.
 
-Outputs: ``pose`` (reliable, depth 10), optionally every pose also on ``initialpose_topic``;
-service ``relocalize`` (std_srvs/Trigger): the next scan with a tuple is localised with
-``relocalize_samples`` samples and published on ``initialpose_topic`` (the topic amcl and
-other map-based localizers are seeded from); ``/diagnostics`` (diagnostic_msgs/DiagnosticArray)
-every ``diagnostics_period`` s and a status log line every ``log_period`` s: frames in, frames
-out, skips, rejections, latency p50/p95 (message arrival to publish), last confidence.
-Estimates outside the checkpoint's trained area or with low confidence are published with an
-inflated covariance and a warning. TF is not broadcast (tf2 is not on PyPI); see the README.
+Outputs (messages: ``messages``): ``pose`` (reliable, depth 10), ``verified_pose``, ``hypotheses``,
+optionally every pose on ``initialpose_topic``; service ``relocalize`` (std_srvs/Trigger): the next
+scan with a tuple gets a global step with ``relocalize_samples`` samples, published on
+``initialpose_topic`` (amcl's seed topic); ``/diagnostics`` every ``diagnostics_period`` s and a status
+line every ``log_period`` s (frames in and out, skips, rejections, latency p50/p95, confidence).
+Flagged estimates (outside the trained area, low confidence) get an inflated covariance and a warning.
 """
 
 from __future__ import annotations
@@ -75,16 +63,14 @@ from bevdiffloc_core.localizer import (
     INTERNAL_ERROR,
     POSE,
     REJECTED,
-    Localizer,
     Result,
-    load_estimator,
+    load_localizer,
     stamp_ns_of,
-    yaw_quaternion,
 )
-from bevdiffloc_core.mapping.loader import load_verifier
 from bevdiffloc_core.params import LocalizerParams, ParamError, checkpoint_path
 from bevdiffloc_ros.diagnostics import Counters, RateLimiter, buffer_warning, diagnostic_status, flag_warning
 from bevdiffloc_ros.executor import make_executor
+from bevdiffloc_ros.messages import diagnostics_message, hypotheses_message, pose_message
 from bevdiffloc_ros.parameters import changes_of, declare_parameters
 
 __all__ = ["LocalizerNode", "main"]
@@ -122,14 +108,10 @@ class LocalizerNode(Node):
         self.params = declare_parameters(self)
         if estimator is None:
             self.checkpoint_path = str(checkpoint_path(self.params.checkpoint))
-            estimator = load_estimator(self.params)
         else:
             self.checkpoint_path = self.params.checkpoint or "(estimator given in-process)"
-        self.estimator = estimator
-        if self.params.pipelined and callable(getattr(estimator, "share", None)):
-            estimator.share()  # the encoder and the denoiser threads share it: one torch thread each
-        self.verifier = load_verifier(self.params, estimator, f"checkpoint {self.checkpoint_path}")
-        self.localizer = Localizer(estimator, self.params, self.verifier)
+        self.localizer = load_localizer(self.params, estimator)
+        self.estimator, self.verifier = self.localizer.model, self.localizer.verifier
         if self.verifier is None:
             self.get_logger().info("map: none; publishing the model's poses, unverified")
         else:
@@ -166,7 +148,6 @@ class LocalizerNode(Node):
         from std_srvs.srv import Trigger
 
         self._cloud_type = PointCloud2
-        self._pose_type = PoseWithCovarianceStamped
         qos_in = (qos_profile_sensor_data if self.params.qos == "sensor_data"
                   else QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
         self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, self.params.output_topic,
@@ -175,7 +156,6 @@ class LocalizerNode(Node):
             PoseWithCovarianceStamped, self.params.initialpose_topic,
             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
-        self._pose_array_type = PoseArray
         self.hypotheses_pub = self.create_publisher(PoseArray, "hypotheses", QoSProfile(depth=5))
         reliable10 = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.verified_pub = self.create_publisher(PoseWithCovarianceStamped, "verified_pose", reliable10)
@@ -348,42 +328,15 @@ class LocalizerNode(Node):
         self._warn_once(outcome.reason, f"skipped scan at {outcome.stamp_ns} ns on "
                         f"{self.subscription.topic_name}: {outcome.reason}: {outcome.detail}")
 
-    def _pose_message(self, outcome: Result):
-        msg = self._pose_type()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(outcome.stamp_ns, 1_000_000_000)
-        msg.header.frame_id = self.params.map_frame
-        x, y, yaw = (float(v) for v in outcome.pose)
-        msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z = x, y, 0.0
-        o = msg.pose.pose.orientation
-        o.x, o.y, o.z, o.w = yaw_quaternion(yaw)
-        msg.pose.covariance = [float(v) for v in outcome.covariance.reshape(-1)]
-        return msg
-
-    def _hypotheses_message(self, outcome: Result):
-        """PoseArray of the hypotheses the global step registered (base frame, map frame, ranked)."""
-        from geometry_msgs.msg import Pose
-
-        msg = self._pose_array_type()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(outcome.stamp_ns, 1_000_000_000)
-        msg.header.frame_id = self.params.map_frame
-        poses = []
-        for x, y, yaw in outcome.hypotheses:
-            p = Pose()
-            p.position.x, p.position.y = float(x), float(y)
-            p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = yaw_quaternion(float(yaw))
-            poses.append(p)
-        msg.poses = poses
-        return msg
-
     def _publish(self, outcome: Result, arrival: float, request: _Request | None) -> None:
-        msg = self._pose_message(outcome)
+        msg = pose_message(outcome, self.params.map_frame)
         self.pose_pub.publish(msg)
         if self.params.publish_initialpose or request is not None:
             self.initialpose_pub.publish(msg)
         if outcome.verified:
             self.verified_pub.publish(msg)
         if outcome.hypotheses is not None:
-            self.hypotheses_pub.publish(self._hypotheses_message(outcome))
+            self.hypotheses_pub.publish(hypotheses_message(outcome, self.params.map_frame))
         self.counters.published(time.monotonic() - arrival, outcome.estimate.confidence, bool(outcome.flags),
                                 not outcome.exact_tuple, outcome)
         if request is not None:
@@ -431,17 +384,11 @@ class LocalizerNode(Node):
         self.get_logger().info(self.status_line())
 
     def _publish_diagnostics(self) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-
-        topic = self.subscription.topic_name
-        level, message, values = diagnostic_status(self.counters, self.last_outcome, topic)
-        status = DiagnosticStatus(name=f"{self.get_name()}: BEVDiffLoc localizer",
-                                  hardware_id=self.params.device, message=message)
-        status.level = DiagnosticStatus.OK if level == "ok" else DiagnosticStatus.WARN
-        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.diag_pub.publish(msg)
+        level, message, values = diagnostic_status(self.counters, self.last_outcome,
+                                                   self.subscription.topic_name)
+        name = f"{self.get_name()}: BEVDiffLoc localizer"
+        self.diag_pub.publish(diagnostics_message(name, self.params.device, level, message, values,
+                                                  self.get_clock().now().to_msg()))
 
     def destroy_node(self) -> None:
         """Stop the worker threads, then destroy the node."""

@@ -8,12 +8,12 @@ every step checkable exactly and fast; the node and batch tests run the same obj
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 from clouds import DT, PROBLEM, T0, bad_clouds, cloud
+from fakes import FakeModel
 
 from bevdiffloc_core.bags import Frame
 from bevdiffloc_core.estimator import PoseEstimate
@@ -70,10 +70,8 @@ def test_sensor_to_base_pose_and_first_order_covariance():
     np.testing.assert_allclose(cov_b, J @ cov @ J.T, atol=1e-6)
 
 
-class FakeEstimator:
+class FakeEstimator(FakeModel):
     """Encodes a scan to its mean point; 'localises' to the newest feature's mean (x, y), yaw 0.1."""
-
-    config = SimpleNamespace(tuple_size=3)
 
     def __init__(self, confidence=1.0, bounds=(-100.0, -100.0, 100.0, 100.0), nan=False):
         self.encoded = 0
@@ -81,19 +79,21 @@ class FakeEstimator:
         self.confidence, self.nan = confidence, nan
         self.map_info = {"bounds": list(bounds)}
 
-    def encode(self, pts):
-        self.encoded += 1
-        return torch.as_tensor(pts.mean(0), dtype=torch.float32)
+    def features(self, clouds):
+        self.encoded += len(clouds)
+        return torch.stack([torch.as_tensor(p.mean(0), dtype=torch.float32) for p in clouds])
+
+    def poses(self, features, num_samples, steps, seed):
+        return [self.localize(f, num_samples, steps, seed) for f in features]
 
     def localize(self, features, num_samples=8, steps=10, seed=None):
         self.calls.append((tuple(features.shape), num_samples, steps, seed))
         x, y = (float(v) for v in features[-1, :2])
         if self.nan:
             x = math.nan
-        b = self.map_info["bounds"]
         return PoseEstimate(x=x, y=y, yaw=0.1, covariance=np.diag([0.04, 0.09, 0.01]),
                             confidence=self.confidence, samples=np.zeros((num_samples, 3)),
-                            in_bounds=bool(b[0] <= x <= b[2] and b[1] <= y <= b[3]))
+                            in_bounds=self.in_bounds(x, y))
 
 
 def test_localizer_buffers_until_tuple_then_poses_each_scan_encoded_once():
@@ -122,7 +122,7 @@ def test_localizer_rejects_each_bad_cloud_without_touching_the_buffer():
         assert out.detail
     few = make_pointcloud2(np.ones((10, 3), np.float32), stamp_ns=T0 + 3 * DT)
     assert process(proc, few).reason == "too_few_points"
-    assert fake.encoded == 3 and len(proc.buffer) == 3
+    assert fake.encoded == 3 and len(proc.tuples.buffer) == 3
     assert process(proc, cloud(3, T0 + 3 * DT)).kind == BUFFERING
     assert process(proc, cloud(4, T0 + 4 * DT)).kind == POSE
 
@@ -241,17 +241,12 @@ def test_yaw_quaternion_is_a_unit_rotation_about_z():
 
 
 def test_model_covariance_parameters_reach_the_estimator_and_are_validated():
-    calls = []
-
-    class Recording(FakeEstimator):
-        def set_covariance(self, *values):
-            calls.append(values)
-
-    loc = Localizer(Recording(), LocalizerParams(model_covariance_scale=[50.0, 20.0],
-                                                 model_covariance_floor=[1.8, 0.01]))
-    assert calls[-1] == (50.0, 20.0, 1.8, 0.01)
+    model = FakeEstimator()
+    loc = Localizer(model, LocalizerParams(model_covariance_scale=[50.0, 20.0],
+                                           model_covariance_floor=[1.8, 0.01]))
+    assert model.covariance_model == (50.0, 20.0, 1.8, 0.01)
     loc.set_params(LocalizerParams(model_covariance_floor=[2.5, 0.02]))
-    assert calls[-1] == (*LocalizerParams().model_covariance_scale, 2.5, 0.02)  # the default scale
+    assert model.covariance_model == (*LocalizerParams().model_covariance_scale, 2.5, 0.02)  # the default
     for bad in ([1.0], [1.0, 0.0], [float("inf"), 1.0]):
         with pytest.raises(ValueError, match="model_covariance_floor"):
             LocalizerParams(model_covariance_floor=bad).validate()

@@ -15,6 +15,7 @@ from bevdiffloc_core.checkpoint import CheckpointError, save_checkpoint
 from bevdiffloc_core.estimator import Estimator, PoseEstimate, cluster_pose
 from bevdiffloc_core.geometry import angle_diff
 from bevdiffloc_core.model import BEVDiffLoc, ModelConfig, PoseCodec
+from bevdiffloc_core.params import LocalizerParams
 
 torch.set_num_threads(1)
 
@@ -112,7 +113,8 @@ def test_covariance_is_positive_definite_and_finite(est):
     assert np.all(np.linalg.eigvalsh(e.covariance) > 0)
     spread = np.array([[0.0, 0.0, 3.1], [1.0, 0.0, -3.1], [0.0, 1.0, 3.1], [1.0, 1.0, -3.1]]) + [100, 50, 0]
     e = est._estimate(spread)
-    np.testing.assert_allclose(e.covariance[0, 0], 0.25 + 0.05 ** 2)
+    (sxy, _), (fxy, _) = LocalizerParams().model_covariance_scale, LocalizerParams().model_covariance_floor
+    np.testing.assert_allclose(e.covariance[0, 0], 0.25 * sxy + fxy ** 2)  # the node's covariance model
     assert e.covariance[2, 2] < 0.01  # yaw deviations on the circle, not 6.2 rad
     with pytest.raises(ValueError, match="non-finite"):
         est._estimate(np.full((4, 3), np.nan))
@@ -120,7 +122,7 @@ def test_covariance_is_positive_definite_and_finite(est):
 
 def test_encode_shapes_and_batch_equals_single(est):
     scans = [scan(0), scan(1), scan(2)]
-    single = torch.stack([est.encode(p) for p in scans])
+    single = torch.stack([est.encode_batch([p])[0] for p in scans])
     batch = est.encode_batch(scans)
     assert single.shape == (3, 16) and single.dtype == torch.float32
     torch.testing.assert_close(batch, single, atol=1e-5, rtol=0)
@@ -165,7 +167,7 @@ def test_in_bounds_uses_map_info(est):
 
 def test_bfloat16_path_matches_float32_features(est):
     bf = Estimator(est.model, est.meta, precision="bfloat16")
-    f32, f16 = est.encode(scan(0)), bf.encode(scan(0))
+    f32, f16 = est.encode_batch([scan(0)])[0], bf.encode(scan(0))
     assert f16.dtype == torch.float32
     assert torch.nn.functional.cosine_similarity(f32, f16, dim=0) > 0.99
     with pytest.raises(ValueError, match="precision"):
@@ -291,14 +293,14 @@ def test_a_shared_estimator_gives_two_threads_the_results_of_one(est):
     import threading
 
     clouds = [scan(40 + i) for i in range(6)]
-    feats = [est.encode(c) for c in clouds]
+    feats = [est.encode_batch([c])[0] for c in clouds]
     ref = [est.localize(torch.stack(feats[i:i + 3]), num_samples=4, steps=3, seed=0).pose for i in range(4)]
     est.share()
     assert torch.get_num_threads() == 1 and est.stage_threads("cnn", 64) is None
     got_feats, got_poses = [], []
 
     def encoder():
-        got_feats.extend(est.encode(c) for c in clouds)
+        got_feats.extend(est.encode_batch([c])[0] for c in clouds)
 
     def sampler():
         got_poses.extend(est.localize(torch.stack(feats[i:i + 3]), num_samples=4, steps=3, seed=0).pose

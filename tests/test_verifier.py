@@ -122,7 +122,7 @@ def test_global_mode_on_every_5th_tuple(shipped, frames):
     rows = []
     for k, f in enumerate(frames):
         if k % 5:  # into the tuple buffer only
-            loc.add(f, shipped[0].encode(f.points))
+            loc.add(f, shipped[0].code(f.points))
             continue
         out = loc.prepare(f)  # in global mode prepare() runs the model too
         if out.kind == READY:
@@ -160,9 +160,9 @@ def test_a_wrong_track_one_lane_off_is_caught(shipped, frames):
     for f in frames[:20]:
         r = loc.feed(f)
     assert r.verified and r.mode == "tracking"
-    T = loc.tracker.T.copy()
+    T = loc.map.tracker.T.copy()
     T[:3, 3] += 3.5 * (T[:3, :3] @ [0.0, 1.0, 0.0])  # one lane to the left
-    loc.tracker.T = T
+    loc.map.tracker.T = T
     rows = [loc.feed(f) for f in frames[20:40]]
     caught = next(k for k, r in enumerate(rows) if r.ok and r.verified and _err(r)[0] < 0.3)
     assert caught <= 11, f"the wrong track survived {caught} scans"  # model check period 1 s = 10 scans
@@ -195,13 +195,13 @@ def test_turned_neighbours_find_a_heading_no_training_view_had(shipped, frames):
     neighbours of the scan's turned images, their yaw turned back, hold its pose. The database's
     augmented entries are exact turns of the training frames, so the plain neighbours may find it too;
     the turned ones must do at least as well."""
+    from bevdiffloc_core.estimator import FrameCode
     from bevdiffloc_core.geometry import angle_diff, pose2d_of
     from bevdiffloc_core.localizer import Localizer
-    from bevdiffloc_core.mapping.verifier import VerifierConfig
     from bevdiffloc_core.params import LocalizerParams
 
     est, ver = shipped
-    loc = Localizer(est, LocalizerParams(threads=1), ver)
+    Localizer(est, LocalizerParams(threads=1), ver)  # keeps the map's 24 entries per turn in each code
 
     def near(poses, truth) -> bool:
         return any(np.hypot(*(p[:2] - truth[:2])) < 4.0 and abs(angle_diff(p[2], truth[2])) < math.radians(10)
@@ -213,9 +213,9 @@ def test_turned_neighbours_find_a_heading_no_training_view_had(shipped, frames):
         pts = frame.points @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float32).T
         truth = pose2d_of(np.asarray(frame.pose))
         truth[2] += math.pi / 2  # the sensor turned left by 90 degrees sees the world turned right
-        feature = est.encode(pts)
-        plain = loc._neighbours(feature, pts, VerifierConfig(neighbours=24, turn_neighbours=0))
-        turned = loc._neighbours(feature, pts, VerifierConfig(neighbours=24, turn_neighbours=24))
+        bare = FrameCode(est.encode_batch([pts])[0])  # a feature alone: queried and turned here
+        plain = est.hypotheses(bare, pts, 24, 0)
+        turned = est.hypotheses(bare, pts, 24, 24)
         assert len(plain) == 24 and len(turned) == 96
         np.testing.assert_array_equal(turned[:24], plain)  # the plain neighbours come first
         # the scan's frame code (one query of its 4 turns, 24 kept per turn for the verifier) gives
@@ -230,8 +230,7 @@ def test_turned_neighbours_find_a_heading_no_training_view_had(shipped, frames):
 
         est.database.query = counted
         try:
-            cfg = VerifierConfig(neighbours=24, turn_neighbours=24)
-            again = loc._neighbours(code.feature, pts, cfg, code)
+            again = est.hypotheses(code, pts, 24, 24)
         finally:
             est.database.query = query
         assert queries == []

@@ -61,6 +61,7 @@ def encode_scans(model, bags, every: int, turns: int = 4):
     """Every ``every``-th scan with ground truth of each bag at its exact 90° turns -> (features
     (F, turns, D), ground truth (F, 3), (bag index, frame index) (F, 2))."""
     from bevdiffloc_core.bags import BagReader
+    from bevdiffloc_core.bev import turned_images
     from bevdiffloc_core.geometry import pose2d_of
     from bevdiffloc_core.train.staged.features import encode_views
 
@@ -72,7 +73,7 @@ def encode_scans(model, bags, every: int, turns: int = 4):
                 if k % every or frame.pose is None or len(frame.points) == 0:
                     continue
                 img = bev.image(frame.points[:, :3])
-                imgs.extend(np.rot90(img, t).copy() for t in range(turns))
+                imgs.extend(turned_images(img[None], range(turns))[0])
                 gts.append(pose2d_of(np.asarray(frame.pose)))
                 idx.append((b, k))
     stack = np.stack(imgs)

@@ -3,7 +3,9 @@ DDIM steps x samples, accuracy and time per scan.
 
 Every scan with ground truth is coded once (``Estimator.code_batch``: F_P and the scan's nearest
 feature-database entries over its exact 90° turns, as the node does); tuples are frames (i - 2s,
-i - s, i) by index (``--spacing``, 2 = the node's 0.2 s at 10 Hz). Then, on the same codes:
+i - s, i) by index (``--spacing``, 2 = the node's 0.2 s at 10 Hz). Every pose is the node's: a
+``Localizer`` with ``map: none`` and the node's parameters but ``model_pose``, ``steps`` and
+``num_samples``, fed the same codes. Then:
 
 * **lookup**: the consensus of each scan's 8 nearest entries (``model_pose: lookup``);
 * **denoiser, steps x samples**: the guided diffusion model on the tuples (``model_pose: denoiser``);
@@ -37,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from bevdiffloc_core.train.dataset import tuple_offsets
 
 __all__ = ["main", "code_drive", "tuples_of", "fit_covariance", "coverage", "GRID_STEPS", "GRID_SAMPLES"]
 
@@ -98,20 +102,20 @@ def fit_covariance(spread: np.ndarray, err: np.ndarray) -> tuple[float, float, f
 
 
 def code_drive(est, bag, batch: int = 16):
-    """Every scan with ground truth of a bag -> (frame codes, ground truth (F, 3), frame indices (F,),
-    seconds spent coding)."""
+    """Every scan with ground truth of a bag -> (its frames, their codes, ground truth (F, 3), frame
+    indices (F,), seconds spent coding). Each scan is coded once; every pose below reuses the codes."""
     from bevdiffloc_core.bags import BagReader
     from bevdiffloc_core.geometry import pose2d_of
 
-    codes, gts, idx, pts = [], [], [], []
+    frames, codes, gts, pts = [], [], [], []
     t = 0.0
     with BagReader(bag) as reader:
-        for k, frame in enumerate(reader):
+        for frame in reader:
             if frame.pose is None or len(frame.points) == 0:
                 continue
+            frames.append(frame)
             pts.append(np.asarray(frame.points, np.float32))
             gts.append(pose2d_of(np.asarray(frame.pose)))
-            idx.append(k)
             if len(pts) == batch:
                 t0 = time.perf_counter()
                 codes.extend(est.code_batch(pts))
@@ -121,7 +125,41 @@ def code_drive(est, bag, batch: int = 16):
         t0 = time.perf_counter()
         codes.extend(est.code_batch(pts))
         t += time.perf_counter() - t0
-    return codes, np.array(gts), np.array(idx), t
+    return frames, codes, np.array(gts), np.array([f.index for f in frames]), t
+
+
+def node_poses(est, drives, params, batch: int) -> tuple[list, float]:
+    """The node's model-alone answers (``Localizer`` with ``params``, ``map: none``) of the wanted scans
+    of each drive (frames, codes, wanted frame indices), in the order wanted, from the codes found once:
+    each drive's scans enter a fresh Localizer's tuple buffer, the wanted tuples are estimated in
+    batches and completed as the node completes them. Returns (Results, seconds a scan)."""
+    from bevdiffloc_core.localizer import Localizer
+    from bevdiffloc_core.result import Pending
+
+    results, secs, n = [], 0.0, 0
+    for frames, codes, wanted in drives:
+        loc = Localizer(est, params)
+        keep, chunk, got = set(int(i) for i in wanted), [], {}
+
+        def flush(loc=loc, chunk=chunk, got=got):
+            nonlocal secs
+            t0 = time.perf_counter()
+            for w, e in zip(chunk, loc.estimates(chunk), strict=True):
+                got[w.index] = loc.complete(w, e)
+            secs += time.perf_counter() - t0
+            chunk.clear()
+
+        for frame, code in zip(frames, codes, strict=True):
+            work = loc.add(frame, code)
+            if isinstance(work, Pending) and work.index in keep:
+                chunk.append(work)
+                if len(chunk) == batch:
+                    flush()
+        if chunk:
+            flush()
+        results += [got[int(i)] for i in wanted]
+        n += len(wanted)
+    return results, secs / max(1, n)
 
 
 def tuples_of(idx: np.ndarray, spacing: int, size: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -130,7 +168,7 @@ def tuples_of(idx: np.ndarray, spacing: int, size: int = 3) -> tuple[np.ndarray,
     where = {int(f): r for r, f in enumerate(idx)}
     rows = []
     for f in idx:
-        want = [int(f) - k * spacing for k in range(size - 1, -1, -1)]
+        want = [int(f) - int(k) for k in tuple_offsets(spacing, size)]
         if all(w in where for w in want):
             rows.append([where[w] for w in want])
     rows = np.array(rows, np.int64).reshape(-1, size)
@@ -165,15 +203,15 @@ def main(argv=None) -> int:
                    metavar=("SCALE_XY", "SCALE_YAW", "FLOOR_XY", "FLOOR_YAW"),
                    help="score these covariance settings (default: the node's)")
     args = p.parse_args(argv)
+    from dataclasses import replace
+
     from bevdiffloc_core.estimator import LOOKUP_K, Estimator
-    from bevdiffloc_core.params import checkpoint_path
+    from bevdiffloc_core.params import LocalizerParams, checkpoint_path
 
     torch.set_num_threads(1)
     est = Estimator.from_checkpoint(checkpoint_path(args.checkpoint), threads=1, thread_policy="fixed",
                                     query_turns=args.query_turns)
-    calib = args.fit or args.covariance is not None
-    if calib:
-        est.set_covariance(1.0, 1.0, 1e-9, 1e-9)  # every estimate's covariance = its raw spread
+    calib = args.fit or args.covariance is not None  # then every covariance is the raw spread
     if est.database is None:
         print(f"model_alone: {checkpoint_path(args.checkpoint)} has no feature database", file=sys.stderr)
         return 2
@@ -182,15 +220,16 @@ def main(argv=None) -> int:
         from tools.direction_split import protocol_flags
 
         flags = protocol_flags(args.benchmark)
-    codes, gts, opp, tups, newest, t_code = [], [], [], [], [], 0.0
+    codes, gts, opp, tups, newest, drives, t_code = [], [], [], [], [], [], 0.0
     for bag in args.bags:
-        c, g, idx, t = code_drive(est, bag)
-        rows, last = tuples_of(idx, args.spacing, est.config.tuple_size)
+        frames, c, g, idx, t = code_drive(est, bag)
+        rows, last = tuples_of(idx, args.spacing, est.tuple_size)
         rows, last = rows[::args.every], last[::args.every]
         base = len(codes)
         codes += c
         tups.append(rows + base)
         newest.append(last + base)
+        drives.append((frames, c, idx[last]))
         gts.append(g)
         opp.append(flags[bag.name][idx] if flags is not None else np.zeros(len(idx), bool))
         t_code += t
@@ -205,12 +244,21 @@ def main(argv=None) -> int:
     head = ("| model pose | SR (2 m / 5°) | SR same / opposite | median e_t | within 5 m | within 10° | "
             "ms a scan (+ coding) |")
     print(head + "\n|---|" + "---:|" * (head.count("|") - 2))
-    t0 = time.perf_counter()
-    look_est = [est.lookup(codes[i]) for i in newest]
-    ms = 1000 * (time.perf_counter() - t0) / n
-    look = np.array([e.pose for e in look_est])
+    cov = {} if not calib else {"model_covariance_scale": [1.0, 1.0], "model_covariance_floor": [1e-9, 1e-9]}
+    base_params = LocalizerParams(map="none", seed=0, tuple_spacing_frames=args.spacing,
+                                  query_turns=args.query_turns, **cov)
+
+    def run(**changes):
+        """The node's answers with these parameters: (poses (n, 3), estimates, ms a scan)."""
+        res, sec = node_poses(est, drives, replace(base_params, **changes), args.batch)
+        if not all(r.ok for r in res):
+            bad = next(r for r in res if not r.ok)
+            raise SystemExit(f"model_alone: scan {bad.index} got no pose: {bad.reason}: {bad.detail}")
+        return np.array([r.pose for r in res]), [r.estimate for r in res], 1000 * sec
+
+    look, look_est, ms = run(model_pose="lookup")
     spreads = {"lookup": (np.array([e.covariance for e in look_est]), look)}
-    print(f"| lookup (consensus of 8) | {_scores(look, gt_t, opp_t)} | {ms:.1f} |", flush=True)
+    print(f"| lookup (consensus of {LOOKUP_K}) | {_scores(look, gt_t, opp_t)} | {ms:.1f} |", flush=True)
     top1 = np.array([codes[i].poses[0] for i in newest])
     print(f"| lookup, top-1 entry | {_scores(top1, gt_t, opp_t)} | - |", flush=True)
     grid = [(s, m) for s in GRID_STEPS for m in GRID_SAMPLES] if args.grid else [(10, 8)]
@@ -218,25 +266,14 @@ def main(argv=None) -> int:
         grid.insert(0, (2, 8))
     samples_right = None
     for steps, samples in grid:
-        ests = []
-        t0 = time.perf_counter()
-        for a in range(0, n, args.batch):
-            chunk = tups[a:a + args.batch]
-            feats = torch.stack([torch.stack([codes[i].feature for i in t]) for t in chunk])
-            guide = est.guide_of([[codes[i] for i in t] for t in chunk])
-            ests += est.localize_batch(feats, num_samples=samples, steps=steps, seed=0, neighbours=guide)
-        ms = 1000 * (time.perf_counter() - t0) / n
-        poses = np.array([e.pose for e in ests])
+        poses, ests, ms = run(model_pose="denoiser", steps=steps, num_samples=samples)
         print(f"| denoiser, {steps} steps x {samples} samples | {_scores(poses, gt_t, opp_t)} | {ms:.1f} |",
               flush=True)
         if (steps, samples) == (10, 8):
             samples_right = [e.samples for e in ests]
         if (steps, samples) == (2, 8):
             spreads["denoiser"] = (np.array([e.covariance for e in ests]), poses)
-            t0 = time.perf_counter()
-            fused = [est.fuse(e, codes[i]) for e, i in zip(ests, newest, strict=True)]
-            ms += 1000 * (time.perf_counter() - t0) / n
-            poses = np.array([e.pose for e in fused])
+            poses, fused, ms = run(model_pose="fused", steps=steps, num_samples=samples)
             print(f"| fused: denoiser {steps} x {samples} + {LOOKUP_K} nearest entries (default) | "
                   f"{_scores(poses, gt_t, opp_t)} | {ms:.1f} |", flush=True)
             spreads["fused"] = (np.array([e.covariance for e in fused]), poses)

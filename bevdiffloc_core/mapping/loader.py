@@ -13,15 +13,15 @@ from pathlib import Path
 
 from bevdiffloc_core.mapping.matcher import MapMatcher
 from bevdiffloc_core.mapping.pointmap import PointMap, map_path_for
-from bevdiffloc_core.mapping.verifier import MapVerifier, VerifierConfig
+from bevdiffloc_core.mapping.verifier import (
+    UNCALIBRATED_COVARIANCE_SCALE,
+    UNCALIBRATED_VERIFY_RATIO,
+    MapVerifier,
+    VerifierConfig,
+)
 from bevdiffloc_core.params import LocalizerParams, checkpoint_path
 
 __all__ = ["map_file", "load_verifier", "verifier_config", "calibrated"]
-
-
-#: what a map without calibration is verified with (fitted on the simulated town's validation drives)
-UNCALIBRATED_VERIFY_RATIO = 0.9
-UNCALIBRATED_COVARIANCE_SCALE = (30.0, 3.3)
 
 
 def calibrated(params: LocalizerParams, point_map: PointMap | None) -> tuple[float, list[float]]:

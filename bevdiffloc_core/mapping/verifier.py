@@ -48,6 +48,12 @@ import numpy as np
 
 from bevdiffloc_core.geometry import pose2d_of, wrap_angle
 from bevdiffloc_core.mapping.matcher import MapMatcher, Registration, Scan
+from bevdiffloc_core.params import default_of
+
+#: what a map without calibration (``build_map --calibrate``) is verified with: fitted on the simulated
+#: town's validation drives
+UNCALIBRATED_VERIFY_RATIO = 0.9
+UNCALIBRATED_COVARIANCE_SCALE = (30.0, 3.3)
 
 __all__ = ["VerifierConfig", "Verdict", "MapVerifier", "Tracker", "hypotheses_of", "SOURCES"]
 
@@ -57,13 +63,14 @@ SOURCES = ("model", "lateral", "cluster", "neighbour", "track")
 
 @dataclass(frozen=True)
 class VerifierConfig:
-    """Decision settings of the verifier (ratios in [0, 1], metres, radians); see the module docstring."""
+    """Decision settings of the verifier (ratios in [0, 1], metres, radians); see the module docstring.
+    The ones that are node parameters default to the parameters' defaults (``params.PARAMS``)."""
 
-    accept_ratio: float = 0.9
-    early_accept_ratio: float = 0.95
-    max_hypotheses: int = 8
-    neighbours: int = 24
-    turn_neighbours: int = 24
+    accept_ratio: float = UNCALIBRATED_VERIFY_RATIO
+    early_accept_ratio: float = default_of("early_accept_ratio")
+    max_hypotheses: int = default_of("max_hypotheses")
+    neighbours: int = default_of("neighbour_hypotheses")
+    turn_neighbours: int = default_of("turn_hypotheses")
     lateral_offsets: tuple[float, ...] = (3.0, -3.0, 6.0, -6.0)
     dedup_distance: float = 2.0
     dedup_yaw: float = math.radians(10.0)
@@ -71,10 +78,10 @@ class VerifierConfig:
     check_hypotheses: int = 2
     score_points: int = 256
     min_score: float = 0.3
-    cov_scale_xy: float = 30.0
-    cov_scale_yaw: float = 3.3
-    cov_floor_xy: float = 0.05
-    cov_floor_yaw: float = 0.0017
+    cov_scale_xy: float = UNCALIBRATED_COVARIANCE_SCALE[0]
+    cov_scale_yaw: float = UNCALIBRATED_COVARIANCE_SCALE[1]
+    cov_floor_xy: float = default_of("registration_covariance_floor")[0]
+    cov_floor_yaw: float = default_of("registration_covariance_floor")[1]
     track_search: int = 2
     track_search_deg: tuple[float, ...] = (5.0, -5.0, 10.0, -10.0, 15.0, -15.0, 20.0, -20.0, 25.0, -25.0,
                                            30.0, -30.0)

@@ -129,10 +129,16 @@ class BEVDiffLoc(nn.Module):
             raise ValueError(f"encode expects BEV images (B, 1, {size}, {size}) for preset "
                              f"{self.config.name!r}, got {tuple(images.shape)}")
 
-    def encode(self, images: torch.Tensor) -> torch.Tensor:
-        """BEV images (B, 1, H, W) in [0, 1] -> F_P (B, D)."""
+    def encode(self, images: torch.Tensor, before=None) -> torch.Tensor:
+        """BEV images (B, 1, H, W) in [0, 1] -> F_P (B, D). ``before(stage)``, when given, is called
+        before each stage ("cnn", then "vit"): the estimator sets its threads there."""
         self.check_images(images)
-        return self.vit(self.mfa(images))
+        if before is not None:
+            before("cnn")
+        m = self.mfa(images)
+        if before is not None:
+            before("vit")
+        return self.vit(m)
 
     # ---- guidance ------------------------------------------------------------------------------
     @property

@@ -240,6 +240,13 @@ def load_sequences(
     return [SequenceCache.build(b, bev, cache_dir, progress=progress) for b in bags]
 
 
+def tuple_offsets(spacing: int, size: int = 3) -> np.ndarray:
+    """How far back (frames) each member of a past-only tuple lies from its newest frame, oldest first:
+    ((size-1) s, ..., s, 0). Tuple of frame i = i - tuple_offsets(s, size) (the one tuple rule of
+    training, the bank and the tools; the node's stamp rule is ``tuples.TupleBuffer``)."""
+    return int(spacing) * np.arange(int(size) - 1, -1, -1)
+
+
 def tuple_indices(valid: np.ndarray, spacing: int = 2, size: int = 3) -> np.ndarray:
     """Newest-frame indices i whose past-only tuple (i - (size-1) s, ..., i - s, i) is all valid."""
     valid = np.asarray(valid, dtype=bool)
@@ -353,7 +360,7 @@ class TupleDataset(Dataset):
     def frames_of(self, k: int) -> np.ndarray:
         """Frame indices (T,) of item k, oldest -> newest."""
         i = int(self.items[k, 1])
-        return i - self.spacing * np.arange(self.size - 1, -1, -1)
+        return i - tuple_offsets(self.spacing, self.size)
 
     def __getitem__(self, k: int) -> dict:
         seq = self.sequences[int(self.items[k, 0])]

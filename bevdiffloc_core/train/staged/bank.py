@@ -44,7 +44,7 @@ from ...geometry import pose2d_of
 from ...sim.lidar import HDL32E_ELEVATIONS_DEG
 from ..augment import rot_z, stitch_map, window_indices
 from ..config import strict_from_dict
-from ..dataset import SequenceCache, tuple_indices
+from ..dataset import SequenceCache, tuple_indices, tuple_offsets
 
 __all__ = ["BankConfig", "ViewBank", "SparseImages", "visible_mask", "render_view", "build_bank",
            "tuple_poses", "BANK_VERSION", "VALUE_SCALE", "TUPLE"]
@@ -275,7 +275,7 @@ def _sequence_part(q: int, seq: SequenceCache, bev: BEVConfig, cfg: BankConfig, 
         world = stitch_map([seq.points(j) for j in win], [seq.poses[j] for j in win], cfg.map_leaf)
         for t in range(cfg.tuples_per_anchor):
             reverse = bool(t % 2) if (fwd_ok[i] and rev_ok[i]) else bool(rev_ok[i])
-            back = spacing * np.arange(TUPLE - 1, -1, -1)
+            back = tuple_offsets(spacing, TUPLE)
             frames = (i + back) if reverse else (i - back)
             P = tuple_poses(seq.poses, frames, reverse, rng.uniform(cfg.lateral_min, cfg.lateral_max),
                             rng.uniform(-cfg.longitudinal, cfg.longitudinal),

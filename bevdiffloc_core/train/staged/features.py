@@ -57,17 +57,16 @@ def encode_augmented(model: BEVDiffLoc, dense, poses: np.ndarray, copies: int, m
     labels moved to match (``imageaug.augment_batch``, no pixel dropout). Copy c of view i is row
     c N + i. -> (features (N copies, D), labels (N copies, 3), source view (N copies,)).
     Deterministic: batch j is drawn from (seed, j)."""
-    net = model.inference_copy("float32")
     n = len(poses)
     src = np.tile(np.arange(n), copies)
-    out = torch.empty((len(src), model.config.feature_dim), dtype=torch.float32)
     labels = np.empty((len(src), 3))
     res = model.config.bev.resolution
-    for j, a in enumerate(tqdm(range(0, len(src), batch), desc="encode augmented", unit="batch",
-                               disable=not progress, leave=False)):
-        rows = np.arange(a, min(len(src), a + batch))
-        rng = np.random.default_rng(np.random.SeedSequence([seed, j, 17]))
+
+    def images(rows: np.ndarray) -> np.ndarray:  # encode_views asks for batch j as rows j batch ...
+        rng = np.random.default_rng(np.random.SeedSequence([seed, int(rows[0]) // batch, 17]))
         imgs, labels[rows] = augment_batch(np.asarray(dense(src[rows]), np.float32), poses[src[rows]], rng,
                                            res, max_shift, drop=0.0, rotate=True)
-        out[rows] = net.encode(torch.from_numpy(imgs).unsqueeze(1)).float()
+        return imgs
+
+    out = encode_views(model, images, len(src), batch=batch, progress=progress, desc="encode augmented")
     return out, labels, src
