@@ -126,7 +126,10 @@ def test_hits_cut_into_sweeps_at_the_azimuth_wrap(tmp_path, capsys):
     )
     out = tmp_path / "bag"
     assert convert_nclt.main([str(root), str(out)]) == 0
-    assert "wrote 2 scans (hits, frame body)" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "wrote 2 scans (hits, frame body)" in captured.out and "2scan" in captured.err  # progress bar
+    assert convert_nclt.main([str(root), str(tmp_path / "quiet"), "--no-progress"]) == 0
+    assert capsys.readouterr().err == ""
     with BagReader(out) as r:
         frames = list(r)
         assert r.map_info["dataset"] == "nclt" and r.map_info["map_origin"] == [0.0, 0.0, 0.0]

@@ -175,7 +175,11 @@ def test_cli_png_scans_drops_and_metadata(tmp_path, capsys):
     for name in ("ins", "velodyne_left"):
         argv += ["--extrinsic", name, *ZERO]
     assert convert_oxford.main(argv) == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
+    assert "0/4" in captured.err  # the progress bar, by default
+    assert convert_oxford.main([argv[0], str(tmp_path / "quiet"), *argv[2:], "--no-progress"]) == 0
+    assert capsys.readouterr().err == ""
     assert (
         "wrote 2 scans" in printed
         and "dropped 2" in printed

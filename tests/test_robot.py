@@ -142,7 +142,10 @@ def test_tum_file_with_extrinsic_from_a_ros1_bag(tmp_path, capsys):
         "--degrees",
     ]
     assert robot_to_bag.main(argv) == 0
-    assert "wrote 3 scans from /velodyne_points" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "wrote 3 scans from /velodyne_points" in printed.out and "3/3" in printed.err  # progress bar
+    assert robot_to_bag.main([argv[0], str(tmp_path / "quiet"), *argv[2:], "--no-progress"]) == 0
+    assert capsys.readouterr().err == ""
     with BagReader(out) as r:
         frames = list(r)
         assert r.map_info["dataset"] == "robot" and r.map_info["pose_source"] == "tum"

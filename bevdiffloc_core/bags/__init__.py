@@ -12,42 +12,11 @@ Modules: ``layout`` (names, metadata, :class:`Frame`, :class:`BagError`), ``traj
 (:class:`BagWriter`); every public name is importable from ``bevdiffloc_core.bags``.
 """
 
-from .layout import (
-    DEFAULT_POINTS_TOPIC,
-    DEFAULT_POSE_TOPIC,
-    METADATA_PREFIX,
-    ODOMETRY,
-    POINTCLOUD2,
-    POSE_COV_STAMPED,
-    POSE_STAMPED,
-    POSE_TYPES,
-    TYPESTORE,
-    BagError,
-    Frame,
-    decode_metadata_value,
-    encode_metadata,
-)
-from .reader import BagReader, list_topics, open_reader
-from .trajectory import Trajectory
-from .writer import BagWriter
+# each module's __all__ is the one list of its public names; the package re-exports them all
+from . import layout, reader, trajectory, writer
+from .layout import *  # noqa: F403
+from .reader import *  # noqa: F403
+from .trajectory import *  # noqa: F403
+from .writer import *  # noqa: F403
 
-__all__ = [
-    "BagError",
-    "BagReader",
-    "BagWriter",
-    "Frame",
-    "POINTCLOUD2",
-    "POSE_STAMPED",
-    "ODOMETRY",
-    "POSE_COV_STAMPED",
-    "POSE_TYPES",
-    "METADATA_PREFIX",
-    "DEFAULT_POINTS_TOPIC",
-    "DEFAULT_POSE_TOPIC",
-    "TYPESTORE",
-    "decode_metadata_value",
-    "encode_metadata",
-    "list_topics",
-    "open_reader",
-    "Trajectory",
-]
+__all__ = [*layout.__all__, *reader.__all__, *trajectory.__all__, *writer.__all__]

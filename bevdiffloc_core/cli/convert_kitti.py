@@ -20,8 +20,7 @@ import argparse
 import sys
 from decimal import Decimal, InvalidOperation
 
-from bevdiffloc_core.bags import BagError
-from bevdiffloc_core.datasets import DatasetError, write_bag
+from bevdiffloc_core.cli._convert import add_bag_options, convert, converter_parser
 from bevdiffloc_core.datasets.kitti import DEFAULT_T0, KITTISequence
 
 
@@ -36,14 +35,8 @@ def _seconds(text: str) -> Decimal:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="convert_kitti",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__.split("\n\n", 1)[1],
-    )
-    p.add_argument("sequence", help="sequence folder DATASET/sequences/NN (velodyne/, times.txt, calib.txt)")
-    p.add_argument("output", help="output bag folder (must not exist unless --overwrite)")
+    p = converter_parser("convert_kitti", __doc__, "sequence",
+                         "sequence folder DATASET/sequences/NN (velodyne/, times.txt, calib.txt)")
     p.add_argument(
         "--poses",
         metavar="FILE",
@@ -61,30 +54,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="stamp of times.txt's 0 s, seconds since the epoch (default %(default)s = "
         "2011-10-03 13:00 UTC, the recording day of sequence 00)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
-    return p
+    return add_bag_options(p)
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
+
+    def open_sequence() -> KITTISequence:
         seq = KITTISequence(args.sequence, poses=args.poses, calib=args.calib, t0=args.t0)
         if not seq.has_poses:
             print(
                 f"note: sequence {seq.name} has no poses file ({seq.default_poses_path} not found; KITTI "
                 "publishes poses for 00-10 only): the bag gets no /ground_truth. Give one with --poses"
             )
-        n = write_bag(seq, args.output, map_info=seq.map_info, total=len(seq), storage=args.storage,
-                      overwrite=args.overwrite, desc=seq.name, progress=not args.no_progress)
-    except (DatasetError, BagError, OSError) as exc:
-        print(f"convert_kitti: error: {exc}", file=sys.stderr)
-        return 2
-    gt = f"ground truth from {seq.poses_path}" if seq.has_poses else "no ground truth"
-    print(f"wrote {n} scans (frame velodyne) to {args.output}; {gt}")
-    print(f"stamps: t0 {seq.t0} s + times.txt; map frame: the first scan's Velodyne frame (origin 0 0 0)")
-    return 0
+        return seq
+
+    def report(seq: KITTISequence, n: int) -> None:
+        gt = f"ground truth from {seq.poses_path}" if seq.has_poses else "no ground truth"
+        print(f"wrote {n} scans (frame velodyne) to {args.output}; {gt}")
+        print(f"stamps: t0 {seq.t0} s + times.txt; map frame: the first scan's Velodyne frame (origin 0 0 0)")
+
+    return convert("convert_kitti", args, open_sequence, report, desc=lambda seq: seq.name)
 
 
 if __name__ == "__main__":

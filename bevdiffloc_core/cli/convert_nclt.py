@@ -17,20 +17,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bevdiffloc_core.bags import BagError
-from bevdiffloc_core.datasets import DatasetError, write_bag
+from bevdiffloc_core.cli._convert import add_bag_options, convert, converter_parser, dropped_note
 from bevdiffloc_core.datasets.nclt import DEFAULT_ORIGIN, NCLT_BODY_TO_VELODYNE, NCLTSequence
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="convert_nclt",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__.split("\n\n", 1)[1],
-    )
-    p.add_argument("session", help="session folder (velodyne_sync/ or velodyne_hits.bin)")
-    p.add_argument("output", help="output bag folder (must not exist unless --overwrite)")
+    p = converter_parser("convert_nclt", __doc__, "session",
+                         "session folder (velodyne_sync/ or velodyne_hits.bin)")
     p.add_argument(
         "--source",
         choices=("auto", "sync", "hits"),
@@ -62,15 +55,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--max-gap", type=float, default=0.5, help="largest ground-truth gap (s) interpolated across"
     )
-    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
-    return p
+    return add_bag_options(p)
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        seq = NCLTSequence(
+
+    def open_session() -> NCLTSequence:
+        return NCLTSequence(
             args.session,
             source=args.source,
             groundtruth=args.groundtruth,
@@ -79,25 +71,14 @@ def main(argv=None) -> int:
             origin=args.origin,
             max_gap_s=args.max_gap,
         )
-        n = write_bag(
-            seq,
-            args.output,
-            map_info=seq.map_info,
-            total=len(seq) or None,
-            storage=args.storage,
-            overwrite=args.overwrite,
-            desc=seq.root.name,
-        )
-    except (DatasetError, BagError, OSError) as exc:
-        print(f"convert_nclt: error: {exc}", file=sys.stderr)
-        return 2
-    dropped = sum(seq.dropped.values())
-    print(
-        f"wrote {n} scans ({seq.source}, frame {seq.frame_id}) to {args.output}; dropped {dropped}"
-        + (f" ({', '.join(f'{k}: {v}' for k, v in seq.dropped.items())})" if dropped else "")
-    )
-    print(f"ground-truth rows with NaN skipped: {seq.nan_rows}")
-    return 0
+
+    def report(seq: NCLTSequence, n: int) -> None:
+        print(f"wrote {n} scans ({seq.source}, frame {seq.frame_id}) to {args.output}; "
+              f"{dropped_note(seq.dropped)}")
+        print(f"ground-truth rows with NaN skipped: {seq.nan_rows}")
+
+    return convert("convert_nclt", args, open_session, report, desc=lambda seq: seq.root.name,
+                   total=lambda seq: len(seq) or None)
 
 
 if __name__ == "__main__":

@@ -15,20 +15,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bevdiffloc_core.bags import BagError
-from bevdiffloc_core.datasets import DatasetError, parse_xyzrpy, write_bag
+from bevdiffloc_core.cli._convert import add_bag_options, convert, converter_parser, dropped_note
+from bevdiffloc_core.datasets import DatasetError, parse_xyzrpy
 from bevdiffloc_core.datasets.oxford import DEFAULT_ORIGIN, OXFORD_EXTRINSICS, OxfordSequence
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="convert_oxford",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__.split("\n\n", 1)[1],
-    )
-    p.add_argument("sequence", help="sequence folder (velodyne_left/, velodyne_left.timestamps, gps/ins.csv)")
-    p.add_argument("output", help="output bag folder (must not exist unless --overwrite)")
+    p = converter_parser("convert_oxford", __doc__, "sequence",
+                         "sequence folder (velodyne_left/, velodyne_left.timestamps, gps/ins.csv)")
     p.add_argument(
         "--merge-right",
         action="store_true",
@@ -64,9 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.025,
         help="largest left/right stamp difference (s) for merging",
     )
-    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
-    return p
+    return add_bag_options(p)
 
 
 def _origin(values: list[str]):
@@ -82,9 +74,10 @@ def _origin(values: list[str]):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
+
+    def open_sequence() -> OxfordSequence:
         extrinsics = {name: parse_xyzrpy(vals, f"--extrinsic {name}") for name, *vals in args.extrinsic}
-        seq = OxfordSequence(
+        return OxfordSequence(
             args.sequence,
             merge_right=args.merge_right,
             extrinsics=extrinsics,
@@ -93,27 +86,14 @@ def main(argv=None) -> int:
             max_gap_s=args.max_gap,
             pair_tol_s=args.pair_tolerance,
         )
-        n = write_bag(
-            seq,
-            args.output,
-            map_info=seq.map_info,
-            total=len(seq),
-            storage=args.storage,
-            overwrite=args.overwrite,
-            desc=seq.root.name,
-        )
-    except (DatasetError, BagError, OSError) as exc:
-        print(f"convert_oxford: error: {exc}", file=sys.stderr)
-        return 2
-    dropped = sum(seq.dropped.values())
-    print(
-        f"wrote {n} scans to {args.output}; dropped {dropped}"
-        + (f" ({', '.join(f'{k}: {v}' for k, v in seq.dropped.items())})" if dropped else "")
-    )
-    if args.merge_right:
-        print(f"left scans without a right partner within {args.pair_tolerance} s: {seq.unpaired}")
-    print(f"map origin (UTM 30U E, N, up): {list(seq.origin)}")
-    return 0
+
+    def report(seq: OxfordSequence, n: int) -> None:
+        print(f"wrote {n} scans to {args.output}; {dropped_note(seq.dropped)}")
+        if args.merge_right:
+            print(f"left scans without a right partner within {args.pair_tolerance} s: {seq.unpaired}")
+        print(f"map origin (UTM 30U E, N, up): {list(seq.origin)}")
+
+    return convert("convert_oxford", args, open_sequence, report, desc=lambda seq: seq.root.name)
 
 
 if __name__ == "__main__":

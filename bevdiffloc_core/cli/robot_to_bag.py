@@ -20,21 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from bevdiffloc_core.bags import BagError
-from bevdiffloc_core.datasets import DatasetError, parse_xyzrpy, write_bag
+from bevdiffloc_core.cli._convert import add_bag_options, convert, converter_parser, dropped_note
+from bevdiffloc_core.datasets import parse_xyzrpy
 from bevdiffloc_core.datasets.robot import RobotRecording
 from bevdiffloc_core.geometry import euler_to_matrix, se3
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="robot_to_bag",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__.split("\n\n", 1)[1],
-    )
-    p.add_argument("input", help="input bag: rosbag2 folder, .mcap/.db3 file or ROS 1 .bag")
-    p.add_argument("output", help="output bag folder (must not exist unless --overwrite)")
+    p = converter_parser("robot_to_bag", __doc__, "input",
+                         "input bag: rosbag2 folder, .mcap/.db3 file or ROS 1 .bag")
     p.add_argument("--points-topic", help="PointCloud2 topic (default: the only one in the bag)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--tum", help="TUM trajectory file: stamp_s tx ty tz qx qy qz qw")
@@ -65,22 +59,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("X", "Y", "Z"),
         help="map origin recorded in the bag's metadata (poses are not shifted)",
     )
-    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
-    return p
+    return add_bag_options(p)
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    rec = None
-    try:
+
+    def open_recording() -> RobotRecording:
         extrinsic = None
         if args.extrinsic is not None:
             x, y, z, r, pi, yw = parse_xyzrpy(args.extrinsic, "--extrinsic")
             if args.degrees:
                 r, pi, yw = np.radians([r, pi, yw])
             extrinsic = se3(euler_to_matrix(r, pi, yw), [x, y, z])
-        rec = RobotRecording(
+        return RobotRecording(
             args.input,
             points_topic=args.points_topic,
             tum=args.tum,
@@ -92,34 +84,22 @@ def main(argv=None) -> int:
             sensor_frame=args.sensor_frame,
             max_gap_s=args.max_gap,
         )
-        info = {
+
+    def map_info(rec: RobotRecording) -> dict:
+        return {
             "map_frame": "map",
             "map_origin": list(args.origin),
             "dataset": args.dataset,
             "sequence": args.sequence or Path(args.input).stem,
             "pose_source": rec.source,
         }
-        n = write_bag(
-            rec,
-            args.output,
-            map_info=info,
-            total=len(rec),
-            storage=args.storage,
-            overwrite=args.overwrite,
-            desc=Path(args.input).name,
-        )
-    except (DatasetError, BagError, OSError) as exc:
-        print(f"robot_to_bag: error: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if rec is not None:
-            rec.close()
-    dropped = sum(rec.dropped.values())
-    print(
-        f"wrote {n} scans from {rec.points_topic} (poses: {rec.source}) to {args.output}; dropped {dropped}"
-        + (f" ({', '.join(f'{k}: {v}' for k, v in rec.dropped.items())})" if dropped else "")
-    )
-    return 0
+
+    def report(rec: RobotRecording, n: int) -> None:
+        print(f"wrote {n} scans from {rec.points_topic} (poses: {rec.source}) to {args.output}; "
+              f"{dropped_note(rec.dropped)}")
+
+    return convert("robot_to_bag", args, open_recording, report, desc=lambda rec: Path(args.input).name,
+                   map_info=map_info)
 
 
 if __name__ == "__main__":

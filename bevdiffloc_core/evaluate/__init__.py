@@ -15,38 +15,10 @@ Modules: ``metrics`` (errors, SR, calibration, :class:`Summary`), ``tables`` (Ma
 per-frame CSV), ``plots`` (figures); every name is importable from ``bevdiffloc_core.evaluate``.
 """
 
-from .metrics import (
-    SR_POSITION_M,
-    SR_YAW_DEG,
-    Summary,
-    calibration_curve,
-    inside_ellipse,
-    inside_yaw_interval,
-    pose_errors,
-    success_mask,
-    summarise,
-)
-from .plots import map_axes, plot_calibration, plot_cdf, plot_learning_curve, plot_trajectory
-from .tables import FRAME_CSV_FIELDS, detail_table, markdown_table, read_frame_csv, write_frame_csv
+# each module's __all__ is the one list of its public names; the package re-exports them all
+from . import metrics, plots, tables
+from .metrics import *  # noqa: F403
+from .plots import *  # noqa: F403
+from .tables import *  # noqa: F403
 
-__all__ = [
-    "SR_POSITION_M",
-    "SR_YAW_DEG",
-    "Summary",
-    "pose_errors",
-    "success_mask",
-    "inside_ellipse",
-    "inside_yaw_interval",
-    "calibration_curve",
-    "summarise",
-    "markdown_table",
-    "detail_table",
-    "FRAME_CSV_FIELDS",
-    "write_frame_csv",
-    "read_frame_csv",
-    "map_axes",
-    "plot_trajectory",
-    "plot_cdf",
-    "plot_calibration",
-    "plot_learning_curve",
-]
+__all__ = [*metrics.__all__, *tables.__all__, *plots.__all__]
