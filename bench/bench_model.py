@@ -1,13 +1,13 @@
 """Latency of the BEVDiffLoc model on this CPU, per stage and per new frame; prints figures.
 
 Stages at batch 1: BEV projection, MFA (CNN over N_R rotations), ViT + gated pooling, denoiser x
-steps with S samples (one batched DDIM run). "before" = the reference-equivalent path: every
-rotation resampled with grid_sample, BatchNorm unfolded, and all 3 frames of the tuple recomputed
-for each tuple. "after" = the Estimator's path: exact rot90 rotations (one 45-degree resampling),
-one batched CNN call, BatchNorm folded, channels-last, features cached per frame (one new frame per
-tuple). bfloat16 = the same with bfloat16 weights for the CNN trunk and the denoiser. Each stage
-is timed on 1 thread and on ``--threads``; the per-frame figure with the Estimator's thread
-policies: "fixed" (every stage on that many threads) and "auto" (light stages on one thread).
+steps with S samples (one batched DDIM run). "unfolded" = the model as trained (BatchNorm unfolded)
+and, per tuple, all 3 frames recomputed. "after" = the Estimator's path: BatchNorm folded,
+channels-last, features cached per frame (one new frame per tuple). Both use MFA's exact rot90
+rotations (one 45-degree resampling) in one batched CNN call. bfloat16 = the same with bfloat16
+weights for the CNN trunk and the denoiser. Each stage is timed on 1 thread and on ``--threads``;
+the per-frame figure with the Estimator's thread policies: "fixed" (every stage on that many
+threads) and "auto" (light stages on one thread).
 
 Also: bfloat16-vs-float32 agreement of the poses (trained checkpoint with --checkpoint, else
 random weights) and the training step (forward + backward + AdamW, 16 tuples = 48 images).
@@ -88,7 +88,7 @@ def bench_preset(name: str, repeats: int, samples: int, steps: int, threads: int
     imgs = torch.as_tensor(np.stack([est["float32"].bev(p) for p in scans])).unsqueeze(1)
     img1 = imgs[:1]
     feats = est["float32"].encode_batch(scans)[None]  # (1, 3, D)
-    ref = model  # the reference-style path runs on the unmodified model
+    ref = model  # the unfolded path runs on the unmodified model
     counts = sorted({1, threads})
     rows: list[tuple[str, dict]] = []
 
@@ -98,9 +98,6 @@ def bench_preset(name: str, repeats: int, samples: int, steps: int, threads: int
 
     with torch.inference_mode():
         rows.append(("BEV projection (1 scan)", timeit(lambda: est["float32"].bev(scans[0]), repeats)))
-        ref.mfa.resample_all = True
-        at("MFA before (resample all 8, BN unfolded)", lambda: ref.mfa(img1), threads)
-        ref.mfa.resample_all = False
         at("MFA exact rot90, unfolded", lambda: ref.mfa(img1), threads)
         for p in ("float32", "bfloat16"):
             net = est[p].net
@@ -117,14 +114,12 @@ def bench_preset(name: str, repeats: int, samples: int, steps: int, threads: int
                 at(f"denoiser x{steps} steps, S={samples}, {p}",
                    lambda net=net: net.sample(feats, samples, steps), c)
 
-        def before():
-            ref.mfa.resample_all = True
+        def unfolded():
             f = torch.stack([ref.encode(torch.as_tensor(est["float32"].bev(p))[None, None])[0]
                              for p in scans])
-            ref.mfa.resample_all = False
             return ref.sample(f[None], samples, steps)
 
-        at("per tuple BEFORE: 3 frames recomputed, resample all, fp32", before, threads)
+        at("per tuple unfolded: 3 frames recomputed, fp32", unfolded, threads)
         for p in ("float32", "bfloat16"):
             for policy, c in [("fixed", c) for c in counts] + [("auto", threads)]:
                 torch.set_num_threads(threads)

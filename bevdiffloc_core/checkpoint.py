@@ -8,7 +8,8 @@ File layout (a ``torch.save`` dict readable with ``torch.load(weights_only=True)
   train_info: free-form plain data (dataset, epochs, losses, ...), state_dict,
   database: the feature database of a retrieval-guided model (``FeatureDatabase.state()``: int8 unit
   keys, poses, source ids, kinds, standardisation), or None.
-Version 1 files kept the database in the state dict (``db_keys`` / ``db_codes``); they still load.
+Only version 2 is read; a version-1 file is refused with a :class:`CheckpointError` that says to retrain
+or convert it.
 """
 
 from __future__ import annotations
@@ -31,7 +32,6 @@ __all__ = ["CheckpointError", "DEFAULT_CHECKPOINT", "FORMAT_VERSION", "save_chec
            "plain"]
 
 FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "models" / "bevdiffloc_small_synth.pt"
 
 
@@ -125,10 +125,15 @@ def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[BEVDiffLo
     if not isinstance(obj, dict) or obj.get("format") != "bevdiffloc":
         raise CheckpointError(f"checkpoint {path} is not a bevdiffloc checkpoint (no 'format': 'bevdiffloc')")
     version = obj.get("format_version")
-    if version not in READABLE_VERSIONS:
+    if version == 1:
+        raise CheckpointError(f"checkpoint {path} has format_version 1, which this code no longer reads "
+                              f"(it kept the feature database in the weights): retrain the model, or "
+                              f"convert the file by loading it with a bevdiffloc release that reads "
+                              f"version 1 and saving it again (save_checkpoint writes version "
+                              f"{FORMAT_VERSION})")
+    if version != FORMAT_VERSION:
         raise CheckpointError(f"checkpoint {path} has format_version {version!r}; this code reads "
-                              f"versions {list(READABLE_VERSIONS)}: re-export or retrain it with this "
-                              f"version")
+                              f"version {FORMAT_VERSION}: re-export or retrain it with this version")
     for key in ("config", "pose_stats", "map_info", "state_dict"):
         if key not in obj:
             raise CheckpointError(f"checkpoint {path} lacks the '{key}' entry")
@@ -141,13 +146,13 @@ def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[BEVDiffLo
     except ValueError as e:
         raise CheckpointError(f"checkpoint {path}: {e}") from e
     model = BEVDiffLoc(config)
-    state = dict(obj["state_dict"])
     try:
-        database = _database_of(obj, state, codec)
+        database = (None if obj.get("database") is None
+                    else FeatureDatabase.from_state(obj["database"], "its 'database' entry"))
     except ValueError as e:
         raise CheckpointError(f"checkpoint {path}: {e}") from e
     try:
-        model.load_state_dict(state, strict=True)
+        model.load_state_dict(obj["state_dict"], strict=True)
     except RuntimeError as e:
         raise CheckpointError(f"checkpoint {path}: weights do not match its config "
                               f"(preset {config.name!r}): {e}") from e
@@ -170,14 +175,3 @@ def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[BEVDiffLo
     }
     return model, meta
 
-
-def _database_of(obj: dict, state: dict, codec: PoseCodec) -> FeatureDatabase | None:
-    """The checkpoint's feature database; a version-1 database (``db_keys`` / ``db_codes`` in the state
-    dict, which are removed from ``state``) becomes one of unknown sources and kinds."""
-    keys, codes = state.pop("db_keys", None), state.pop("db_codes", None)
-    if obj.get("database") is not None:
-        return FeatureDatabase.from_state(obj["database"], "its 'database' entry")
-    if keys is None or codes is None:
-        return None
-    unit = torch.nn.functional.normalize(keys.float(), dim=1)
-    return FeatureDatabase(unit, codec.decode(codes.double().numpy()), unit_keys=True)

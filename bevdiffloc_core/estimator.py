@@ -121,7 +121,7 @@ class Estimator:
         if int(query_turns) not in QUERY_TURNS_CHOICES:
             raise ValueError(f"query_turns must be one of {QUERY_TURNS_CHOICES}, got {query_turns!r}")
         self.query_turns = int(query_turns)
-        self.database = getattr(self.net, "database", None)
+        self.database = self.net.database
         if database_search not in DATABASE_SEARCHES:
             raise ValueError(f"database_search must be one of {DATABASE_SEARCHES}, got {database_search!r}")
         if self.database is not None:

@@ -92,15 +92,9 @@ class _Request:
 
 
 class LocalizerNode(Node):
-    """The localizer node (see the module docstring).
-
-    Args:
-        estimator: an Estimator to use instead of loading ``checkpoint`` (tests share one).
-        **node_kwargs: passed to rclpy's Node (``context``, ``parameter_overrides``, ``cli_args``...).
-
-    Raises:
-        ParamError: a parameter is invalid (the message names it).
-        CheckpointError: the checkpoint cannot be loaded.
+    """The localizer node (see the module docstring). ``estimator``: a model to use instead of loading
+    ``checkpoint`` (tests share one); ``node_kwargs`` go to rclpy's Node (``context``, ``cli_args``...).
+    Raises ParamError for an invalid parameter (named), CheckpointError for an unloadable checkpoint.
     """
 
     def __init__(self, estimator=None, node_name: str = NODE_NAME, **node_kwargs) -> None:
@@ -320,6 +314,8 @@ class LocalizerNode(Node):
                 self._reject(result)
             elif result.kind == POSE:
                 self._publish(result, arrival, request)
+            else:  # BUFFERING: the track was lost before the stream had a full tuple
+                self.counters.add("buffering")
         finally:
             self.counters.add("tuples_done")
 

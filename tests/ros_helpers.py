@@ -4,7 +4,8 @@
   so parallel runs do not hear each other; discovery stays on this machine
   (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) and uses the shared-memory profile.
 * ``RosGraph``: an rclpy context in this process joined to that domain, with a helper node and an
-  executor; ``spin_until`` spins it until a condition holds (discovery takes 0.1-2.7 s).
+  executor; ``wait_until`` spins it until a condition holds and fails naming what it waited for at a
+  generous deadline (discovery takes 0.1-2.7 s); tests wait on states like this, never on a time.
 * Child processes start in their own session and are stopped with SIGINT to the process group
   (``bevdiffloc_ros.procs``).
 """
@@ -56,6 +57,14 @@ class RosGraph:
                 return bool(predicate())
             self.executor.spin_once(timeout_sec=0.02)
         return True
+
+    def wait_until(self, predicate: Callable[[], bool], timeout_s: float = 60.0,
+                   what: str | Callable[[], str] = "the condition") -> None:
+        """Spin the executor until ``predicate()`` is true; AssertionError naming ``what`` (a text, or a
+        callable giving one, e.g. the state at the deadline) when ``timeout_s`` passes first."""
+        if not self.spin_until(predicate, timeout_s):
+            text = what() if callable(what) else what
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {text}")
 
     def spin_for(self, seconds: float) -> None:
         """Spin for a fixed time (used only to let in-flight messages arrive, never to measure)."""

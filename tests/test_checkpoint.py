@@ -93,6 +93,23 @@ def test_format_version_mismatch(saved):
     assert str(path) in str(e.value)
 
 
+def test_version_1_file_is_refused_with_what_to_do(saved):
+    """Version 1 kept the database in the weights (db_keys / db_codes) and db_size in the config."""
+    _, path = saved
+
+    def to_v1(o):
+        o.update(format_version=1, database=None)
+        o["config"]["db_size"] = 4
+        o["state_dict"]["db_keys"] = torch.zeros(4, 16)
+        o["state_dict"]["db_codes"] = torch.zeros(4, 4)
+
+    _rewrite(path, to_v1)
+    with pytest.raises(CheckpointError, match="format_version 1, which this code no longer reads") as e:
+        load_checkpoint(path)
+    assert str(path) in str(e.value)
+    assert "retrain" in str(e.value) and "convert" in str(e.value)
+
+
 def test_config_key_mismatch_names_the_keys(saved):
     _, path = saved
 
@@ -150,6 +167,9 @@ def test_config_dict_round_trip_and_validation():
     d["bev"]["colour"] = 1
     with pytest.raises(ConfigError, match="colour"):
         ModelConfig.from_dict(d)
+    old = {**get_preset("small").to_dict(), "db_size": 0}  # a version-1 key configures nothing now
+    with pytest.raises(ConfigError, match=r"unknown \['db_size'\]"):
+        ModelConfig.from_dict(old)
 
 
 def test_preset_sizes():

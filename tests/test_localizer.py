@@ -75,7 +75,7 @@ def running(checkpoint):
     node = LocalizerNode(estimator=est, context=graph.context, parameter_overrides=[
         Parameter("checkpoint", value=str(checkpoint)), Parameter("qos", value="reliable"),
         Parameter("warn_period", value=0.01), Parameter("diagnostics_period", value=0.2),
-        Parameter("relocalize_samples", value=16)])
+        Parameter("relocalize_samples", value=16), Parameter("relocalize_timeout", value=120.0)])
     executor = make_executor(node, context=graph.context)
     thread = threading.Thread(target=executor.spin, daemon=True)
     thread.start()
@@ -93,7 +93,7 @@ def cloud_pub(running):
     graph, node, _ = running
     pub = graph.node.create_publisher(PointCloud2, "/points", QoSProfile(depth=10,
                                                                          reliability=ReliabilityPolicy.RELIABLE))
-    assert graph.spin_until(lambda: pub.get_subscription_count() > 0, 15.0), "node did not subscribe"
+    graph.wait_until(lambda: pub.get_subscription_count() > 0, 60.0, "the node to subscribe to /points")
     return pub
 
 
@@ -101,7 +101,53 @@ def cloud_pub(running):
 def poses(running):
     from geometry_msgs.msg import PoseWithCovarianceStamped
 
-    return Collector(running[0], PoseWithCovarianceStamped, "/pose")
+    return _matched(running[0], Collector(running[0], PoseWithCovarianceStamped, "/pose"))
+
+
+def _matched(graph, collector: Collector) -> Collector:
+    """``collector`` once its subscription has matched the node's publisher (a message published
+    before that would never arrive)."""
+    topic = collector.sub.topic_name
+    graph.wait_until(lambda: collector.sub.get_publisher_count() > 0, 60.0, f"the node's {topic} publisher")
+    return collector
+
+
+def _idle(node) -> bool:
+    """Every scan that arrived was taken from the queue (or skipped), and every tuple localised."""
+    s = node.stats()
+    return s["processed"] + s["skipped"] == s["frames_in"] and s["tuples_done"] == s["tuples_ready"]
+
+
+class Gate:
+    """Stands in for one of the estimator's methods: records every call as it starts and, while
+    closed, holds it until :meth:`open` (so a test sees the node's state with that stage busy)."""
+
+    def __init__(self, fn) -> None:
+        self.fn = fn
+        self.calls: list[tuple] = []
+        self._open = threading.Event()
+        self._open.set()
+
+    def close(self) -> None:
+        self._open.clear()
+
+    def open(self) -> None:
+        self._open.set()
+
+    def __call__(self, *args, **kwargs):
+        self.calls.append(args)
+        self._open.wait(120.0)
+        return self.fn(*args, **kwargs)
+
+
+def _publish_each(graph, node, pub, messages) -> None:
+    """Publish ``messages`` one after the other, each once the node has received the one before (the
+    node's input queue, not the transport's history, decides what is kept)."""
+    for msg in messages:
+        target = node.stats()["frames_in"] + 1
+        pub.publish(pointcloud_to_cdr(msg))
+        graph.wait_until(lambda target=target: node.stats()["frames_in"] >= target, 60.0,
+                         lambda target=target: f"the node to receive scan {target} (stats {node.stats()})")
 
 
 class Feeder:
@@ -119,7 +165,8 @@ class Feeder:
             return (s["processed"] + s["skipped"] > before["processed"] + before["skipped"]
                     and s["tuples_done"] == s["tuples_ready"])
 
-        assert self.graph.spin_until(handled, 30.0), "the node did not handle the message"
+        self.graph.wait_until(handled, 60.0,
+                              lambda: f"the node to handle the message (stats {self.node.stats()})")
 
 
 def _stamp(msg) -> int:
@@ -140,7 +187,7 @@ def test_node_poses_match_the_estimator_on_the_same_tuples(running, cloud_pub, p
     start = len(poses)
     for c in clouds:
         feed.send(c)
-    graph.spin_until(lambda: len(poses) >= start + 3, 10.0)
+    graph.wait_until(lambda: len(poses) >= start + 3, 60.0, "the 3 poses")
     got = poses.messages[start:]
     assert [_stamp(m) for m in got] == [base + i * DT for i in (4, 5, 6)]
     feats = _features(est, clouds)
@@ -178,98 +225,110 @@ def test_node_survives_every_bad_input_then_localises_good_scans(running, cloud_
     good = [base + 10 * DT + i * DT for i in range(6)]
     for i, s in enumerate(good):
         feed.send(cloud(400 + i, s))
-    graph.spin_until(lambda: len(poses) >= start + 2, 10.0)
+    graph.wait_until(lambda: len(poses) >= start + 2, 60.0, "the 2 poses")
     assert [_stamp(m) for m in poses.messages[start:]] == good[4:]
 
 
-def test_skip_to_newest_never_queues_and_never_encodes_skipped_scans(running, cloud_pub):
+def test_skip_to_newest_never_queues_and_never_encodes_skipped_scans(running):
+    """While the worker encodes one scan, the queue keeps the newest MAX_PENDING scans and skips the
+    rest, none of which is ever encoded."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
+
+    from bevdiffloc_ros.localizer import MAX_PENDING
 
     graph, node, est = running
     burst = graph.node.create_publisher(PointCloud2, "/points",
                                         QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
-    graph.spin_until(lambda: burst.get_subscription_count() > 0, 10.0)
-    calls = []
-    original = est.code_batch
-
-    def counting(points_list):  # 20 ms a scan: slower than the 100 Hz input even for the pipelined node,
-        calls.append(len(points_list))  # whose encoder stage is what takes scans from the input queue
-        time.sleep(0.02)
-        return original(points_list)
-
-    est.code_batch = counting
+    graph.wait_until(lambda: burst.get_subscription_count() > 0, 60.0, "the node to subscribe")
+    graph.wait_until(lambda: _idle(node), 60.0, "the node to finish the earlier tests' scans")
+    gate = Gate(est.code_batch)  # the encoder stage, which takes scans from the input queue
+    est.code_batch = gate
+    n = 15
+    base = T0 + 200 * 10**9
     try:
         before = node.stats()
-        base = T0 + 200 * 10**9
-        for i in range(15):  # 100 Hz: far faster than the model
-            burst.publish(pointcloud_to_cdr(cloud(500 + i, base + i * DT)))
-            graph.spin_for(0.01)
-        graph.spin_until(lambda: node.stats()["frames_in"] >= before["frames_in"] + 15, 10.0)
-        graph.spin_until(lambda: node.stats()["processed"] + node.stats()["skipped"]
-                         >= node.stats()["frames_in"] - before["frames_in"] + before["processed"]
-                         + before["skipped"], 30.0)
+        gate.close()
+        _publish_each(graph, node, burst, [cloud(500, base)])
+        graph.wait_until(lambda: len(gate.calls) == 1, 60.0, "the worker to start encoding the first scan")
+        _publish_each(graph, node, burst, [cloud(500 + i, base + i * DT) for i in range(1, n)])
+        held, encoding = node.stats(), len(gate.calls)  # all n arrived while the first was being encoded
+        gate.open()
+        graph.wait_until(lambda: _idle(node), 60.0,
+                         lambda: f"the node to drain its queue (stats {node.stats()})")
         after = node.stats()
     finally:
-        est.code_batch = original
+        gate.open()
+        est.code_batch = gate.fn
         graph.node.destroy_publisher(burst)
-    arrived = after["frames_in"] - before["frames_in"]
-    processed = after["processed"] - before["processed"]
-    skipped = after["skipped"] - before["skipped"]
-    assert arrived == 15
-    assert processed + skipped == arrived and skipped >= 1
-    assert sum(calls) == processed  # each processed scan encoded once, skipped ones never
+    assert held["frames_in"] - before["frames_in"] == n
+    assert held["processed"] == before["processed"] and encoding == 1  # the worker was busy
+    assert held["skipped"] - before["skipped"] == n - 1 - MAX_PENDING  # the newest MAX_PENDING wait
+    assert after["processed"] - before["processed"] == 1 + MAX_PENDING
+    assert after["skipped"] - before["skipped"] == n - 1 - MAX_PENDING
+    assert sum(len(points_list) for points_list, in gate.calls) == 1 + MAX_PENDING  # skipped: never encoded
 
 
 def test_pipelined_encoder_waits_for_a_slow_denoiser_and_skips_input_instead(running, poses):
+    """Pipelining and back-pressure: while the denoiser localises one tuple the encoder prepares the
+    next, and while that one waits for the denoiser the encoder takes no new scan, so the input skips
+    scans instead of encoding tuples that would only be replaced; the newest scans are posed."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
 
+    from bevdiffloc_ros.localizer import MAX_PENDING
+
     graph, node, est = running
-    assert node.params.pipelined and node._denoiser is not None and node._denoiser.is_alive()
+    assert node.params.pipelined
     burst = graph.node.create_publisher(PointCloud2, "/points",
                                         QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
-    graph.spin_until(lambda: burst.get_subscription_count() > 0, 10.0)
-    original = est.localize
+    graph.wait_until(lambda: burst.get_subscription_count() > 0, 60.0, "the node to subscribe")
+    graph.wait_until(lambda: _idle(node), 60.0, "the node to finish the earlier tests' scans")
+    encoder, denoiser = Gate(est.code_batch), Gate(est.estimate)
+    est.code_batch, est.estimate = encoder, denoiser
+    base = T0 + 300 * 10**9
+    filling = [base + i * DT for i in range(4)]  # 0.0 .. 0.3 s: no full tuple yet
+    first = base + 4 * DT  # 0.4 s: the tuple (0.0, 0.2, 0.4)
+    k = 10
+    stamps = [first + (i + 1) * DT // 5 for i in range(k)]  # then a 50 Hz sensor: 0.42 .. 0.60 s
 
-    def slow(*args, **kwargs):  # the denoiser stage takes 80 ms, the encoder stays fast
-        time.sleep(0.08)
-        return original(*args, **kwargs)
+    def state() -> str:
+        return (f"stats {node.stats()}, encoder calls {len(encoder.calls)}, "
+                f"denoiser calls {len(denoiser.calls)}")
 
-    for _ in range(30):  # let an earlier test's last tuple finish: no new pose for 0.3 s
-        out_before = node.stats()["frames_out"]
-        graph.spin_for(0.3)
-        if node.stats()["frames_out"] == out_before:
-            break
-    est.localize = slow
     try:
-        before = node.stats()
+        feed = Feeder(graph, node, burst)
+        for i, stamp in enumerate(filling):
+            feed.send(cloud(600 + i, stamp))
         start = len(poses)
-        base = T0 + 300 * 10**9
-        n = 40
-        stamps = [base + i * DT // 5 for i in range(n)]  # a 50 Hz sensor: 0.8 s of scans
-        for i, stamp in enumerate(stamps):
-            burst.publish(pointcloud_to_cdr(cloud(600 + i, stamp)))
-            graph.spin_for(0.02)
-        graph.spin_until(lambda: (lambda s: s["processed"] + s["skipped"])(node.stats())
-                         >= before["processed"] + before["skipped"] + n, 20.0)
-        graph.spin_until(lambda: len(poses) > start and _stamp(poses.messages[-1]) == stamps[-1]
-                         and (lambda s: s["tuples_done"] == s["tuples_ready"])(node.stats()), 20.0)
+        before = node.stats()
+        denoiser.close()
+        _publish_each(graph, node, burst, [cloud(604, first)])
+        graph.wait_until(lambda: len(denoiser.calls) == 1, 60.0,
+                         lambda: f"the first tuple to reach the denoiser; {state()}")
+        _publish_each(graph, node, burst, [cloud(605, stamps[0])])  # encoded while the first is denoised
+        graph.wait_until(lambda: node.stats()["processed"] == before["processed"] + 2, 60.0,
+                         lambda: f"the second tuple to wait for the denoiser; {state()}")
+        encoded = len(encoder.calls)
+        _publish_each(graph, node, burst, [cloud(606 + i, stamp) for i, stamp in enumerate(stamps[1:])])
+        held, encoded_held = node.stats(), len(encoder.calls)
+        denoiser.open()
+        graph.wait_until(lambda: _idle(node) and len(poses) >= start + 4, 60.0,
+                         lambda: f"the node to pose the newest scans; {state()}, poses {len(poses) - start}")
         after = node.stats()
     finally:
-        est.localize = original
+        denoiser.open()
+        est.code_batch, est.estimate = encoder.fn, denoiser.fn
         graph.node.destroy_publisher(burst)
-    got = [_stamp(m) for m in poses.messages[start:]]
-    processed = after["processed"] - before["processed"]
-    skipped = after["skipped"] - before["skipped"]
-    assert processed + skipped == n  # every scan was taken or skipped, none is left queued
-    # back-pressure: while a tuple waited for the 80 ms denoiser the encoder took no new scan, so the
-    # input skipped scans instead of encoding tuples that would only have been replaced
-    assert skipped >= 4
-    ready = after["tuples_ready"] - before["tuples_ready"]
-    assert after["tuples_done"] == after["tuples_ready"] and len(got) == ready  # each one posed
-    assert got[-1] == stamps[-1]  # the newest scan is never the one dropped
-    assert got == sorted(got) and set(got) <= set(stamps[18:]) and len(got) >= 3
+    # one tuple in the denoiser, one waiting for it: the encoder took none of the later scans
+    assert held["tuples_ready"] - held["tuples_done"] == 2
+    assert held["processed"] == before["processed"] + 2 and encoded_held == encoded
+    assert held["skipped"] - before["skipped"] == k - 1 - MAX_PENDING  # the newest MAX_PENDING waited
+    assert after["processed"] - before["processed"] == 2 + MAX_PENDING
+    assert after["skipped"] - before["skipped"] == k - 1 - MAX_PENDING
+    # the two tuples, then the newest two scans (0.58: 0.38 -> 0.4, 0.18 -> 0.2; 0.60: 0.4, 0.2)
+    assert [_stamp(m) for m in poses.messages[start:]] == [first, stamps[0], stamps[-2], stamps[-1]]
+    assert after["tuples_ready"] - before["tuples_ready"] == 4 == len(denoiser.calls)
 
 
 SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample_test"
@@ -298,7 +357,7 @@ def test_node_and_bag_to_poses_publish_the_same_poses_with_a_mount(running, clou
         start = len(poses)
         for f in frames:
             feed.send(make_pointcloud2(f.points, f.intensity, frame_id=f.frame_id, stamp_ns=f.stamp_ns))
-        assert graph.spin_until(lambda: len(poses) >= start + len(frames) - 4, 10.0)
+        graph.wait_until(lambda: len(poses) >= start + len(frames) - 4, 60.0, "a pose for every full tuple")
         live = {_stamp(m): m for m in poses.messages[start:]}
     finally:
         node.set_parameters([Parameter("base_to_sensor", value=[0.0] * 6)])
@@ -350,27 +409,41 @@ def test_runtime_parameter_updates_are_validated(running):
 
 
 def test_relocalize_service_publishes_on_initialpose_with_more_samples(running, cloud_pub):
+    """The service answers with the first scan localised after the request reached the node (with
+    relocalize_samples), published on initialpose; scans are fed until it answers, so the test does not
+    depend on when the request lands."""
+    import re
+
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from std_srvs.srv import Trigger
 
     graph, node, _ = running
-    initial = Collector(graph, PoseWithCovarianceStamped, "/initialpose")
+    initial = _matched(graph, Collector(graph, PoseWithCovarianceStamped, "/initialpose"))
     client = graph.node.create_client(Trigger, "relocalize")
-    assert graph.spin_until(lambda: client.service_is_ready(), 10.0)
+    graph.wait_until(client.service_is_ready, 60.0, "the relocalize service")
     base = T0 + 300 * 10**9
     feed = Feeder(graph, node, cloud_pub)
-    for i in range(5):
-        feed.send(cloud(600 + i, base + i * DT))
-    future = client.call_async(Trigger.Request())
-    graph.spin_for(0.2)
-    feed.send(cloud(605, base + 5 * DT))
-    assert graph.spin_until(future.done, 15.0)
-    res = future.result()
-    assert res.success, res.message
-    assert "16 samples" in res.message
-    assert graph.spin_until(lambda: len(initial) >= 1, 5.0)
-    assert _stamp(initial.messages[-1]) == base + 5 * DT
-    graph.node.destroy_subscription(initial.sub)
+    try:
+        for i in range(5):  # a full tuple from the 5th scan on, published on /pose only
+            feed.send(cloud(600 + i, base + i * DT))
+        assert len(initial) == 0
+        future = client.call_async(Trigger.Request())
+        sent = []
+        deadline = time.monotonic() + 120.0
+        while not future.done():
+            assert time.monotonic() < deadline, f"relocalize did not answer; {len(sent)} scans sent since"
+            sent.append(base + (5 + len(sent)) * DT)
+            feed.send(cloud(605 + len(sent), sent[-1]))
+        res = future.result()
+        assert res.success, res.message
+        assert "16 samples" in res.message
+        served = int(re.search(r"at stamp (\d+) ns", res.message).group(1))
+        assert served in sent  # a scan that arrived after the call
+        graph.wait_until(lambda: len(initial) >= 1, 60.0, "the relocalised pose on /initialpose")
+        assert [_stamp(m) for m in initial.messages] == [served]  # that scan's pose, and only it
+    finally:
+        graph.node.destroy_client(client)
+        graph.node.destroy_subscription(initial.sub)
 
 
 def test_publish_initialpose_mirrors_every_pose_when_enabled(running, cloud_pub, poses):
@@ -378,7 +451,7 @@ def test_publish_initialpose_mirrors_every_pose_when_enabled(running, cloud_pub,
     from rclpy.parameter import Parameter
 
     graph, node, _ = running
-    initial = Collector(graph, PoseWithCovarianceStamped, "/initialpose")
+    initial = _matched(graph, Collector(graph, PoseWithCovarianceStamped, "/initialpose"))
     assert node.set_parameters([Parameter("publish_initialpose", value=True)])[0].successful
     try:
         feed = Feeder(graph, node, cloud_pub)
@@ -386,7 +459,8 @@ def test_publish_initialpose_mirrors_every_pose_when_enabled(running, cloud_pub,
         start = len(poses)
         for i in range(6):
             feed.send(cloud(700 + i, base + i * DT))
-        graph.spin_until(lambda: len(initial) >= 2 and len(poses) >= start + 2, 5.0)
+        graph.wait_until(lambda: len(initial) >= 2 and len(poses) >= start + 2, 60.0,
+                         "2 poses on both topics")
         assert [_stamp(m) for m in initial.messages] == [_stamp(m) for m in poses.messages[start:]]
         assert [_stamp(m) for m in initial.messages] == [base + 4 * DT, base + 5 * DT]
     finally:
@@ -398,8 +472,8 @@ def test_diagnostics_report_counters(running):
     from diagnostic_msgs.msg import DiagnosticArray
 
     graph, node, _ = running
-    diag = Collector(graph, DiagnosticArray, "/diagnostics")
-    assert graph.spin_until(lambda: len(diag) >= 1, 5.0)
+    diag = _matched(graph, Collector(graph, DiagnosticArray, "/diagnostics"))
+    graph.wait_until(lambda: len(diag) >= 1, 60.0, "a /diagnostics message")
     values = {kv.key: kv.value for kv in diag.messages[-1].status[0].values}
     for key in ("frames_in", "frames_out", "skipped", "latency_p50_ms", "latency_p95_ms", "last_confidence"):
         assert key in values
@@ -445,10 +519,10 @@ def test_executor_offloads_only_the_blocking_service_and_the_heap_is_frozen(runn
     spin.start()
     try:
         client = graph.node.create_client(Trigger, "probe_trigger")
-        assert graph.spin_until(client.service_is_ready, 10.0)
+        graph.wait_until(client.service_is_ready, 60.0, "the probe service")
         ticks.clear()
         future = client.call_async(Trigger.Request())
-        assert graph.spin_until(future.done, 10.0)
+        graph.wait_until(future.done, 60.0, "the probe service's answer")
         assert future.result().success  # the timer ran on while the service waited
         assert threads["timer"] == spin.ident and threads["service"] != spin.ident
         graph.node.destroy_client(client)

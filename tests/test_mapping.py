@@ -13,7 +13,9 @@ from bevdiffloc_core.mapping.build import build_map
 
 def _moving_car_bag(path, frames: int = 12):
     """A sensor standing still in a wall scene while a car (a 2 m box of points) drives past it,
-    2.5 m a scan: the walls are hit by every scan, each voxel of the car's path by one or two."""
+    2.5 m a scan: the walls are hit by every scan, each voxel of the car's path by one or two.
+    Returns (path, walls, cars): the wall points and each scan's car points as the map sees them
+    (map frame, after the bag's float32 sensor-frame storage)."""
     from bevdiffloc_core.bags import BagWriter, Frame
     from bevdiffloc_core.geometry import se3_from_pose2d
 
@@ -21,24 +23,58 @@ def _moving_car_bag(path, frames: int = 12):
     rng = np.random.default_rng(0)
     box = rng.uniform([-1, -0.8, 0], [1, 0.8, 1.5], (300, 3))
     T = se3_from_pose2d(0.0, 0.0, 0.0, 1.0)
+    cars = []
     with BagWriter(path, map_info={"map_frame": "map", "dataset": "unit",
                                    "map_origin": [5.0, 6.0, 0.0]}) as w:
         for k in range(frames):
             car = box + [k * 2.5 - 15.0, 20.0, 0.0]  # the car's lane, far from the walls (|y| <= 15)
-            pts = np.concatenate([world, car]) - T[:3, 3]
-            w.write(Frame(stamp_ns=10**9 + k * 10**8, points=pts.astype(np.float32), pose=T,
-                          frame_id="lidar"))
-    return path
+            pts = (np.concatenate([world, car]) - T[:3, 3]).astype(np.float32)
+            w.write(Frame(stamp_ns=10**9 + k * 10**8, points=pts, pose=T, frame_id="lidar"))
+            cars.append(pts[len(world):].astype(np.float64) + T[:3, 3])
+    walls = pts[:len(world)].astype(np.float64) + T[:3, 3]  # the same in every scan
+    return path, walls, cars
+
+
+def _voxel_means(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Mean of the points of each voxel (floor(p / voxel)), in voxel order."""
+    _, inv, counts = np.unique(np.floor(points / voxel), axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    return np.stack([np.bincount(inv, weights=points[:, k]) for k in range(3)], 1) / counts[:, None]
+
+
+def _sorted(points: np.ndarray) -> np.ndarray:
+    return points[np.lexsort(points.T[::-1])]
+
+
+def _hit_voxels(bags, voxel: float, min_hits: int) -> int:
+    """How many voxels at least ``min_hits`` scans of ``bags`` hit (the map frame by each scan's
+    ground truth, the points as the bags store them): what a map of those bags must hold."""
+    from bevdiffloc_core.bags import BagReader
+
+    per_scan = []
+    for bag in bags:
+        with BagReader(bag) as reader:
+            for f in reader:
+                pts = np.asarray(f.points, dtype=np.float64)
+                world = pts @ f.pose[:3, :3].T + f.pose[:3, 3]
+                per_scan.append(np.unique(np.floor(world / voxel), axis=0))
+    _, hits = np.unique(np.concatenate(per_scan), axis=0, return_counts=True)
+    return int((hits >= min_hits).sum())
 
 
 def test_moving_objects_are_left_out_and_static_structure_kept(tmp_path):
-    bag = _moving_car_bag(tmp_path / "car")
+    bag, walls, cars = _moving_car_bag(tmp_path / "car")
     m = build_map([bag], voxel=0.4, min_hits=3, progress=False)
     on_car_lane = np.abs(m.points[:, 1] - 20.0) < 1.0
     assert not on_car_lane.any()  # every car voxel was hit by fewer than 3 scans
-    assert len(m) > 500  # the walls stay
+    # the walls stay, every voxel of them and nothing else, each at the mean of its wall points
+    expected = _voxel_means(walls, 0.4)
+    assert len(m) == len(expected)
+    np.testing.assert_allclose(_sorted(m.points), _sorted(expected), atol=1e-9)
     everything = build_map([bag], voxel=0.4, min_hits=1, progress=False)
-    assert (np.abs(everything.points[:, 1] - 20.0) < 1.0).sum() > 50  # the car is there with min_hits 1
+    car_voxels = len(np.unique(np.floor(np.concatenate(cars) / 0.4), axis=0))
+    assert (np.abs(everything.points[:, 1] - 20.0) < 1.0).sum() == car_voxels  # with min_hits 1
+    assert len(everything) == len(expected) + car_voxels
     assert m.info["map_origin"] == [5.0, 6.0, 0.0] and m.info["dataset"] == "unit"
     assert m.info["scans"] == 12 and m.info["sources"] == ["car"]
     assert m.poses.shape == (12, 6)
@@ -123,7 +159,7 @@ def test_build_map_tool_writes_the_map_and_reports_it(tmp_path, capsys):
     assert main([*bags, "--out", str(tmp_path / "unit"), "--min-hits", "2", "--no-progress"]) == 0
     text = capsys.readouterr().out
     assert "unit.map.npz" in text and "points" in text and "MB" in text and "built in" in text
-    assert len(PointMap.load(tmp_path / "unit.map.npz")) > 100
+    assert len(PointMap.load(tmp_path / "unit.map.npz")) == _hit_voxels(bags, 0.4, 2)
     assert main([str(tmp_path / "missing"), "--out", str(tmp_path / "x"), "--no-progress"]) == 2
 
 
@@ -206,6 +242,6 @@ def test_maps_of_converted_oxford_and_nclt_bags(tmp_path):
     cases = ((tmp_path / "oxford", [619990.0, 5735000.0, 0.0]), (tmp_path / "nclt", [0.0, 0.0, 0.0]))
     for bag, origin in cases:
         m = build_map([bag], voxel=0.4, min_hits=2, progress=False)
-        assert m.info["map_origin"] == origin and len(m) > 50
+        assert m.info["map_origin"] == origin and len(m) == _hit_voxels([bag], 0.4, 2)
         d, _ = cKDTree(_static_points_in_world(bag)).query(m.points.astype(np.float64))
         assert d.max() < 0.4  # every map point is a mean of world points of its voxel

@@ -87,13 +87,19 @@ def test_rotation_grid_turns_like_rot90():
 
 def test_exact_path_matches_reference_style_resampling():
     """Building 135/225/315 from rot90 of the 45-degree image samples the same points as resampling
-    every angle (the reference's way), so both paths give the same features."""
+    every angle (the reference's way, written out here as Eq. 2), so both give the same features."""
     mfa = make_mfa(8)
     img = image()
+
+    def turn(x, angle):
+        grid = rotation_grid(x.shape[-1], angle).expand(x.shape[0], -1, -1, -1)
+        return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
     with torch.no_grad():
         exact = mfa(img)
-        mfa.resample_all = True
-        resampled = mfa(img)
+        angles = [2 * math.pi * r / 8 for r in range(8)]
+        back = [turn(mfa.trunk(turn(img, a)), -a) for a in angles]
+        resampled = F.normalize(torch.stack(back).amax(0), p=2.0, dim=1, eps=1e-6)
     torch.testing.assert_close(exact, resampled, atol=1e-4, rtol=0)
 
 

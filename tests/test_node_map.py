@@ -97,7 +97,7 @@ def test_verified_poses_hypotheses_diagnostics_and_relocalize(running):
     assert graph.spin_until(lambda: client.service_is_ready(), 10.0)
     steps = node.stats()["global_steps"]
     future = client.call_async(Trigger.Request())
-    graph.spin_for(0.2)
+    assert graph.spin_until(lambda: node._request is not None, 10.0)  # the service holds the request
     send(frames[25])
     assert graph.spin_until(future.done, 30.0)
     assert future.result().success and "verified by the map" in future.result().message

@@ -20,7 +20,7 @@ from bevdiffloc_core.mapping import map_path_for
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "bags" / "sample_test"
 SHIPPED_MAP = map_path_for(DEFAULT_CHECKPOINT)
-# measured on the sample bag when the map was committed (docs/results/synth_small/map_report.md)
+# measured on the sample bag when the map was committed (docs/results/synth_small_map/report.md)
 TRACKING_SR_MEASURED = 100.0
 GLOBAL_SR_MEASURED = 100.0
 

@@ -65,7 +65,7 @@ def load_verifier(params: LocalizerParams, estimator,
     if not path.is_file() and params.map == "":
         return None
     point_map = PointMap.load(path)
-    point_map.check_against(getattr(estimator, "map_info", None), checkpoint_name)
+    point_map.check_against(estimator.map_info, checkpoint_name)
     return MapVerifier(MapMatcher(point_map), verifier_config(params, point_map=point_map))
 
 

@@ -1,7 +1,7 @@
 """:class:`MapMatcher`: scan-to-map registration with small_gicp, and the inlier test that verifies a pose.
 
 small_gicp (PyPI ``small_gicp``) does the registration; nothing here iterates correspondences itself.
-Settings measured on the synthetic benchmark (docs/results/synth_small/map_report.md):
+Settings measured on the synthetic benchmark (docs/results/synth_small_map/report.md):
 
 * **coarse** stage: GICP against the map's KdTree, the scan at ``coarse_source`` (1.2 m) voxels,
   correspondences up to ``coarse_distance`` (4 m): the wide basin that repairs a model pose metres off;

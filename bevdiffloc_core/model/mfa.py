@@ -155,9 +155,6 @@ class MFA(nn.Module):
             ``rot90`` path (8 adds the 45-degree resampled image); other counts resample every angle.
         image_size: BEV side (pixels), to precompute the resampling grids.
         feature_size: side of the trunk's output map for that image.
-
-    ``resample_all`` (runtime switch, not part of the config): resample every rotation with
-    ``affine``-style grids built per call, as the reference implementation does (benchmark "before").
     """
 
     def __init__(self, trunk: ResNetTrunk, num_rotations: int, image_size: int, feature_size: int) -> None:
@@ -168,7 +165,6 @@ class MFA(nn.Module):
         self.num_rotations = int(num_rotations)
         self.image_size = int(image_size)
         self.feature_size = int(feature_size)
-        self.resample_all = False
         self.channels_last = False  # set by BEVDiffLoc.inference_copy
         if self.num_rotations == 8:
             q = math.pi / 4
@@ -206,7 +202,7 @@ class MFA(nn.Module):
         n = self.num_rotations
         if n == 1:
             feat = self._cnn(img)
-        elif self.resample_all or n not in (2, 4, 8):
+        elif n not in (2, 4, 8):
             feat = self._forward_resample(img)
         else:
             feat = self._forward_exact(img)

@@ -12,14 +12,12 @@ from dataclasses import dataclass, field, fields
 from bevdiffloc_core.bev import BEVConfig
 
 __all__ = ["ModelConfig", "get_preset", "PRESETS", "ConfigError", "GUIDANCE_FIELDS", "OPTIONAL_FIELDS",
-           "POOLINGS", "LEGACY_FIELDS"]
+           "POOLINGS"]
 
 GUIDANCE_FIELDS = frozenset({"guide_k", "guide_cells", "guide_headings"})
 #: fields added after the first checkpoints: a config without them takes their defaults
 OPTIONAL_FIELDS = GUIDANCE_FIELDS | {"pooling"}
 POOLINGS = ("vit", "mean")
-#: keys of earlier configs that no longer configure anything (the database moved out of the model)
-LEGACY_FIELDS = frozenset({"db_size"})
 
 
 class ConfigError(ValueError):
@@ -123,7 +121,6 @@ class ModelConfig:
         if not isinstance(d, dict):
             raise ConfigError(f"model config must be a dict, got {type(d).__name__}")
         names = {f.name for f in fields(cls)}
-        d = {k: v for k, v in d.items() if k not in LEGACY_FIELDS}
         # guidance fields and pooling came later: a config without them is an unguided ViT model
         unknown, missing = sorted(set(d) - names), sorted(names - set(d) - OPTIONAL_FIELDS)
         if unknown or missing:

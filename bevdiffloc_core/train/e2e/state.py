@@ -23,7 +23,6 @@ import numpy as np
 import torch
 
 from ..config import TrainError
-from .objective import aux_pose_head
 
 __all__ = [
     "STATE_FILE",
@@ -37,7 +36,6 @@ __all__ = [
     "write_state",
     "read_state",
     "is_state",
-    "load_with_aux_head",
 ]
 
 STATE_FILE = "last_state.pt"
@@ -132,31 +130,3 @@ def read_state(path: str | os.PathLike) -> dict:
         raise TrainError(f"{path} is not a bevdiffloc training state")
     return s
 
-
-def load_with_aux_head(checkpoint: str | os.PathLike, state_path: str | os.PathLike):
-    """(model, meta, aux head, state): a run's model with the training state's weights, and the
-    state's auxiliary pose head (:func:`objective.aux_pose_head`, F_P (…, D) -> pose code (…, 4)).
-
-    checkpoint: the run's ``model.pt`` (config, pose statistics and map info for the Estimator);
-    state_path: its ``last_state.pt``. Both in eval mode. TrainError when the state holds no
-    auxiliary head (a run with ``aux_pose_weight: 0``) or its weights do not fit the checkpoint's model.
-    """
-    from ...checkpoint import load_checkpoint
-
-    model, meta = load_checkpoint(checkpoint)
-    state = read_state(state_path)
-    if not state.get("aux_head"):
-        raise TrainError(
-            f"training state {state_path} holds no auxiliary pose head; "
-            f"use the state of a run trained with aux_pose_weight > 0"
-        )
-    aux = aux_pose_head(model.config.feature_dim, model.config.pose_dim)
-    try:
-        model.load_state_dict(state["model"])
-        aux.load_state_dict(state["aux_head"])
-    except RuntimeError as exc:
-        raise TrainError(
-            f"training state {state_path} does not fit checkpoint {checkpoint} ({exc}); "
-            f"give the model.pt and last_state.pt of the same run"
-        ) from exc
-    return model.eval(), meta, aux.eval(), state
