@@ -34,7 +34,8 @@ def _params_of(node_params: list[str]):
     """LocalizerParams from ``NAME:=VALUE`` strings, parsed as ROS parses ``-p`` (YAML values)."""
     import yaml
 
-    from bevdiffloc_core.params import LocalizerParams, ParamError, _check_type
+    from bevdiffloc_core.param_files import check_type
+    from bevdiffloc_core.params import LocalizerParams, ParamError
 
     defaults, values = LocalizerParams(), {}
     for item in node_params:
@@ -42,7 +43,7 @@ def _params_of(node_params: list[str]):
         if not sep or name not in LocalizerParams.names():
             raise ParamError(f"--param {item!r}: expected NAME:=VALUE with NAME one of the node's parameters")
         value = yaml.safe_load(text)
-        values[name] = _check_type(name, "" if value is None else value, getattr(defaults, name), "--param")
+        values[name] = check_type(name, "" if value is None else value, getattr(defaults, name), "--param")
     params = LocalizerParams(**values)
     params.validate()
     return params

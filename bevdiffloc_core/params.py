@@ -1,24 +1,16 @@
 """The localizer's parameters, declared once (:data:`PARAMS`) for the node, the offline tools and the file.
 
-Each :class:`Param` of :data:`PARAMS` is a ROS parameter of the ``localizer`` node: name, type, default,
-one-line doc, choices, validity rule, read-only (fixed once the node runs: model, device, topics, QoS)
-and offline (changes what a scan's pose is, so ``bag_to_poses`` and ``evaluate`` take it as a flag).
-:class:`LocalizerParams`, :data:`DESCRIPTIONS`, :data:`READ_ONLY`, :data:`OFFLINE_PARAMS`, the choice
-tuples and ``config/localizer.yaml`` (``python -m bevdiffloc_core.params --write-yaml
-config/localizer.yaml``) are derived from it. The offline tools read the same file (``--params-file``,
-:func:`load_params_file`) and take the same names as flags (:func:`add_param_flags`, flags override the
-file). ``validate()`` raises :class:`ParamError` naming the parameter and the allowed values; the node
-calls it at start (a bad value stops the node with that message) and for every runtime update (``ros2
-param set``), which is rejected with the same reason. :func:`checkpoint_path` is the one place where "no
-checkpoint given" becomes the shipped model. Units: metres, radians, seconds. No rclpy here.
+Each :class:`Param` is a ROS parameter of the ``localizer`` node: name, type, default, doc, choices,
+rule, read-only (fixed once the node runs) and offline (changes a scan's pose, so the offline tools take
+it as a flag). :class:`LocalizerParams`, the derived tables and ``config/localizer.yaml`` (``python -m
+bevdiffloc_core.params --write-yaml config/localizer.yaml``) come from it; the tools read the same file
+(:func:`load_params_file`) and flags (:func:`add_param_flags`). ``validate()`` raises :class:`ParamError`
+naming the parameter and what is allowed, at start and for every ``ros2 param set``. No rclpy here.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from functools import partial
@@ -28,8 +20,7 @@ from typing import Any
 __all__ = [
     "Param", "PARAMS", "LocalizerParams", "ParamError", "READ_ONLY", "DESCRIPTIONS", "default_of",
     "OFFLINE_PARAMS", "QOS_CHOICES", "PRECISION_CHOICES", "MODEL_POSE_CHOICES", "DATABASE_SEARCH_CHOICES",
-    "QUERY_TURNS_CHOICES", "params_yaml", "checkpoint_path", "load_params_file", "add_param_flags",
-    "params_from_args",
+    "QUERY_TURNS_CHOICES", "checkpoint_path",
 ]
 
 
@@ -171,6 +162,18 @@ PARAMS: tuple[Param, ...] = (
     Param("diagnostics_period", float, 1.0, "s between /diagnostics messages", **_POS, **_RO),
     Param("log_period", float, 10.0, "s between status log lines", **_POS, **_RO),
     Param("warn_period", float, 5.0, "s between repeated warnings of one kind", **_POS),
+    Param("publish_tf", bool, True, "TF on /tf at each verified pose: map -> odom with odom_topic, else "
+          "map -> base_frame", **_RO),
+    Param("odom_topic", str, "", "nav_msgs/Odometry of odom_frame -> base_frame; '' = none (TF map -> "
+          "base_frame)", check=lambda v: " " not in v, rule="a topic name, or '' for none", **_RO),
+    Param("odom_frame", str, "odom", "the odometry's frame (the child of map_frame on /tf)", **_NAME, **_RO),
+    Param("tf_rate", float, 10.0, "Hz the last map -> odom is republished between verified poses", **_POS,
+          **_RO),
+    Param("transform_tolerance", float, 0.1, "s map -> odom is future-dated by (as amcl's)", low=0),
+    Param("odom_max_extrapolation", float, 0.05, "s past the newest odometry a scan may lie and still "
+          "update map -> odom (held, not extrapolated further)", low=0),
+    Param("map_cloud_points", int, 500_000, "most map points sent once on map_cloud (transient local) for "
+          "RViz; 0 = none", low=0, **_RO),
     Param("map", str, "", 'point map (.map.npz) poses are verified against; "" = the checkpoint\'s map, '
           "none = the model alone", rule="('' = the checkpoint's map, none = no map)", **_ROFF),
     Param("hypothesis_steps", int, 4, "DDIM steps per sample when the map checks the model's poses (steps: "
@@ -289,159 +292,3 @@ def checkpoint_path(checkpoint: str | Path | None) -> Path:
 
         return Path(DEFAULT_CHECKPOINT)
     return Path(checkpoint)
-
-
-def _check_type(name: str, value, default, source: str):
-    """``value`` with the type ROS would give the parameter (floats may not be written as ints)."""
-    if isinstance(default, bool):
-        ok = isinstance(value, bool)
-    elif isinstance(default, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif isinstance(default, float):
-        ok = isinstance(value, float)
-    elif isinstance(default, list):
-        ok = isinstance(value, list) and all(isinstance(v, float) for v in value)
-        value = list(value) if ok else value
-    else:
-        ok = isinstance(value, str)
-    if not ok:
-        kind = "a list of floats (write 0.0, not 0)" if isinstance(default, list) else (
-            f"a {type(default).__name__}" + (" (write 1.0, not 1)" if isinstance(default, float) else ""))
-        raise ParamError(f"parameter {name} = {value!r} in {source} is invalid: must be {kind}")
-    return value
-
-
-def load_params_file(path: str | Path, node_name: str = "localizer") -> dict:
-    """Parameter values of a ROS 2 parameter file (``/**`` and ``[/]node_name`` sections, in file order).
-
-    Returns {name: value} for the names set in the file (a subset of :class:`LocalizerParams`).
-    Raises ParamError naming the file for a missing/unparsable file, an unknown name or a value of
-    the wrong type (the same rule as ROS: a float must be written with a decimal point).
-    """
-    import yaml
-
-    path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, yaml.YAMLError) as exc:
-        raise ParamError(f"cannot read parameter file {path}: {exc}") from exc
-    if not isinstance(doc, dict):
-        raise ParamError(f"parameter file {path} is not a mapping; expected '/**: ros__parameters: ...'")
-    values: dict = {}
-    for key, section in doc.items():
-        if str(key).strip("/") not in ("**", node_name):
-            continue
-        params = (section or {}).get("ros__parameters") if isinstance(section, dict) else None
-        if not isinstance(params, dict):
-            raise ParamError(f"parameter file {path}: section {key!r} has no 'ros__parameters' mapping")
-        for name, value in params.items():
-            if name not in _BY_NAME:
-                raise ParamError(f"unknown parameter {name} in {path}; known: {', '.join(_BY_NAME)}")
-            values[name] = _check_type(name, value, default_of(name), str(path))
-    return values
-
-
-def add_param_flags(parser: argparse.ArgumentParser, names=OFFLINE_PARAMS) -> None:
-    """Add ``--params-file`` and one flag per parameter (``--num-samples`` for ``num_samples``...).
-
-    Flags default to None (= the file's value, else the parameter's default); ``base_to_sensor``
-    takes six numbers. Read them back with :func:`params_from_args`.
-    """
-    group = parser.add_argument_group(
-        "localizer parameters",
-        "the node's parameters (config/localizer.yaml); a flag overrides --params-file")
-    group.add_argument("--params-file", type=Path, default=None,
-                       help="ROS 2 parameter file of the localizer node, e.g. config/localizer.yaml")
-    for name in names:
-        p, default = _BY_NAME[name], default_of(name)
-        flag = "--" + name.replace("_", "-")
-        text = f"{p.doc} (default {default!r})"
-        if p.type is bool:
-            group.add_argument(flag, type=_parse_bool, default=None, metavar="true|false", help=text)
-        elif p.type is list:
-            group.add_argument(flag, type=float, nargs=len(default), default=None, metavar="V", help=text)
-        else:
-            metavar = "{" + ",".join(map(str, p.choices)) + "}" if p.choices else None
-            group.add_argument(flag, type=p.type, default=None, metavar=metavar, help=text)
-
-
-def _parse_bool(text: str) -> bool:
-    if text.lower() not in ("true", "false"):
-        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
-    return text.lower() == "true"
-
-
-def params_from_args(args: argparse.Namespace, names=OFFLINE_PARAMS) -> LocalizerParams:
-    """Validated LocalizerParams: defaults, then ``args.params_file``, then the flags that were given."""
-    values = load_params_file(args.params_file) if getattr(args, "params_file", None) else {}
-    for name in names:
-        flag = getattr(args, name, None)
-        if flag is not None:
-            values[name] = [float(v) for v in flag] if isinstance(flag, list) else flag
-    params = LocalizerParams(**values)
-    params.validate()
-    return params
-
-
-_YAML_HEADER = """\
-# Default parameters of the bevdiffloc localizer node, generated from PARAMS in bevdiffloc_core/params.py:
-# edit the table there, then run  python -m bevdiffloc_core.params --write-yaml config/localizer.yaml
-# Use:  ros2 run bevdiffloc_ros localizer --ros-args --params-file config/localizer.yaml
-#       ros2 launch bevdiffloc_ros localizer.launch.py   (this file, installed)
-#       bag_to_poses BAG --out DIR --params-file config/localizer.yaml   (the same poses offline)
-# "/**" applies to the node whatever its name or namespace. Floats must be written with a decimal point
-# (ROS parameters are typed: `tuple_spacing: 1` would be an integer and is refused). Units: m, rad, s.
-/**:
-  ros__parameters:
-"""
-
-
-def _yaml_value(value) -> str:
-    import yaml
-
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        mantissa, e, exponent = repr(value).partition("e")  # YAML 1.1 floats need a point: 1.0e-05
-        return mantissa + ("" if "." in mantissa else ".0") + e + exponent
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_yaml_value(float(v)) for v in value) + "]"
-    if isinstance(value, str) and (value == "" or yaml.safe_load(value) != value or ": " in value):
-        return json.dumps(value)
-    return str(value)
-
-
-def params_yaml() -> str:
-    """The text of ``config/localizer.yaml``: every parameter with its default, its doc as the comment."""
-    lines = ((f"    {p.name}: {_yaml_value(p.default)}", p.doc) for p in PARAMS)
-    return _YAML_HEADER + "".join(f"{line.ljust(36) if len(line) < 36 else line + '  '}# {doc}\n"
-                                  for line, doc in lines)
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bevdiffloc_core.params",
-                                     description="Print or write the localizer's parameter file (PARAMS).")
-    parser.add_argument("--write-yaml", type=Path, metavar="PATH",
-                        help="write the ROS 2 parameter file there, e.g. config/localizer.yaml")
-    parser.add_argument("--check", action="store_true",
-                        help="with --write-yaml: write nothing, exit 1 when PATH differs from PARAMS")
-    args = parser.parse_args(argv)
-    text, path = params_yaml(), args.write_yaml
-    if path is None:
-        if args.check:
-            parser.error("--check needs --write-yaml PATH")
-        sys.stdout.write(text)
-    elif args.check:
-        if (path.read_text(encoding="utf-8") if path.is_file() else None) != text:
-            print(f"{path} differs from PARAMS; run: python -m bevdiffloc_core.params --write-yaml {path}",
-                  file=sys.stderr)
-            return 1
-        print(f"{path} is up to date")
-    else:
-        path.write_text(text, encoding="utf-8")
-        print(f"wrote {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

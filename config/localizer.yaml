@@ -1,5 +1,5 @@
 # Default parameters of the bevdiffloc localizer node, generated from PARAMS in bevdiffloc_core/params.py:
-# edit the table there, then run  python -m bevdiffloc_core.params --write-yaml config/localizer.yaml
+# edit the table there, then run  python -m bevdiffloc_core.param_files --write-yaml config/localizer.yaml
 # Use:  ros2 run bevdiffloc_ros localizer --ros-args --params-file config/localizer.yaml
 #       ros2 launch bevdiffloc_ros localizer.launch.py   (this file, installed)
 #       bag_to_poses BAG --out DIR --params-file config/localizer.yaml   (the same poses offline)
@@ -41,6 +41,13 @@
     diagnostics_period: 1.0         # s between /diagnostics messages
     log_period: 10.0                # s between status log lines
     warn_period: 5.0                # s between repeated warnings of one kind
+    publish_tf: true                # TF on /tf at each verified pose: map -> odom with odom_topic, else map -> base_frame
+    odom_topic: ""                  # nav_msgs/Odometry of odom_frame -> base_frame; '' = none (TF map -> base_frame)
+    odom_frame: odom                # the odometry's frame (the child of map_frame on /tf)
+    tf_rate: 10.0                   # Hz the last map -> odom is republished between verified poses
+    transform_tolerance: 0.1        # s map -> odom is future-dated by (as amcl's)
+    odom_max_extrapolation: 0.05    # s past the newest odometry a scan may lie and still update map -> odom (held, not extrapolated further)
+    map_cloud_points: 500000        # most map points sent once on map_cloud (transient local) for RViz; 0 = none
     map: ""                         # point map (.map.npz) poses are verified against; "" = the checkpoint's map, none = the model alone
     hypothesis_steps: 4             # DDIM steps per sample when the map checks the model's poses (steps: the model alone)
     tracking: true                  # with a map: track from the last verified pose; false = every tuple on its own

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from bevdiffloc_core.param_files import add_param_flags, load_params_file, main, params_from_args, params_yaml
 from bevdiffloc_core.params import (
     DATABASE_SEARCH_CHOICES,
     DESCRIPTIONS,
@@ -21,13 +22,8 @@ from bevdiffloc_core.params import (
     READ_ONLY,
     LocalizerParams,
     ParamError,
-    add_param_flags,
     checkpoint_path,
     default_of,
-    load_params_file,
-    main,
-    params_from_args,
-    params_yaml,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -134,7 +130,8 @@ def test_the_committed_parameter_file_is_the_generated_one():
     committed = (ROOT / "config" / "localizer.yaml").read_text(encoding="utf-8")
     assert committed == params_yaml(), (
         "config/localizer.yaml is not what PARAMS in bevdiffloc_core/params.py gives (a parameter, default "
-        "or doc changed); regenerate it: python -m bevdiffloc_core.params --write-yaml config/localizer.yaml")
+        "or doc changed); regenerate it: "
+        "python -m bevdiffloc_core.param_files --write-yaml config/localizer.yaml")
 
 
 def test_write_yaml_and_check(tmp_path, capsys):

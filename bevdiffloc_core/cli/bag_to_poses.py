@@ -28,7 +28,7 @@ __all__ = ["main", "build_parser"]
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (flags documented in ``--help``)."""
-    from bevdiffloc_core.params import add_param_flags
+    from bevdiffloc_core.param_files import add_param_flags
 
     p = argparse.ArgumentParser(
         prog="bag_to_poses",
@@ -64,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     from bevdiffloc_core.localizer import load_localizer
     from bevdiffloc_core.mapping import MapError
     from bevdiffloc_core.outputs import output_name, process_bag
-    from bevdiffloc_core.params import ParamError, checkpoint_path, params_from_args
+    from bevdiffloc_core.param_files import params_from_args
+    from bevdiffloc_core.params import ParamError, checkpoint_path
 
     try:
         params = params_from_args(args)

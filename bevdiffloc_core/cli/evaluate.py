@@ -35,7 +35,7 @@ __all__ = ["main", "build_parser", "evaluate_bags", "retrieval_baseline"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ..params import add_param_flags
+    from ..param_files import add_param_flags
 
     p = argparse.ArgumentParser(
         prog="evaluate",
@@ -73,10 +73,9 @@ def evaluate_bags(localizer, bags, *, options=None, every=1, progress=True, keep
     ``cov`` is the model's covariance moved to the base frame (not inflated for flagged poses).
     Frames without a pose, ground truth or a complete tuple are left out (their count is kept).
     """
-    from tqdm import tqdm
-
     from ..bags import BagReader
     from ..batch import localize_frames
+    from ..progress import progress as progress_bar
 
     estimator = localizer.estimator
     out = {}
@@ -92,7 +91,7 @@ def evaluate_bags(localizer, bags, *, options=None, every=1, progress=True, keep
                     yield fr
 
             rows = []
-            bar = tqdm(
+            bar = progress_bar(
                 total=len(reader), desc=f"evaluate {name}", unit="scan", disable=not progress, leave=False
             )
             localizer.reset()  # every bag starts with an empty tuple buffer
@@ -131,9 +130,8 @@ def evaluate_bags(localizer, bags, *, options=None, every=1, progress=True, keep
 
 def retrieval_baseline(db_bags, queries: dict, bev, cache_dir, progress=True):
     """Nearest-training-frame poses for each sequence's evaluated frames -> {seq: pred (N, 3)}."""
-    from tqdm import tqdm
-
     from ..geometry import pose2d_of
+    from ..progress import progress as progress_bar
     from ..retrieval import RetrievalConfig, RetrievalIndex, polar_descriptor
     from ..train.dataset import load_sequences
 
@@ -141,7 +139,8 @@ def retrieval_baseline(db_bags, queries: dict, bev, cache_dir, progress=True):
     descs, poses = [], []
     for seq in load_sequences(db_bags, bev, cache_dir, progress=progress):
         ids = np.flatnonzero(seq.valid)
-        for j in tqdm(ids, desc=f"retrieval db {seq.name}", unit="scan", disable=not progress, leave=False):
+        for j in progress_bar(ids, desc=f"retrieval db {seq.name}", unit="scan", disable=not progress,
+                              leave=False):
             descs.append(polar_descriptor(bev.image(seq.points(int(j))), cfg))
         poses.append(pose2d_of(seq.poses[ids]))
     index = RetrievalIndex(np.stack(descs), np.concatenate(poses), cfg)
@@ -251,7 +250,8 @@ def _run(args) -> int:
     from .. import evaluate as ev
     from ..batch import BatchOptions
     from ..localizer import load_localizer
-    from ..params import OFFLINE_PARAMS, checkpoint_path, params_from_args
+    from ..param_files import params_from_args
+    from ..params import OFFLINE_PARAMS, checkpoint_path
 
     progress = not args.no_progress
     params = params_from_args(args)
