@@ -70,7 +70,8 @@ from bevdiffloc_core.localizer import (
 from bevdiffloc_core.params import LocalizerParams, ParamError, checkpoint_path
 from bevdiffloc_ros.diagnostics import Counters, RateLimiter, buffer_warning, diagnostic_status, flag_warning
 from bevdiffloc_ros.executor import make_executor
-from bevdiffloc_ros.messages import diagnostics_message, hypotheses_message, pose_message
+from bevdiffloc_ros.messages import diagnostics_message
+from bevdiffloc_ros.outputs import NodeOutputs
 from bevdiffloc_ros.parameters import changes_of, declare_parameters
 
 __all__ = ["LocalizerNode", "main"]
@@ -137,29 +138,21 @@ class LocalizerNode(Node):
         self._warn = RateLimiter(self.params.warn_period)
 
         from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
         from sensor_msgs.msg import PointCloud2
         from std_srvs.srv import Trigger
 
         self._cloud_type = PointCloud2
         qos_in = (qos_profile_sensor_data if self.params.qos == "sensor_data"
                   else QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
-        self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, self.params.output_topic,
-                                              QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
-        self.initialpose_pub = self.create_publisher(
-            PoseWithCovarianceStamped, self.params.initialpose_topic,
-            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timers_group = MutuallyExclusiveCallbackGroup()
+        self.outputs = NodeOutputs(self, lambda: self.params, self.verifier, self._timers_group, steady)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
-        self.hypotheses_pub = self.create_publisher(PoseArray, "hypotheses", QoSProfile(depth=5))
-        reliable10 = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.verified_pub = self.create_publisher(PoseWithCovarianceStamped, "verified_pose", reliable10)
         self._input_group = MutuallyExclusiveCallbackGroup()
         self.subscription = self.create_subscription(PointCloud2, self.params.input_topic, self._on_cloud,
                                                      qos_in, raw=True, callback_group=self._input_group)
         self.service = self.create_service(Trigger, "relocalize", self._on_relocalize,
                                            callback_group=ReentrantCallbackGroup())
-        steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._timers_group = MutuallyExclusiveCallbackGroup()
         self.create_timer(self.params.diagnostics_period, self._publish_diagnostics,
                           callback_group=self._timers_group, clock=steady)
         self.create_timer(self.params.log_period, self._log_status, callback_group=self._timers_group,
@@ -174,7 +167,7 @@ class LocalizerNode(Node):
             self._denoiser.start()
         self.get_logger().info(
             f"listening on {self.subscription.topic_name} ({self.params.qos}), publishing "
-            f"{self.pose_pub.topic_name} in frame {self.params.map_frame!r}")
+            f"{self.outputs.pose_pub.topic_name} in frame {self.params.map_frame!r}")
 
     # ------------------------------------------------------------------ parameters
     def _on_set_parameters(self, parameters: list[Parameter]):
@@ -325,14 +318,7 @@ class LocalizerNode(Node):
                         f"{self.subscription.topic_name}: {outcome.reason}: {outcome.detail}")
 
     def _publish(self, outcome: Result, arrival: float, request: _Request | None) -> None:
-        msg = pose_message(outcome, self.params.map_frame)
-        self.pose_pub.publish(msg)
-        if self.params.publish_initialpose or request is not None:
-            self.initialpose_pub.publish(msg)
-        if outcome.verified:
-            self.verified_pub.publish(msg)
-        if outcome.hypotheses is not None:
-            self.hypotheses_pub.publish(hypotheses_message(outcome, self.params.map_frame))
+        self.outputs.publish(outcome, initialpose=request is not None)
         self.counters.published(time.monotonic() - arrival, outcome.estimate.confidence, bool(outcome.flags),
                                 not outcome.exact_tuple, outcome)
         if request is not None:
@@ -358,7 +344,7 @@ class LocalizerNode(Node):
                                 + ("" if req.outcome.verified is None else
                                    f", {'verified' if req.outcome.verified else 'unverified'} by the map")
                                 + "; published on "
-                                f"{self.initialpose_pub.topic_name}")
+                                f"{self.outputs.initialpose_pub.topic_name}")
         else:
             if self._request is req:
                 self._request = None

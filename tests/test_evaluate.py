@@ -391,3 +391,28 @@ def test_inside_yaw_interval_on_the_circle():
     assert inside_yaw_interval(pred, gt, cov).tolist() == [True, False, False]  # 0.02 across the wrap
     with pytest.raises(ValueError, match="cov must be"):
         inside_yaw_interval(pred, gt, cov[:, :2, :2])
+
+
+def test_trajectory_over_the_map_draws_its_points_under_the_poses(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bevdiffloc_core.evaluate.plots import draw_map_points
+
+    rng = np.random.default_rng(0)
+    ground = np.column_stack([rng.uniform(-50, 50, (1000, 2)), np.full(1000, -2.0)])  # dropped: ground
+    walls = np.column_stack([rng.uniform(-50, 50, (3000, 2)), np.full(3000, 1.0)])
+    fig, ax = plt.subplots()
+    draw_map_points(ax, np.concatenate([ground, walls]), most=1000)
+    (drawn,) = ax.collections
+    assert drawn.get_label() == "map points" and drawn.get_zorder() == 0
+    assert len(drawn.get_offsets()) == 1000  # every 3rd of the 3000 above the ground
+    plt.close(fig)
+    t = np.linspace(0, 2 * np.pi, 60)
+    gt = np.column_stack([30 * np.cos(t), 30 * np.sin(t), t])
+    e_t, e_y = ev.pose_errors(gt, gt)
+    png = ev.plot_trajectory(tmp_path / "m.png", gt, gt, e_t, e_y, verified=np.ones(60, bool),
+                             map_points=walls)
+    assert png.stat().st_size > 0

@@ -29,11 +29,12 @@ class _Recorded:
 
 def _stand_ins(share: Path) -> dict[str, types.ModuleType]:
     mods = {}
-    for name in ("launch", "launch.actions", "launch.substitutions", "launch_ros", "launch_ros.actions",
-                 "ament_index_python", "ament_index_python.packages"):
+    for name in ("launch", "launch.actions", "launch.conditions", "launch.substitutions", "launch_ros",
+                 "launch_ros.actions", "ament_index_python", "ament_index_python.packages"):
         mods[name] = types.ModuleType(name)
     for module, cls in (("launch", "LaunchDescription"), ("launch.actions", "DeclareLaunchArgument"),
-                        ("launch.substitutions", "LaunchConfiguration"), ("launch_ros.actions", "Node")):
+                        ("launch.conditions", "IfCondition"), ("launch.substitutions", "LaunchConfiguration"),
+                        ("launch_ros.actions", "Node")):
         setattr(mods[module], cls, type(cls, (_Recorded,), {}))
 
     def get_package_share_directory(package: str) -> str:
@@ -76,8 +77,13 @@ def test_launch_starts_the_installed_localizer_with_the_installed_parameter_file
     Config = mods["launch.substitutions"].LaunchConfiguration
     nodes = [a for a in actions if isinstance(a, Node)]
     args = {a.args[0]: a.kwargs for a in actions if isinstance(a, Arg)}
-    assert len(nodes) == 1
-    node = nodes[0].kwargs
+    assert [n.kwargs["package"] for n in nodes] == ["bevdiffloc_ros", "rviz2"]
+    node, rviz = nodes[0].kwargs, nodes[1].kwargs
+    # rviz:=true starts RViz 2 with the installed display config (default: not started)
+    assert args["rviz"]["default_value"] == "false"
+    assert rviz["condition"] == mods["launch.conditions"].IfCondition(Config("rviz"))
+    assert rviz["arguments"] == ["-d", str(share / "rviz" / "localizer.rviz")]
+    assert (ROOT / "rviz" / "localizer.rviz").is_file()
     assert node["package"] == "bevdiffloc_ros" and node["executable"] == "localizer"
     assert node["executable"] in _executables()  # what colcon installs into lib/bevdiffloc_ros/
     assert node["parameters"] == [Config("params_file")]
@@ -87,3 +93,21 @@ def test_launch_starts_the_installed_localizer_with_the_installed_parameter_file
     assert default == share / "config" / "localizer.yaml"
     assert (ROOT / default.relative_to(share)).is_file()
     assert args["points_topic"]["default_value"] == "points"
+
+
+def test_rviz_config_shows_the_map_transient_local_the_pose_covariance_hypotheses_and_tf():
+    import yaml
+
+    cfg = yaml.safe_load((ROOT / "rviz" / "localizer.rviz").read_text())
+    manager = cfg["Visualization Manager"]
+    assert manager["Global Options"]["Fixed Frame"] == "map"
+    shown = {d["Class"].split("/")[-1]: d for d in manager["Displays"]}
+    cloud = shown["PointCloud2"]["Topic"]
+    # the node sends the map once, transient local: a volatile display would show nothing
+    assert cloud["Value"] == "/map_cloud" and cloud["Durability Policy"] == "Transient Local"
+    assert cloud["Reliability Policy"] == "Reliable"
+    poses = [d for d in manager["Displays"] if d["Class"].endswith("PoseWithCovariance")]
+    assert poses[0]["Topic"]["Value"] == "/pose" and poses[0]["Covariance"]["Value"] is True
+    assert shown["PoseArray"]["Topic"]["Value"] == "/hypotheses" and "TF" in shown
+    setup = (ROOT / "setup.py").read_text()
+    assert 'glob("rviz/*.rviz")' in setup and 'f"share/{PACKAGE}/rviz"' in setup

@@ -71,6 +71,7 @@ def test_ament_index_resolves_the_prefix(install_space, monkeypatch):
     assert (share / "config" / "fastdds_shm.xml").is_file()
     # `ros2 launch bevdiffloc_ros localizer.launch.py` finds the launch file in share/PKG/launch/
     assert (share / "launch" / "localizer.launch.py").is_file()
+    assert (share / "rviz" / "localizer.rviz").is_file()  # rviz:=true and rviz2 -d find it here
 
 
 def test_every_executable_runs_like_ros2_run(install_space):

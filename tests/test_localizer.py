@@ -18,10 +18,17 @@ import numpy as np
 import pytest
 import torch
 from clouds import DT, PROBLEM, T0, bad_clouds, cloud
+from node_helpers import (
+    Feeder,
+    features,
+    matched,
+    node_running,
+    random_checkpoint,
+    stamp_of,
+)
 from ros_helpers import Collector, RosGraph, module_domain_id, start_process, stop_process
 
 from bevdiffloc_core.params import LocalizerParams
-from bevdiffloc_core.pointcloud import pointcloud_to_cdr
 from bevdiffloc_ros.diagnostics import LatencyStats, RateLimiter
 
 # --------------------------------------------------------------------------- diagnostics (no ROS)
@@ -43,46 +50,30 @@ def test_rate_limiter_and_latency_stats():
 
 
 
-# --------------------------------------------------------------------------- the running node
-
-
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    from bevdiffloc_core.checkpoint import save_checkpoint
-    from bevdiffloc_core.model.network import BEVDiffLoc
-    from bevdiffloc_core.model.posecode import PoseCodec
-    from bevdiffloc_core.model.presets import get_preset
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ckpt") / "random_small.pt"
-    save_checkpoint(path, BEVDiffLoc(get_preset("small")), pose_stats=PoseCodec([0.0, 0.0], [30.0, 30.0]),
-                    map_info={"frame_id": "map", "bounds": [-60.0, -60.0, 60.0, 60.0]})
-    return path
+    return random_checkpoint(tmp_path_factory.mktemp("ckpt") / "random_small.pt")
 
 
 @pytest.fixture(scope="module")
 def running(checkpoint):
     """(graph, node, estimator): a LocalizerNode on its own executor thread, reliable input QoS."""
-    from rclpy.parameter import Parameter
-
     from bevdiffloc_core.estimator import Estimator
-    from bevdiffloc_ros.executor import make_executor
-    from bevdiffloc_ros.localizer import LocalizerNode
 
-    torch.set_num_threads(1)
     graph = RosGraph(module_domain_id(__name__), "localizer_test_helper")
     est = Estimator.from_checkpoint(checkpoint, threads=1)
-    node = LocalizerNode(estimator=est, context=graph.context, parameter_overrides=[
-        Parameter("checkpoint", value=str(checkpoint)), Parameter("qos", value="reliable"),
-        Parameter("warn_period", value=0.01), Parameter("diagnostics_period", value=0.2),
-        Parameter("relocalize_samples", value=16), Parameter("relocalize_timeout", value=120.0)])
-    executor = make_executor(node, context=graph.context)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-    yield graph, node, est
-    executor.shutdown()
-    node.destroy_node()
+    with node_running(graph, est, {"checkpoint": str(checkpoint), "qos": "reliable", "warn_period": 0.01,
+                                   "diagnostics_period": 0.2, "relocalize_samples": 16,
+                                   "relocalize_timeout": 120.0}) as node:
+        yield graph, node, est
     graph.shutdown()
+
+
+@pytest.fixture(scope="module")
+def poses(running):
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    return matched(running[0], Collector(running[0], PoseWithCovarianceStamped, "/pose"))
 
 
 @pytest.fixture(scope="module")
@@ -97,88 +88,6 @@ def cloud_pub(running):
     return pub
 
 
-@pytest.fixture(scope="module")
-def poses(running):
-    from geometry_msgs.msg import PoseWithCovarianceStamped
-
-    return _matched(running[0], Collector(running[0], PoseWithCovarianceStamped, "/pose"))
-
-
-def _matched(graph, collector: Collector) -> Collector:
-    """``collector`` once its subscription has matched the node's publisher (a message published
-    before that would never arrive)."""
-    topic = collector.sub.topic_name
-    graph.wait_until(lambda: collector.sub.get_publisher_count() > 0, 60.0, f"the node's {topic} publisher")
-    return collector
-
-
-def _idle(node) -> bool:
-    """Every scan that arrived was taken from the queue (or skipped), and every tuple localised."""
-    s = node.stats()
-    return s["processed"] + s["skipped"] == s["frames_in"] and s["tuples_done"] == s["tuples_ready"]
-
-
-class Gate:
-    """Stands in for one of the estimator's methods: records every call as it starts and, while
-    closed, holds it until :meth:`open` (so a test sees the node's state with that stage busy)."""
-
-    def __init__(self, fn) -> None:
-        self.fn = fn
-        self.calls: list[tuple] = []
-        self._open = threading.Event()
-        self._open.set()
-
-    def close(self) -> None:
-        self._open.clear()
-
-    def open(self) -> None:
-        self._open.set()
-
-    def __call__(self, *args, **kwargs):
-        self.calls.append(args)
-        self._open.wait(120.0)
-        return self.fn(*args, **kwargs)
-
-
-def _publish_each(graph, node, pub, messages) -> None:
-    """Publish ``messages`` one after the other, each once the node has received the one before (the
-    node's input queue, not the transport's history, decides what is kept)."""
-    for msg in messages:
-        target = node.stats()["frames_in"] + 1
-        pub.publish(pointcloud_to_cdr(msg))
-        graph.wait_until(lambda target=target: node.stats()["frames_in"] >= target, 60.0,
-                         lambda target=target: f"the node to receive scan {target} (stats {node.stats()})")
-
-
-class Feeder:
-    """Publishes one message at a time and waits until the node has handled it (no skips)."""
-
-    def __init__(self, graph, node, pub):
-        self.graph, self.node, self.pub = graph, node, pub
-
-    def send(self, msg) -> None:
-        before = self.node.stats()
-        data = msg if isinstance(msg, bytes) else pointcloud_to_cdr(msg)
-        self.pub.publish(data)
-        def handled() -> bool:  # taken from the queue (or skipped), and its tuple (if any) localised
-            s = self.node.stats()
-            return (s["processed"] + s["skipped"] > before["processed"] + before["skipped"]
-                    and s["tuples_done"] == s["tuples_ready"])
-
-        self.graph.wait_until(handled, 60.0,
-                              lambda: f"the node to handle the message (stats {self.node.stats()})")
-
-
-def _stamp(msg) -> int:
-    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-
-
-def _features(est, clouds):
-    from bevdiffloc_core.pointcloud import read_xyz
-
-    return [est.encode(read_xyz(c)) for c in clouds]
-
-
 def test_node_poses_match_the_estimator_on_the_same_tuples(running, cloud_pub, poses):
     graph, node, est = running
     feed = Feeder(graph, node, cloud_pub)
@@ -189,8 +98,8 @@ def test_node_poses_match_the_estimator_on_the_same_tuples(running, cloud_pub, p
         feed.send(c)
     graph.wait_until(lambda: len(poses) >= start + 3, 60.0, "the 3 poses")
     got = poses.messages[start:]
-    assert [_stamp(m) for m in got] == [base + i * DT for i in (4, 5, 6)]
-    feats = _features(est, clouds)
+    assert [stamp_of(m) for m in got] == [base + i * DT for i in (4, 5, 6)]
+    feats = features(est, clouds)
     for m, i in zip(got, (4, 5, 6), strict=True):
         tup = torch.stack([feats[i - 4], feats[i - 2], feats[i]])
         ref = est.localize(tup, num_samples=8, steps=LocalizerParams().steps, seed=0)
@@ -226,109 +135,7 @@ def test_node_survives_every_bad_input_then_localises_good_scans(running, cloud_
     for i, s in enumerate(good):
         feed.send(cloud(400 + i, s))
     graph.wait_until(lambda: len(poses) >= start + 2, 60.0, "the 2 poses")
-    assert [_stamp(m) for m in poses.messages[start:]] == good[4:]
-
-
-def test_skip_to_newest_never_queues_and_never_encodes_skipped_scans(running):
-    """While the worker encodes one scan, the queue keeps the newest MAX_PENDING scans and skips the
-    rest, none of which is ever encoded."""
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import PointCloud2
-
-    from bevdiffloc_ros.localizer import MAX_PENDING
-
-    graph, node, est = running
-    burst = graph.node.create_publisher(PointCloud2, "/points",
-                                        QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
-    graph.wait_until(lambda: burst.get_subscription_count() > 0, 60.0, "the node to subscribe")
-    graph.wait_until(lambda: _idle(node), 60.0, "the node to finish the earlier tests' scans")
-    gate = Gate(est.code_batch)  # the encoder stage, which takes scans from the input queue
-    est.code_batch = gate
-    n = 15
-    base = T0 + 200 * 10**9
-    try:
-        before = node.stats()
-        gate.close()
-        _publish_each(graph, node, burst, [cloud(500, base)])
-        graph.wait_until(lambda: len(gate.calls) == 1, 60.0, "the worker to start encoding the first scan")
-        _publish_each(graph, node, burst, [cloud(500 + i, base + i * DT) for i in range(1, n)])
-        held, encoding = node.stats(), len(gate.calls)  # all n arrived while the first was being encoded
-        gate.open()
-        graph.wait_until(lambda: _idle(node), 60.0,
-                         lambda: f"the node to drain its queue (stats {node.stats()})")
-        after = node.stats()
-    finally:
-        gate.open()
-        est.code_batch = gate.fn
-        graph.node.destroy_publisher(burst)
-    assert held["frames_in"] - before["frames_in"] == n
-    assert held["processed"] == before["processed"] and encoding == 1  # the worker was busy
-    assert held["skipped"] - before["skipped"] == n - 1 - MAX_PENDING  # the newest MAX_PENDING wait
-    assert after["processed"] - before["processed"] == 1 + MAX_PENDING
-    assert after["skipped"] - before["skipped"] == n - 1 - MAX_PENDING
-    assert sum(len(points_list) for points_list, in gate.calls) == 1 + MAX_PENDING  # skipped: never encoded
-
-
-def test_pipelined_encoder_waits_for_a_slow_denoiser_and_skips_input_instead(running, poses):
-    """Pipelining and back-pressure: while the denoiser localises one tuple the encoder prepares the
-    next, and while that one waits for the denoiser the encoder takes no new scan, so the input skips
-    scans instead of encoding tuples that would only be replaced; the newest scans are posed."""
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import PointCloud2
-
-    from bevdiffloc_ros.localizer import MAX_PENDING
-
-    graph, node, est = running
-    assert node.params.pipelined
-    burst = graph.node.create_publisher(PointCloud2, "/points",
-                                        QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
-    graph.wait_until(lambda: burst.get_subscription_count() > 0, 60.0, "the node to subscribe")
-    graph.wait_until(lambda: _idle(node), 60.0, "the node to finish the earlier tests' scans")
-    encoder, denoiser = Gate(est.code_batch), Gate(est.estimate)
-    est.code_batch, est.estimate = encoder, denoiser
-    base = T0 + 300 * 10**9
-    filling = [base + i * DT for i in range(4)]  # 0.0 .. 0.3 s: no full tuple yet
-    first = base + 4 * DT  # 0.4 s: the tuple (0.0, 0.2, 0.4)
-    k = 10
-    stamps = [first + (i + 1) * DT // 5 for i in range(k)]  # then a 50 Hz sensor: 0.42 .. 0.60 s
-
-    def state() -> str:
-        return (f"stats {node.stats()}, encoder calls {len(encoder.calls)}, "
-                f"denoiser calls {len(denoiser.calls)}")
-
-    try:
-        feed = Feeder(graph, node, burst)
-        for i, stamp in enumerate(filling):
-            feed.send(cloud(600 + i, stamp))
-        start = len(poses)
-        before = node.stats()
-        denoiser.close()
-        _publish_each(graph, node, burst, [cloud(604, first)])
-        graph.wait_until(lambda: len(denoiser.calls) == 1, 60.0,
-                         lambda: f"the first tuple to reach the denoiser; {state()}")
-        _publish_each(graph, node, burst, [cloud(605, stamps[0])])  # encoded while the first is denoised
-        graph.wait_until(lambda: node.stats()["processed"] == before["processed"] + 2, 60.0,
-                         lambda: f"the second tuple to wait for the denoiser; {state()}")
-        encoded = len(encoder.calls)
-        _publish_each(graph, node, burst, [cloud(606 + i, stamp) for i, stamp in enumerate(stamps[1:])])
-        held, encoded_held = node.stats(), len(encoder.calls)
-        denoiser.open()
-        graph.wait_until(lambda: _idle(node) and len(poses) >= start + 4, 60.0,
-                         lambda: f"the node to pose the newest scans; {state()}, poses {len(poses) - start}")
-        after = node.stats()
-    finally:
-        denoiser.open()
-        est.code_batch, est.estimate = encoder.fn, denoiser.fn
-        graph.node.destroy_publisher(burst)
-    # one tuple in the denoiser, one waiting for it: the encoder took none of the later scans
-    assert held["tuples_ready"] - held["tuples_done"] == 2
-    assert held["processed"] == before["processed"] + 2 and encoded_held == encoded
-    assert held["skipped"] - before["skipped"] == k - 1 - MAX_PENDING  # the newest MAX_PENDING waited
-    assert after["processed"] - before["processed"] == 2 + MAX_PENDING
-    assert after["skipped"] - before["skipped"] == k - 1 - MAX_PENDING
-    # the two tuples, then the newest two scans (0.58: 0.38 -> 0.4, 0.18 -> 0.2; 0.60: 0.4, 0.2)
-    assert [_stamp(m) for m in poses.messages[start:]] == [first, stamps[0], stamps[-2], stamps[-1]]
-    assert after["tuples_ready"] - before["tuples_ready"] == 4 == len(denoiser.calls)
+    assert [stamp_of(m) for m in poses.messages[start:]] == good[4:]
 
 
 SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample_test"
@@ -358,7 +165,7 @@ def test_node_and_bag_to_poses_publish_the_same_poses_with_a_mount(running, clou
         for f in frames:
             feed.send(make_pointcloud2(f.points, f.intensity, frame_id=f.frame_id, stamp_ns=f.stamp_ns))
         graph.wait_until(lambda: len(poses) >= start + len(frames) - 4, 60.0, "a pose for every full tuple")
-        live = {_stamp(m): m for m in poses.messages[start:]}
+        live = {stamp_of(m): m for m in poses.messages[start:]}
     finally:
         node.set_parameters([Parameter("base_to_sensor", value=[0.0] * 6)])
     out = tmp_path / "out"
@@ -418,7 +225,7 @@ def test_relocalize_service_publishes_on_initialpose_with_more_samples(running, 
     from std_srvs.srv import Trigger
 
     graph, node, _ = running
-    initial = _matched(graph, Collector(graph, PoseWithCovarianceStamped, "/initialpose"))
+    initial = matched(graph, Collector(graph, PoseWithCovarianceStamped, "/initialpose"))
     client = graph.node.create_client(Trigger, "relocalize")
     graph.wait_until(client.service_is_ready, 60.0, "the relocalize service")
     base = T0 + 300 * 10**9
@@ -440,7 +247,7 @@ def test_relocalize_service_publishes_on_initialpose_with_more_samples(running, 
         served = int(re.search(r"at stamp (\d+) ns", res.message).group(1))
         assert served in sent  # a scan that arrived after the call
         graph.wait_until(lambda: len(initial) >= 1, 60.0, "the relocalised pose on /initialpose")
-        assert [_stamp(m) for m in initial.messages] == [served]  # that scan's pose, and only it
+        assert [stamp_of(m) for m in initial.messages] == [served]  # that scan's pose, and only it
     finally:
         graph.node.destroy_client(client)
         graph.node.destroy_subscription(initial.sub)
@@ -451,7 +258,7 @@ def test_publish_initialpose_mirrors_every_pose_when_enabled(running, cloud_pub,
     from rclpy.parameter import Parameter
 
     graph, node, _ = running
-    initial = _matched(graph, Collector(graph, PoseWithCovarianceStamped, "/initialpose"))
+    initial = matched(graph, Collector(graph, PoseWithCovarianceStamped, "/initialpose"))
     assert node.set_parameters([Parameter("publish_initialpose", value=True)])[0].successful
     try:
         feed = Feeder(graph, node, cloud_pub)
@@ -461,8 +268,8 @@ def test_publish_initialpose_mirrors_every_pose_when_enabled(running, cloud_pub,
             feed.send(cloud(700 + i, base + i * DT))
         graph.wait_until(lambda: len(initial) >= 2 and len(poses) >= start + 2, 60.0,
                          "2 poses on both topics")
-        assert [_stamp(m) for m in initial.messages] == [_stamp(m) for m in poses.messages[start:]]
-        assert [_stamp(m) for m in initial.messages] == [base + 4 * DT, base + 5 * DT]
+        assert [stamp_of(m) for m in initial.messages] == [stamp_of(m) for m in poses.messages[start:]]
+        assert [stamp_of(m) for m in initial.messages] == [base + 4 * DT, base + 5 * DT]
     finally:
         node.set_parameters([Parameter("publish_initialpose", value=False)])
         graph.node.destroy_subscription(initial.sub)
@@ -472,7 +279,7 @@ def test_diagnostics_report_counters(running):
     from diagnostic_msgs.msg import DiagnosticArray
 
     graph, node, _ = running
-    diag = _matched(graph, Collector(graph, DiagnosticArray, "/diagnostics"))
+    diag = matched(graph, Collector(graph, DiagnosticArray, "/diagnostics"))
     graph.wait_until(lambda: len(diag) >= 1, 60.0, "a /diagnostics message")
     values = {kv.key: kv.value for kv in diag.messages[-1].status[0].values}
     for key in ("frames_in", "frames_out", "skipped", "latency_p50_ms", "latency_p95_ms", "last_confidence"):

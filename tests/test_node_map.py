@@ -4,12 +4,12 @@ tracking with the inlier ratio, and ``relocalize`` forcing a global step while a
 
 from __future__ import annotations
 
-import threading
+import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from node_helpers import node_running
 from ros_helpers import Collector, RosGraph, module_domain_id
 
 from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT
@@ -24,28 +24,16 @@ pytestmark = pytest.mark.skipif(not (DEFAULT_CHECKPOINT.is_file()
 
 @pytest.fixture(scope="module")
 def running():
-    from rclpy.parameter import Parameter
-
     from bevdiffloc_core.bags import BagReader
     from bevdiffloc_core.localizer import load_estimator
     from bevdiffloc_core.params import LocalizerParams
-    from bevdiffloc_ros.executor import make_executor
-    from bevdiffloc_ros.localizer import LocalizerNode
 
-    torch.set_num_threads(1)
     graph = RosGraph(module_domain_id(__name__), "map_test_helper")
-    est = load_estimator(LocalizerParams())
-    node = LocalizerNode(estimator=est, context=graph.context, parameter_overrides=[
-        Parameter("qos", value="reliable"), Parameter("diagnostics_period", value=0.2),
-        Parameter("warmup", value=False)])
-    executor = make_executor(node, context=graph.context)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
     with BagReader(SAMPLE) as reader:
         frames = [f for _, f in zip(range(40), reader, strict=False)]
-    yield graph, node, frames
-    executor.shutdown()
-    node.destroy_node()
+    with node_running(graph, load_estimator(LocalizerParams()),
+                      {"qos": "reliable", "diagnostics_period": 0.2, "warmup": False}) as node:
+        yield graph, node, frames
     graph.shutdown()
 
 
@@ -72,8 +60,18 @@ def test_verified_poses_hypotheses_diagnostics_and_relocalize(running):
         assert graph.spin_until(lambda: node.stats()["processed"] > before["processed"]
                                 and node.stats()["tuples_done"] == node.stats()["tuples_ready"], 60.0)
 
+    have_tf = importlib.util.find_spec("tf2_msgs") is not None
+    if have_tf:
+        from tf2_msgs.msg import TFMessage
+
+        from bevdiffloc_ros.tf_output import TF_QOS
+
+        tf = Collector(graph, TFMessage, "/tf", TF_QOS)
+        graph.wait_until(lambda: node.outputs.tf.pub.get_subscription_count() > 0, 15.0, "the /tf subscriber")
     for f in frames[:25]:
         send(f)
+        if have_tf and node.stats()["verified"] == 0:
+            assert node.outputs.tf.sent == 0  # nothing on /tf before the first verified pose
     assert graph.spin_until(lambda: len(poses) >= 21 and len(verified) >= 19, 10.0), (len(poses),
                                                                                       len(verified))
     truth = {f.stamp_ns: f.pose for f in frames}
@@ -85,6 +83,16 @@ def test_verified_poses_hypotheses_diagnostics_and_relocalize(running):
         assert 0 < cov[0, 0] < 0.25 and np.all(np.linalg.eigvalsh(cov) > 0)  # a registration's few cm
     assert len(hyps) >= 1 and len(hyps.messages[0].poses) >= 1  # the global step that started the track
     assert graph.spin_until(lambda: len(verified) == node.stats()["verified"], 5.0)  # one message each
+    if have_tf:  # no odometry: map -> base_link at each verified pose, its stamp, never republished
+        assert graph.spin_until(lambda: len(tf) == len(verified), 5.0), (len(tf), len(verified))
+        for m, t in zip(verified.messages, tf.messages, strict=True):
+            (tr,) = t.transforms
+            assert (tr.header.frame_id, tr.child_frame_id) == ("map", "base_link")
+            assert tr.header.stamp == m.header.stamp
+            assert (tr.transform.translation.x, tr.transform.translation.y) == pytest.approx(
+                (m.pose.pose.position.x, m.pose.pose.position.y), abs=1e-9)
+            q, r = tr.transform.rotation, m.pose.pose.orientation  # q and -q are one rotation
+            assert abs(q.x * r.x + q.y * r.y + q.z * r.z + q.w * r.w) == pytest.approx(1.0, abs=1e-9)
     s = node.stats()
     assert s["tracking"] >= 15 and s["global_steps"] >= 1
     assert graph.spin_until(lambda: any("verified" in st.message for m in diag.messages for st in m.status),
@@ -102,3 +110,25 @@ def test_verified_poses_hypotheses_diagnostics_and_relocalize(running):
     assert graph.spin_until(future.done, 30.0)
     assert future.result().success and "verified by the map" in future.result().message
     assert node.stats()["global_steps"] == steps + 1
+
+
+def test_the_map_arrives_once_to_a_late_subscriber(running):
+    """map_cloud: the shipped map at the default size, transient local, so an RViz started later gets it."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    from bevdiffloc_core.params import LocalizerParams
+    from bevdiffloc_core.pointcloud import read_xyz
+    from bevdiffloc_ros.tf_output import thinned
+
+    graph, node, _ = running
+    late = Collector(graph, PointCloud2, "/map_cloud", QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    graph.wait_until(lambda: len(late) == 1, 30.0, "the map cloud")
+    msg = late.messages[0]
+    most = LocalizerParams().map_cloud_points
+    expected = thinned(node.verifier.matcher.map.points, most)
+    assert msg.header.frame_id == "map" and 0.5 * most < msg.width * msg.height <= most
+    np.testing.assert_array_equal(read_xyz(msg), expected)
+    graph.spin_for(0.5)  # nothing more comes: it is sent once
+    assert len(late) == 1

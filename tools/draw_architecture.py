@@ -160,8 +160,8 @@ def _node(c: Canvas, L: float, R: float, CW: float, gx: float) -> tuple[Box, Box
     c.arrow([(sub.right, sub.cy), (queue.x, queue.cy)], "bytes", at=(sub.right + 20, sub.cy - 6), ha="center")
     c.box(R, 86, 195, "service relocalize", "_on_relocalize",
           ["Localizer.request_global(),", "then waits for the next pose"], NODE)
-    pubs = c.box(R + 215, 86, CW - 215, "publishers", "bevdiffloc_ros/messages.py",
-                 ["pose, verified_pose, hypotheses,", "initialpose, /diagnostics"], NODE)
+    pubs = c.box(R + 215, 86, CW - 215, "publishers", "outputs.py, tf_output.py",
+                 ["pose, verified_pose, hypotheses, /tf", "(map -> odom), map_cloud, /diagnostics"], NODE)
     worker = c.box(L, 178, CW, "worker thread 'localizer-worker' (prepare)", "_work, _handle",
                    ["deserialize, then Localizer.prepare_cloud(msg, index) (decode + prepare);",
                     "REJECTED, BUFFERING: counted (diagnostics.py); a Pending: to the denoiser thread"], NODE)

@@ -55,9 +55,19 @@ def map_axes(ax, *positions, pad: float = 0.05, min_span_m: float = 20.0, nbins:
         ax.tick_params(axis="x", labelrotation=30)
 
 
+def draw_map_points(ax, points, most: int = 400_000) -> None:
+    """The map's points (N, >= 2) under a top-down plot, light grey, rasterised: those above the ground
+    (more than 1 m under the median height is dropped), thinned by an even stride to at most ``most``."""
+    pts = np.asarray(points, dtype=np.float32)
+    if pts.shape[1] > 2:
+        pts = pts[pts[:, 2] - np.median(pts[:, 2]) > -1.0]
+    pts = pts[::max(1, -(-len(pts) // most))]
+    ax.scatter(pts[:, 0], pts[:, 1], s=0.05, c="0.78", lw=0, rasterized=True, label="map points", zorder=0)
+
+
 def plot_trajectory(
     path, gt, pred, e_t, e_y_deg, *, mode: str = "success", title: str = "", yaw_range_deg: float = 5.0,
-    verified=None,
+    verified=None, map_points=None,
 ) -> Path:
     """Save a top-down trajectory figure as PNG.
 
@@ -66,6 +76,7 @@ def plot_trajectory(
     clipped to [0, yaw_range_deg]. ``verified`` (N,) bool (with mode="success"): poses the map verified
     are drawn as filled dots (red right, black wrong), unverified ones as hollow orange circles, so the
     two kinds stand apart at a glance. The star marks the first frame. gt, pred: (N, 3) map-frame poses.
+    ``map_points`` (M, 3): the point map, drawn under the trajectory in grey (:func:`draw_map_points`).
     Axes framed by :func:`map_axes` around both; the legend sits below the axes, off the data, with
     every marker drawn at one size.
     """
@@ -77,7 +88,10 @@ def plot_trajectory(
     e_y = np.asarray(e_y_deg)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=110)
-    ax.plot(gt[:, 0], gt[:, 1], color="0.75", lw=2.0, label="ground truth", zorder=1)
+    if map_points is not None:
+        draw_map_points(ax, map_points)
+    ax.plot(gt[:, 0], gt[:, 1], color="0.75" if map_points is None else "0.45", lw=2.0, label="ground truth",
+            zorder=1)
     if mode == "success" and verified is not None:
         ok = success_mask(e_t, e_y)
         v = np.asarray(verified, dtype=bool)
