@@ -151,9 +151,8 @@ def process_bag(localizer: Localizer, bag: str | Path, out_root: str | Path,
         BagError: the bag cannot be read (from ``bags.BagReader``).
         BatchError: output conflict or the checkpoint's map differs from the bag's.
     """
-    from tqdm import tqdm
-
     from bevdiffloc_core.bags import BagReader
+    from bevdiffloc_core.progress import progress as progress_bar
 
     opt = options or BatchOptions()
     bag, out_root = Path(bag), Path(out_root)
@@ -182,7 +181,7 @@ def process_bag(localizer: Localizer, bag: str | Path, out_root: str | Path,
                                  with_gt=with_gt, options=asdict(opt), checkpoint=checkpoint,
                                  params={k: settings[k] for k in settings if k in OFFLINE_PARAMS})
             keep: list[Result] = []
-            bar = tqdm(reader, total=len(reader), desc=name, unit="scan", disable=not progress)
+            bar = progress_bar(reader, total=len(reader), desc=name, unit="scan", disable=not progress)
             pose_bag = PoseBagWriter(partial / "poses", frame_id=localizer.params.map_frame, topic=pose_topic,
                                      map_info=reader.map_info)
             with (pose_bag as bag_w, TumWriter(partial / "poses.tum") as tum_w,

@@ -202,19 +202,18 @@ def offline_poses(bag: str | Path, checkpoint: str | Path | None, *, threads: in
     the node publishes them (base frame in the map frame), with the node's parameters (``extra_params`` as
     given to :func:`record_live`). The same ``Localizer`` as the node, batch size 1.
     """
-    from tqdm import tqdm
-
     from bevdiffloc_core.bags import BagReader
     from bevdiffloc_core.batch import BatchOptions, localize_frames
     from bevdiffloc_core.localizer import load_localizer
     from bevdiffloc_core.params import OFFLINE_PARAMS, LocalizerParams
+    from bevdiffloc_core.progress import progress as progress_bar
 
     given = {k: v for k, v in (extra_params or {}).items() if k in OFFLINE_PARAMS}
     params = LocalizerParams(**{**given, "checkpoint": str(checkpoint or ""), "threads": int(threads)})
     localizer = load_localizer(params)
     out = {}
     with BagReader(bag) as reader:
-        frames = tqdm(reader, total=len(reader), desc="offline", unit="scan", disable=not progress)
+        frames = progress_bar(reader, total=len(reader), desc="offline", unit="scan", disable=not progress)
         for r in localize_frames(localizer, frames, BatchOptions(batch_size=1)):
             if r.ok:
                 out[r.stamp_ns] = (float(r.pose[0]), float(r.pose[1]), float(r.pose[2]), r.covariance,
@@ -258,6 +257,14 @@ def _fmt_summary(name: str, s: dict) -> str:
             f"{s['median_t']:9.2f} {s['mean_y']:9.2f} {s['median_y']:9.2f}")
 
 
+def _map_points(checkpoint: Path):
+    """The points of the map the localizer verified against (beside the checkpoint), or None."""
+    from bevdiffloc_core.mapping.pointmap import PointMap, map_path_for
+
+    path = map_path_for(checkpoint)
+    return PointMap.load(path).points if path.is_file() else None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="live_demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--bag", default=str(REPO_ROOT / "bags" / "sample_test"), help="bag to replay")
@@ -269,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "shared with other processes; 0 = torch's default, all cores)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: from the process id)")
     p.add_argument("--no-offline", action="store_true", help="skip the offline comparison")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar for the offline comparison")
     p.add_argument("--venv-localizer", action="store_true",
                    help="run the venv's localizer even when the colcon install exists")
     return p
@@ -321,7 +329,8 @@ def main(argv: list[str] | None = None) -> int:
         live.update(verified=float(100 * verified.mean()),
                     right_when_verified=float(100 * ok[verified].mean()) if verified.any() else float("nan"))
         png = evaluate.plot_trajectory(out / "trajectory.png", gt, pred, e_t, e_y, mode="success",
-                                       title=f"live: {bag.name}", verified=verified if run.verified else None)
+                                       title=f"live: {bag.name}", verified=verified if run.verified else None,
+                                       map_points=_map_points(ckpt))
         result["trajectory_png"] = str(png)
         with open(out / "poses.csv", "w", encoding="utf-8") as f:
             f.write("stamp_ns,x,y,yaw,gt_x,gt_y,gt_yaw,e_t,e_y_deg,verified\n")
@@ -329,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
                 row = [*pred[k], *gt[k], e_t[k], e_y[k]]
                 f.write(f"{s}," + ",".join(f"{v:.5f}" for v in row) + f",{str(bool(verified[k])).lower()}\n")
     if not args.no_offline:
-        off = offline_poses(bag, ckpt, threads=args.threads)
+        off = offline_poses(bag, ckpt, threads=args.threads, progress=not args.no_progress)
         offline, _, _, _ = score(bag, off)
         lines.append(_fmt_summary("offline", offline))
         common = sorted(set(off) & set(run.poses))

@@ -307,7 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
                    help="wait until N subscribers are matched on the cloud topics before playing")
     p.add_argument("--wait-timeout", type=float, default=30.0, help="longest wait for subscribers, s")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true",
+                   help="no progress (a bar on a terminal, a line every 5 s otherwise)")
     return p
 
 
@@ -343,11 +344,10 @@ def main(argv: list[str] | None = None) -> int:
         if options.wait_subscribers and not player.wait_for_subscribers():
             log.warning(f"fewer than {options.wait_subscribers} subscriber(s) on "
                         f"{', '.join(player.sensor_topics)} after {options.wait_timeout_s} s; playing anyway")
-        from tqdm import tqdm
+        from bevdiffloc_core.progress import progress as progress_bar
 
         total = None if args.loop else player.total()
-        with tqdm(total=total, unit="msg", desc="replay", disable=args.quiet or not sys.stderr.isatty(),
-                  ) as bar:
+        with progress_bar(total=total, unit="msg", desc="replay", disable=args.quiet) as bar:
             started = time.monotonic()
             counts = player.play(progress=bar.update)
         elapsed = time.monotonic() - started

@@ -127,7 +127,8 @@ def test_hits_cut_into_sweeps_at_the_azimuth_wrap(tmp_path, capsys):
     out = tmp_path / "bag"
     assert convert_nclt.main([str(root), str(out)]) == 0
     captured = capsys.readouterr()
-    assert "wrote 2 scans (hits, frame body)" in captured.out and "2scan" in captured.err  # progress bar
+    assert "wrote 2 scans (hits, frame body)" in captured.out
+    assert "2012-02-19: 2 scans," in captured.err  # the progress (a plain line: stderr is no terminal)
     assert convert_nclt.main([str(root), str(tmp_path / "quiet"), "--no-progress"]) == 0
     assert capsys.readouterr().err == ""
     with BagReader(out) as r:

@@ -177,7 +177,7 @@ def test_cli_png_scans_drops_and_metadata(tmp_path, capsys):
     assert convert_oxford.main(argv) == 0
     captured = capsys.readouterr()
     printed = captured.out
-    assert "0/4" in captured.err  # the progress bar, by default
+    assert ": 2/4 scans (50 %)" in captured.err  # the progress (a plain line: stderr is no terminal)
     assert convert_oxford.main([argv[0], str(tmp_path / "quiet"), *argv[2:], "--no-progress"]) == 0
     assert capsys.readouterr().err == ""
     assert (

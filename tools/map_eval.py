@@ -32,16 +32,16 @@ CHI2_2D_95, CHI2_1D_95 = 5.991464547, 3.841458821
 def run_bag(localizer, bag, global_every: int = 0, progress: bool = True) -> list[dict]:
     """Per-frame rows of one bag (posed scans with ground truth); ``global_every`` > 0: every N-th tuple
     on its own (the others are only encoded into the tuple buffer)."""
-    from tqdm import tqdm
-
     from bevdiffloc_core.bags import BagReader
     from bevdiffloc_core.geometry import angle_diff
     from bevdiffloc_core.localizer import READY
+    from bevdiffloc_core.progress import progress as progress_bar
 
     rows = []
     localizer.reset()
     with BagReader(bag) as reader:
-        for k, frame in enumerate(tqdm(reader, total=len(reader), desc=Path(bag).name, disable=not progress)):
+        bar = progress_bar(reader, total=len(reader), desc=Path(bag).name, unit="scan", disable=not progress)
+        for k, frame in enumerate(bar):
             if global_every and k % global_every:  # only into the tuple buffer
                 # its frame code, neighbours included, as the node keeps it
                 if localizer.check(frame) is None:

@@ -101,16 +101,18 @@ def fit_covariance(spread: np.ndarray, err: np.ndarray) -> tuple[float, float, f
     return s_xy, s_yaw, f_xy, f_yaw
 
 
-def code_drive(est, bag, batch: int = 16):
+def code_drive(est, bag, batch: int = 16, progress: bool = True):
     """Every scan with ground truth of a bag -> (its frames, their codes, ground truth (F, 3), frame
     indices (F,), seconds spent coding). Each scan is coded once; every pose below reuses the codes."""
     from bevdiffloc_core.bags import BagReader
     from bevdiffloc_core.geometry import pose2d_of
+    from bevdiffloc_core.progress import progress as progress_bar
 
     frames, codes, gts, pts = [], [], [], []
     t = 0.0
     with BagReader(bag) as reader:
-        for frame in reader:
+        for frame in progress_bar(reader, total=len(reader), desc=f"code {Path(bag).name}", unit="scan",
+                                  disable=not progress):
             if frame.pose is None or len(frame.points) == 0:
                 continue
             frames.append(frame)
@@ -202,6 +204,7 @@ def main(argv=None) -> int:
     p.add_argument("--covariance", type=float, nargs=4,
                    metavar=("SCALE_XY", "SCALE_YAW", "FLOOR_XY", "FLOOR_YAW"),
                    help="score these covariance settings (default: the node's)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar while coding the drives")
     args = p.parse_args(argv)
     from dataclasses import replace
 
@@ -222,7 +225,7 @@ def main(argv=None) -> int:
         flags = protocol_flags(args.benchmark)
     codes, gts, opp, tups, newest, drives, t_code = [], [], [], [], [], [], 0.0
     for bag in args.bags:
-        frames, c, g, idx, t = code_drive(est, bag)
+        frames, c, g, idx, t = code_drive(est, bag, progress=not args.no_progress)
         rows, last = tuples_of(idx, args.spacing, est.tuple_size)
         rows, last = rows[::args.every], last[::args.every]
         base = len(codes)

@@ -98,14 +98,13 @@ def plot(rows: list[dict], map_path: Path | None, path: Path, title: str) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from bevdiffloc_core.evaluate.plots import draw_map_points
     from bevdiffloc_core.mapping.pointmap import PointMap
 
     rows = [r for r in rows if r["reason"] != "no_tuple_yet" and r["gt_x"] != ""]
     fig, ax = plt.subplots(figsize=(8, 8))
     if map_path is not None and map_path.is_file():
-        pts = PointMap.load(map_path).points
-        pts = pts[(pts[:, 2] - np.median(pts[:, 2]) > -1.0)][::3]
-        ax.scatter(pts[:, 0], pts[:, 1], s=0.05, c="0.75", lw=0, rasterized=True, label="map points")
+        draw_map_points(ax, PointMap.load(map_path).points)
     gt = np.array([[_f(r["gt_x"]), _f(r["gt_y"])] for r in rows])
     ax.plot(gt[:, 0], gt[:, 1], "-", c="0.3", lw=1, label="ground truth (INS)")
     e_t, e_y = np.array([_f(r["e_t_m"]) for r in rows]), np.array([_f(r["e_yaw_deg"]) for r in rows])
@@ -142,6 +141,7 @@ def main(argv=None) -> int:
     p.add_argument("--params-file", default="config/localizer.yaml")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
     from bevdiffloc_core.cli import bag_to_poses
     from bevdiffloc_core.mapping.pointmap import map_path_for
@@ -161,7 +161,7 @@ def main(argv=None) -> int:
                 args.params_file,
                 "--checkpoint",
                 str(args.checkpoint),
-                "--no-progress",
+                *(["--no-progress"] if args.no_progress else []),
                 *extra,
                 *MODES[mode],
             ]

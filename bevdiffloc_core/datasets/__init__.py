@@ -11,9 +11,8 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable
 
-from tqdm import tqdm
-
 from bevdiffloc_core.bags import BagWriter, Frame
+from bevdiffloc_core.progress import progress as progress_bar
 
 __all__ = ["DatasetError", "write_bag", "parse_xyzrpy"]
 
@@ -46,11 +45,12 @@ def write_bag(
 ) -> int:
     """Write ``frames`` into a bag at ``out`` (atomically: nothing complete-looking on error).
 
-    Returns the number of frames written. Shows a tqdm progress bar over ``total`` candidates
-    (``progress`` False: none).
+    Returns the number of frames written. Shows a progress bar over ``total`` candidates
+    (``bevdiffloc_core.progress``: plain lines when stderr is not a terminal; ``progress`` False: none).
     """
     with BagWriter(out, map_info=map_info, storage=storage, overwrite=overwrite) as writer:
-        bar = tqdm(frames, total=total, desc=desc, unit="scan", dynamic_ncols=True, disable=not progress)
+        bar = progress_bar(frames, total=total, desc=desc, unit="scan", dynamic_ncols=True,
+                           disable=not progress)
         for frame in bar:
             writer.write(frame)
         return writer.count

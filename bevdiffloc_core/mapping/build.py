@@ -94,10 +94,9 @@ def build_map(bags: Sequence[str | Path], *, voxel: float = 0.4, every: int = 1,
     Raises MapError for no bags, a bag without ground truth, bags in different map frames or an
     empty result; BagError for unreadable bags.
     """
-    from tqdm import tqdm
-
     from bevdiffloc_core.bags import BagReader
     from bevdiffloc_core.geometry import yaw_of
+    from bevdiffloc_core.progress import progress as progress_bar
 
     if not bags:
         raise MapError("build_map needs at least one bag with ground truth")
@@ -129,8 +128,8 @@ def build_map(bags: Sequence[str | Path], *, voxel: float = 0.4, every: int = 1,
             else:
                 info = bag_info
             sources.append(Path(bag).name)
-            bar = tqdm(reader, total=len(reader), desc=f"map {Path(bag).name}", unit="scan",
-                       disable=not progress)
+            bar = progress_bar(reader, total=len(reader), desc=f"map {Path(bag).name}", unit="scan",
+                               disable=not progress)
             for frame in bar:
                 if (frame.index % every or frame.pose is None or frame.error is not None
                         or len(frame.points) == 0):

@@ -129,18 +129,17 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
     ``keys``/``sums``/``counts``/``hits``: the accumulated map (every voxel seen, sorted keys);
     ``poses`` (K, 6) the map's training poses; ``held``: the calibration scans.
     """
-    from tqdm import tqdm
-
     from bevdiffloc_core.mapping.matcher import MapMatcher
     from bevdiffloc_core.mapping.pointmap import PointMap
     from bevdiffloc_core.mapping.verifier import MapVerifier, VerifierConfig
+    from bevdiffloc_core.progress import progress as progress_bar
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     raw = VerifierConfig(cov_scale_xy=1.0, cov_scale_yaw=1.0, cov_floor_xy=0.0, cov_floor_yaw=0.0)  # unscaled
     right, wrong, errors, covs, lost = [], [], [], [], 0
     xy_all = np.asarray(poses, np.float64)[:, :2]
-    for h in tqdm(held, desc="calibrate", unit="scan", disable=not progress):
+    for h in progress_bar(held, desc="calibrate", unit="scan", disable=not progress):
         T = np.asarray(h.T, np.float64)
         local = _left_out(keys, sums, counts, hits, h, min_hits, T[:2, 3], max_range + 10.0)
         if len(local) < 100:

@@ -248,10 +248,9 @@ def write_sequence(
     storage "voxel": clouds as voxel centres (``bev.voxel_centres``, lossless for the BEV),
     no intensity; "raw": every return with intensity. Returns statistics (frames, scans/s,
     points per scan, BEV occupancy of raw and stored clouds)."""
-    from tqdm import tqdm
-
     from bevdiffloc_core.bags import BagWriter, Frame
     from bevdiffloc_core.bev import voxel_centres
+    from bevdiffloc_core.progress import progress as progress_bar
 
     if storage not in ("voxel", "raw"):
         raise ValueError(f"write_sequence: storage {storage!r} for {str(path)!r} must be 'voxel' or 'raw'")
@@ -271,7 +270,7 @@ def write_sequence(
     t_sim = 0.0
     t0 = time.perf_counter()
     with BagWriter(path, map_info=info, storage=bag_storage) as writer:
-        for n, k in enumerate(tqdm(frames, desc=seq.name, unit="scan", disable=not progress)):
+        for n, k in enumerate(progress_bar(frames, desc=seq.name, unit="scan", disable=not progress)):
             ts = time.perf_counter()
             sc = sim.scan(k)
             t_sim += time.perf_counter() - ts

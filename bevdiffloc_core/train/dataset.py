@@ -26,12 +26,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import Dataset
-from tqdm import tqdm
 
 from ..bags import BagError, BagReader
 from ..bev import BEVConfig, voxel_centres
 from ..geometry import pose2d_of
 from ..model.posecode import PoseCodec
+from ..progress import progress as progress_bar
 from .augment import (
     AugmentConfig,
     clutter_keep_mask,
@@ -145,7 +145,7 @@ class SequenceCache:
                     "(/ground_truth PoseStamped, see docs/ARCHITECTURE.md)"
                 )
             info = dict(reader.map_info)
-            it = tqdm(
+            it = progress_bar(
                 reader,
                 total=len(reader),
                 desc=f"voxelise {Path(bag).name}",
@@ -342,7 +342,7 @@ class TupleDataset(Dataset):
         for k in range(len(self.items)):
             need.update((int(self.items[k, 0]), int(j)) for j in self.frames_of(k))
         need = sorted(need)
-        for q, j in tqdm(need, desc="BEV cache", unit="frame", disable=not progress, leave=False):
+        for q, j in progress_bar(need, desc="BEV cache", unit="frame", disable=not progress, leave=False):
             if (q, j) not in self._images:
                 self._images[(q, j)] = self.bev.image(self.sequences[q].points(j))
 

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import torch
 from torch import nn
-from tqdm import tqdm
 
+from ..progress import progress as progress_bar
 from .config import lr_factor
 
 __all__ = ["StepLoop", "run_steps"]
@@ -88,8 +88,8 @@ def run_steps(loop: StepLoop, step_fn: Callable[[int], tuple[torch.Tensor, dict]
         return 0
     if first == 0:
         loop.log_path.write_text(",".join(("step", "lr", "loss", *loop.columns, "wall_s")) + "\n")
-    bar = tqdm(range(first, loop.steps), desc=loop.name, unit="step", disable=not progress, initial=first,
-               total=loop.steps)
+    bar = progress_bar(range(first, loop.steps), desc=loop.name, unit="step", disable=not progress,
+                       initial=first, total=loop.steps)
     t0 = time.perf_counter()
     for step in bar:
         for g in loop.optimizer.param_groups:

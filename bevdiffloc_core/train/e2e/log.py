@@ -11,7 +11,7 @@ import csv
 import math
 from pathlib import Path
 
-from tqdm import tqdm
+from ...progress import write as progress_write
 
 __all__ = ["LOG_FILE", "LOG_FIELDS", "TrainLog", "epoch_message"]
 
@@ -98,7 +98,7 @@ class TrainLog:
 
             plot_learning_curve(self.path, self.out / "learning_curve.png", title=f"{self.out.name}")
         except (OSError, ValueError) as exc:  # a figure must never stop training
-            tqdm.write(f"learning curve not drawn: {exc}")
+            progress_write(f"learning curve not drawn: {exc}")
 
     def close(self) -> None:
         """Close the TensorBoard writer (idempotent)."""

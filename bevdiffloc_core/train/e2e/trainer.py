@@ -37,11 +37,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from ...checkpoint import load_checkpoint, plain, save_checkpoint
 from ...model.network import BEVDiffLoc
 from ...model.posecode import PoseCodec
+from ...progress import progress as progress_bar
+from ...progress import write as progress_write
 from ..config import TrainConfig, TrainError, epoch_order, load_config, lr_factor
 from ..dataset import TupleDataset, load_sequences, map_info_of, pose_stats
 from .distributed import (
@@ -293,7 +294,7 @@ class Trainer:
         if cfg.resume and state.is_file():
             self.load_state(state)
             if self.rank == 0:
-                tqdm.write(f"resuming {state}: epoch {self.epoch}, step {self.step_in_epoch}")
+                progress_write(f"resuming {state}: epoch {self.epoch}, step {self.step_in_epoch}")
         if self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)
             (self.out / "config.json").write_text(json.dumps(plain(cfg.to_dict()), indent=2))
@@ -332,7 +333,7 @@ class Trainer:
         self.loss_module.train()
         acc = self._acc
         t_last = time.perf_counter()
-        bar = tqdm(
+        bar = progress_bar(
             self._loader(order),
             total=self.steps_per_epoch - self.step_in_epoch,
             desc=f"epoch {self.epoch + 1}/{cfg.epochs}",
@@ -423,4 +424,4 @@ class Trainer:
             return
         self.log.append(row)
         if self.cfg.progress:
-            tqdm.write(epoch_message(row))
+            progress_write(epoch_message(row))

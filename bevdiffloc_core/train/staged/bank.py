@@ -37,10 +37,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from ...bev import BEVConfig
 from ...geometry import pose2d_of
+from ...progress import progress as progress_bar
 from ...sim.lidar import HDL32E_ELEVATIONS_DEG
 from ..augment import rot_z, stitch_map, window_indices
 from ..config import strict_from_dict
@@ -270,7 +270,7 @@ def _sequence_part(q: int, seq: SequenceCache, bev: BEVConfig, cfg: BankConfig, 
     rev_ok[: n - span] = fwd_ok[span:]  # frames i, i + s, ..., i + (T - 1) s all valid
     anchors = np.flatnonzero(fwd_ok | rev_ok)[:: cfg.anchor_every]
     images, poses, seqs, anc, rev, hold = [], [], [], [], [], []
-    for i in tqdm(anchors, desc=f"bank {seq.name}", unit="anchor", disable=not progress, leave=False):
+    for i in progress_bar(anchors, desc=f"bank {seq.name}", unit="anchor", disable=not progress, leave=False):
         win = window_indices(int(i), seq.valid, cfg.map_scans, cfg.map_stride)
         world = stitch_map([seq.points(j) for j in win], [seq.poses[j] for j in win], cfg.map_leaf)
         for t in range(cfg.tuples_per_anchor):

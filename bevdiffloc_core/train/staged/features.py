@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from ...model.network import BEVDiffLoc
+from ...progress import progress as progress_bar
 from ..imageaug import augment_batch
 
 __all__ = ["encode_views", "cached_features", "encode_augmented"]
@@ -28,7 +28,7 @@ def encode_views(model: BEVDiffLoc, dense, n: int, batch: int = 128, progress: b
     inference copy (BatchNorm folded) in batches."""
     net = model.inference_copy("float32")
     out = torch.empty((n, model.config.feature_dim), dtype=torch.float32)
-    for a in tqdm(range(0, n, batch), desc=desc, unit="batch", disable=not progress, leave=False):
+    for a in progress_bar(range(0, n, batch), desc=desc, unit="batch", disable=not progress, leave=False):
         ks = np.arange(a, min(n, a + batch))
         x = torch.from_numpy(np.ascontiguousarray(dense(ks), dtype=np.float32)).unsqueeze(1)
         out[a:a + len(ks)] = net.encode(x).float()
