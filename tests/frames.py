@@ -147,3 +147,21 @@ def check_pose_bag(path: Path, posed, map_info: dict | None = None) -> None:
     assert {s[:4] for s in seen} == {("/pose", writers.POSE_COV_STAMPED, "ros2msg", "cdr")}
     m = ts.deserialize_cdr(seen[-1][5], "geometry_msgs/msg/PoseWithCovarianceStamped")
     assert m.pose.pose.position.x == pytest.approx(posed[-1].pose[0])
+
+
+def tiny_checkpoint_at(path: Path) -> Path:
+    """A random-init tiny model (about 1 M parameters, 64 x 64 BEV) saved as a real checkpoint."""
+    from bevdiffloc_core.bev import BEVConfig
+    from bevdiffloc_core.checkpoint import save_checkpoint
+    from bevdiffloc_core.model.network import BEVDiffLoc
+    from bevdiffloc_core.model.posecode import PoseCodec
+    from bevdiffloc_core.model.presets import get_preset
+
+    torch.manual_seed(0)
+    cfg = get_preset("small").replace(
+        bev=BEVConfig(half_size=25.6, resolution=0.8, leaf=0.8, saturation=5), vit_depth=1, den_layers=1,
+        num_rotations=4,
+    )
+    info = {"frame_id": "map", "origin": [0.0, 0.0, 0.0], "bounds": [-40.0, -40.0, 40.0, 40.0]}
+    codec = PoseCodec([5.0, 1.0], [10.0, 10.0])
+    return save_checkpoint(path, BEVDiffLoc(cfg), pose_stats=codec, map_info=info)

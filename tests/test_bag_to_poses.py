@@ -16,7 +16,15 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from frames import ArithmeticEstimator, check_pose_bag, cloud, make_frames, read_tum_like_evo, write_bag
+from frames import (
+    ArithmeticEstimator,
+    check_pose_bag,
+    cloud,
+    make_frames,
+    read_tum_like_evo,
+    tiny_checkpoint_at,
+    write_bag,
+)
 
 from bevdiffloc_core import batch, outputs, writers
 from bevdiffloc_core.bags import BagReader, BagWriter, Frame
@@ -105,22 +113,7 @@ def test_map_mismatch_is_refused(tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory) -> Path:
-    """A random-init tiny model (about 1 M parameters, 64 x 64 BEV) saved as a real checkpoint."""
-    from bevdiffloc_core.bev import BEVConfig
-    from bevdiffloc_core.checkpoint import save_checkpoint
-    from bevdiffloc_core.model.network import BEVDiffLoc
-    from bevdiffloc_core.model.posecode import PoseCodec
-    from bevdiffloc_core.model.presets import get_preset
-
-    torch.manual_seed(0)
-    cfg = get_preset("small").replace(
-        bev=BEVConfig(half_size=25.6, resolution=0.8, leaf=0.8, saturation=5), vit_depth=1, den_layers=1,
-        num_rotations=4,
-    )
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    info = {"frame_id": "map", "origin": [0.0, 0.0, 0.0], "bounds": [-40.0, -40.0, 40.0, 40.0]}
-    codec = PoseCodec([5.0, 1.0], [10.0, 10.0])
-    return save_checkpoint(path, BEVDiffLoc(cfg), pose_stats=codec, map_info=info)
+    return tiny_checkpoint_at(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
 
 
 def run_cli(argv, capsys) -> tuple[int, str, str]:

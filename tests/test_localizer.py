@@ -18,15 +18,8 @@ import numpy as np
 import pytest
 import torch
 from clouds import DT, PROBLEM, T0, bad_clouds, cloud
-from node_helpers import (
-    Feeder,
-    features,
-    matched,
-    node_running,
-    random_checkpoint,
-    stamp_of,
-)
-from ros_helpers import Collector, RosGraph, module_domain_id, start_process, stop_process
+from node_helpers import Feeder, features, matched, stamp_of
+from ros_helpers import Collector, module_domain_id, start_process, stop_process
 
 from bevdiffloc_core.params import LocalizerParams
 from bevdiffloc_ros.diagnostics import LatencyStats, RateLimiter
@@ -48,32 +41,6 @@ def test_rate_limiter_and_latency_stats():
         lat.add(v)
     assert len(lat) == 3 and lat.percentile(50) == pytest.approx(0.03)
 
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    return random_checkpoint(tmp_path_factory.mktemp("ckpt") / "random_small.pt")
-
-
-@pytest.fixture(scope="module")
-def running(checkpoint):
-    """(graph, node, estimator): a LocalizerNode on its own executor thread, reliable input QoS."""
-    from bevdiffloc_core.estimator import Estimator
-
-    graph = RosGraph(module_domain_id(__name__), "localizer_test_helper")
-    est = Estimator.from_checkpoint(checkpoint, threads=1)
-    with node_running(graph, est, {"checkpoint": str(checkpoint), "qos": "reliable", "warn_period": 0.01,
-                                   "diagnostics_period": 0.2, "relocalize_samples": 16,
-                                   "relocalize_timeout": 120.0}) as node:
-        yield graph, node, est
-    graph.shutdown()
-
-
-@pytest.fixture(scope="module")
-def poses(running):
-    from geometry_msgs.msg import PoseWithCovarianceStamped
-
-    return matched(running[0], Collector(running[0], PoseWithCovarianceStamped, "/pose"))
 
 
 @pytest.fixture(scope="module")
@@ -143,7 +110,7 @@ MOUNT = [0.9, -0.25, 1.7, 0.02, -0.01, 0.35]  # a LiDAR ahead of, beside and abo
 
 
 @pytest.mark.skipif(not SAMPLE.exists(), reason="bags/sample_test is not in this checkout")
-def test_node_and_bag_to_poses_publish_the_same_poses_with_a_mount(running, cloud_pub, poses, checkpoint,
+def test_node_and_bag_to_poses_publish_the_same_poses_with_a_mount(running, cloud_pub, poses, node_checkpoint,
                                                                    tmp_path):
     """Issue 13: one Localizer, so the node's poses = bag_to_poses' output (1 mm), mount included."""
     from rclpy.parameter import Parameter
@@ -170,7 +137,7 @@ def test_node_and_bag_to_poses_publish_the_same_poses_with_a_mount(running, clou
         node.set_parameters([Parameter("base_to_sensor", value=[0.0] * 6)])
     out = tmp_path / "out"
     rc = bag_to_poses.main([str(SAMPLE), "--out", str(out), "--params-file", str(params), "--checkpoint",
-                            str(checkpoint), "--threads", "1", "--no-progress"])
+                            str(node_checkpoint), "--threads", "1", "--no-progress"])
     assert rc == 0
     import csv
 
@@ -346,12 +313,12 @@ def _read_log(path) -> str:
     return path.read_text(errors="replace") if path.exists() else ""
 
 
-def test_params_file_is_read_and_bad_values_exit_2(tmp_path, checkpoint):
+def test_params_file_is_read_and_bad_values_exit_2(tmp_path, node_checkpoint):
     from bevdiffloc_ros.procs import REPO_ROOT, ros_env
 
     env = ros_env(module_domain_id(__name__ + ".params"))
     good = tmp_path / "good.yaml"
-    good.write_text(f"/**:\n  ros__parameters:\n    checkpoint: {checkpoint}\n    steps: 3\n"
+    good.write_text(f"/**:\n  ros__parameters:\n    checkpoint: {node_checkpoint}\n    steps: 3\n"
                     "    map_frame: world\n    warmup: false\n    threads: 1\n"
                     "    base_to_sensor: [0.5, 0.0, 1.8, 0.0, 0.0, 3.14159]\n")
     log = tmp_path / "node.log"
@@ -367,7 +334,7 @@ def test_params_file_is_read_and_bad_values_exit_2(tmp_path, checkpoint):
     finally:
         rc = stop_process(proc)
     assert rc == 0, _read_log(log)
-    assert "steps: 3" in text and "map_frame: 'world'" in text and f"checkpoint: {checkpoint}" in text
+    assert "steps: 3" in text and "map_frame: 'world'" in text and f"checkpoint: {node_checkpoint}" in text
     assert "base_to_sensor: [0.5, 0.0, 1.8, 0.0, 0.0, 3.14159]" in text
 
     bad = tmp_path / "bad.yaml"

@@ -4,36 +4,8 @@ denoiser. The stages are held with gates, so the counts are exact whatever the h
 
 from __future__ import annotations
 
-import pytest
 from clouds import DT, T0, cloud
-from node_helpers import Feeder, Gate, idle, matched, node_running, publish_each, random_checkpoint, stamp_of
-from ros_helpers import Collector, RosGraph, module_domain_id
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    return random_checkpoint(tmp_path_factory.mktemp("ckpt") / "random_small.pt")
-
-
-@pytest.fixture(scope="module")
-def running(checkpoint):
-    """(graph, node, estimator): a LocalizerNode on its own executor thread, reliable input QoS."""
-    from bevdiffloc_core.estimator import Estimator
-
-    graph = RosGraph(module_domain_id(__name__), "localizer_test_helper")
-    est = Estimator.from_checkpoint(checkpoint, threads=1)
-    with node_running(graph, est, {"checkpoint": str(checkpoint), "qos": "reliable", "warn_period": 0.01,
-                                   "diagnostics_period": 0.2, "relocalize_samples": 16,
-                                   "relocalize_timeout": 120.0}) as node:
-        yield graph, node, est
-    graph.shutdown()
-
-
-@pytest.fixture(scope="module")
-def poses(running):
-    from geometry_msgs.msg import PoseWithCovarianceStamped
-
-    return matched(running[0], Collector(running[0], PoseWithCovarianceStamped, "/pose"))
+from node_helpers import Feeder, Gate, idle, publish_each, stamp_of
 
 
 def test_skip_to_newest_never_queues_and_never_encodes_skipped_scans(running):

@@ -13,8 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
-from frames import make_frames, write_bag
+from frames import make_frames, tiny_checkpoint_at, write_bag
 
 from bevdiffloc_core.progress import LineProgress, progress
 
@@ -135,22 +134,7 @@ def test_default_stream_is_stderr_at_call_time(capsys):
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory) -> Path:
-    """A random-init tiny model (as tests/test_bag_to_poses.py makes it)."""
-    from bevdiffloc_core.bev import BEVConfig
-    from bevdiffloc_core.checkpoint import save_checkpoint
-    from bevdiffloc_core.model.network import BEVDiffLoc
-    from bevdiffloc_core.model.posecode import PoseCodec
-    from bevdiffloc_core.model.presets import get_preset
-
-    torch.manual_seed(0)
-    cfg = get_preset("small").replace(
-        bev=BEVConfig(half_size=25.6, resolution=0.8, leaf=0.8, saturation=5), vit_depth=1, den_layers=1,
-        num_rotations=4,
-    )
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    info = {"frame_id": "map", "origin": [0.0, 0.0, 0.0], "bounds": [-40.0, -40.0, 40.0, 40.0]}
-    codec = PoseCodec([5.0, 1.0], [10.0, 10.0])
-    return save_checkpoint(path, BEVDiffLoc(cfg), pose_stats=codec, map_info=info)
+    return tiny_checkpoint_at(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
 
 
 def test_bag_to_poses_on_a_pipe_writes_plain_lines(tmp_path, tiny_checkpoint):
