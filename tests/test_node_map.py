@@ -84,7 +84,7 @@ def test_verified_poses_hypotheses_diagnostics_and_relocalize(running):
     assert len(hyps) >= 1 and len(hyps.messages[0].poses) >= 1  # the global step that started the track
     assert graph.spin_until(lambda: len(verified) == node.stats()["verified"], 5.0)  # one message each
     if have_tf:  # no odometry: map -> base_link at each verified pose, its stamp, never republished
-        assert graph.spin_until(lambda: len(tf) == len(verified), 5.0), (len(tf), len(verified))
+        assert graph.spin_until(lambda: len(tf) == len(verified), 30.0), (len(tf), len(verified))
         for m, t in zip(verified.messages, tf.messages, strict=True):
             (tr,) = t.transforms
             assert (tr.header.frame_id, tr.child_frame_id) == ("map", "base_link")

@@ -117,6 +117,14 @@ def test_map_to_odom_chains_to_the_verified_pose_with_drifting_odometry(running)
     assert n >= 15
     graph.wait_until(lambda: len(verified) == n, 10.0, "the verified poses")
     tol = round(TOLERANCE_S * 1e9)
+
+    def stamps_on_tf() -> set[int]:
+        return {m.transforms[0].header.stamp.sec * 1_000_000_000 + m.transforms[0].header.stamp.nanosec - tol
+                for m in list(tf.messages)}
+
+    wanted = {m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in verified.messages}
+    graph.wait_until(lambda: wanted <= stamps_on_tf(), 30.0,
+                     lambda: f"map -> odom of each verified pose (missing {sorted(wanted - stamps_on_tf())})")
     tied = {}
     for m in tf.messages:
         (tr,) = m.transforms
