@@ -32,7 +32,7 @@ from bevdiffloc_ros.procs import PACKAGE, REPO_ROOT
 INSTALLED = REPO_ROOT / "install" / PACKAGE / "lib" / PACKAGE / "localizer"
 SAMPLE = REPO_ROOT / "bags" / "sample_test"
 THREADS = 1  # one torch thread per process: robust when the CPU is shared (OpenMP spin-waits otherwise)
-PACE_MARGIN = 2.0  # the replay leaves the node at least twice the offline time per scan
+PACE_MARGIN = 1.25  # the replay leaves the node at least 1.25 times the offline time per scan
 # the node's counters that account for every scan (``bevdiffloc_ros.diagnostics.Counters``)
 COUNTS = ("frames_in", "frames_out", "processed", "skipped", "buffering", "substituted", "tuples_ready",
           "tuples_done")

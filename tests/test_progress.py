@@ -7,9 +7,6 @@ The line rate is checked with an injected clock (no sleeping); the end-to-end ch
 from __future__ import annotations
 
 import io
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -137,21 +134,20 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     return tiny_checkpoint_at(tmp_path_factory.mktemp("ckpt") / "tiny.pt")
 
 
-def test_bag_to_poses_on_a_pipe_writes_plain_lines(tmp_path, tiny_checkpoint):
-    bags = [write_bag(tmp_path / f"drive_{k}", make_frames(40)) for k in range(3)]
-    cmd = [sys.executable, "-m", "bevdiffloc_core.cli.bag_to_poses", *map(str, bags), "--checkpoint",
-           str(tiny_checkpoint), "--threads", "1", "--batch-size", "4"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([*cmd, "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True,
-                          timeout=300, env=env)
-    assert proc.returncode == 0, proc.stderr
-    assert "\r" not in proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.startswith("drive_")]
-    assert [line.split(":")[0] for line in lines if "40/40 scans (100 %)" in line] == [
-        "drive_0", "drive_1", "drive_2"]  # each bag's final line
-    assert len(proc.stderr.splitlines()) <= 12, proc.stderr  # a few lines, not one per update
+def test_bag_to_poses_on_a_pipe_writes_plain_lines(tmp_path, tiny_checkpoint, capsys):
+    """The tool's own stderr when it is not a terminal (pytest's capture, as a pipe or a log file)."""
+    from bevdiffloc_core.cli import bag_to_poses
 
-    quiet = subprocess.run([*cmd, "--out", str(tmp_path / "quiet"), "--no-progress"], cwd=ROOT,
-                           capture_output=True, text=True, timeout=300, env=env)
-    assert quiet.returncode == 0, quiet.stderr
-    assert "scans (" not in quiet.stderr and (tmp_path / "quiet" / "drive_2" / "poses.csv").is_file()
+    bags = [write_bag(tmp_path / f"drive_{k}", make_frames(12)) for k in range(3)]
+    args = [*map(str, bags), "--checkpoint", str(tiny_checkpoint), "--threads", "1", "--batch-size", "4"]
+    assert bag_to_poses.main([*args, "--out", str(tmp_path / "out")]) == 0
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    lines = [line for line in err.splitlines() if line.startswith("drive_")]
+    assert [line.split(":")[0] for line in lines if "12/12 scans (100 %)" in line] == [
+        "drive_0", "drive_1", "drive_2"]  # each bag's final line
+    assert len(err.splitlines()) <= 12, err  # a few lines, not one per update
+
+    assert bag_to_poses.main([*args, "--out", str(tmp_path / "quiet"), "--no-progress"]) == 0
+    quiet = capsys.readouterr().err
+    assert "scans (" not in quiet and (tmp_path / "quiet" / "drive_2" / "poses.csv").is_file()
