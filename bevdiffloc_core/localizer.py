@@ -100,6 +100,21 @@ def load_localizer(params: LocalizerParams, model: PoseModel | None = None) -> L
     return Localizer(model, params, load_verifier(params, model, f"checkpoint {model.name}"))
 
 
+class _Deferred:
+    """A scan's frame code, computed when a tuple first needs it (:meth:`Localizer.encode_batch`); its
+    points are dropped once it is."""
+
+    __slots__ = ("points", "code")
+
+    def __init__(self, points) -> None:
+        self.points, self.code = points, None
+
+    def resolve(self, model: PoseModel):
+        if self.code is None:
+            self.code, self.points = model.code_batch([self.points])[0], None
+        return self.code
+
+
 class Localizer:
     """Scans in stamp order -> :class:`Result` (one object per stream; not thread-safe, except that
     :meth:`finish` of one scan may run while :meth:`prepare` handles the next).
@@ -232,7 +247,11 @@ class Localizer:
         return result
 
     def encode_batch(self, points_list) -> list:
-        """Scans [(N_i, 3)] -> their frame codes (``estimator.FrameCode``), once per scan."""
+        """Scans [(N_i, 3)] -> their frame codes (``estimator.FrameCode``), once per scan. While tracking
+        against a map the codes are deferred: a scan is coded only when a tuple that holds it goes to the
+        model (the model check, a global step), so a tracked scan costs no encoder and no database query."""
+        if self.sequential:
+            return [_Deferred(p) for p in points_list]
         return self.model.code_batch(points_list)
 
     def add(self, frame, code, num_samples: int | None = None) -> Result | Pending:
@@ -253,7 +272,9 @@ class Localizer:
 
     def estimates(self, works: list[Pending]) -> list:
         """The model's PoseEstimates of Pending tuples (one call for the batch); ValueError as the
-        model's ``estimate`` gives it."""
+        model's ``estimate`` gives it. Deferred codes are coded here, each scan once."""
+        for w in works:
+            w.codes = tuple(c.resolve(self.model) if isinstance(c, _Deferred) else c for c in w.codes)
         return self.model.estimate([w.codes for w in works], works[0].num_samples, self.steps, self.seed,
                                    self.params.model_pose)
 
@@ -322,7 +343,7 @@ class Localizer:
         pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-1.5, 3.0, 20000)], 1)
         t0 = time.perf_counter()
         for _ in range(repeats):
-            code = self.encode_batch([pts.astype(np.float32)])[0]
+            code = self.model.code_batch([pts.astype(np.float32)])[0]
             self.model.estimate([(code,) * self.model.tuple_size], self.params.num_samples, self.steps,
                                 self.seed, self.params.model_pose)
         return time.perf_counter() - t0
