@@ -55,14 +55,22 @@ def map_axes(ax, *positions, pad: float = 0.05, min_span_m: float = 20.0, nbins:
         ax.tick_params(axis="x", labelrotation=30)
 
 
-def draw_map_points(ax, points, most: int = 400_000) -> None:
-    """The map's points (N, >= 2) under a top-down plot, light grey, rasterised: those above the ground
-    (more than 1 m under the median height is dropped), thinned by an even stride to at most ``most``."""
+def draw_map_points(ax, points, most: int = 400_000, size: float = 0.05) -> None:
+    """The map's points (N, >= 2) under a top-down plot, grey, rasterised: those above the ground (more
+    than 1 m under the median height is dropped) and, when the axes' limits are set, inside them, thinned
+    by an even stride to at most ``most``; the limits are kept."""
     pts = np.asarray(points, dtype=np.float32)
     if pts.shape[1] > 2:
         pts = pts[pts[:, 2] - np.median(pts[:, 2]) > -1.0]
+    limits = None if ax.get_autoscale_on() else (ax.get_xlim(), ax.get_ylim())
+    if limits is not None:
+        (x0, x1), (y0, y1) = limits
+        pts = pts[(pts[:, 0] >= x0) & (pts[:, 0] <= x1) & (pts[:, 1] >= y0) & (pts[:, 1] <= y1)]
     pts = pts[::max(1, -(-len(pts) // most))]
-    ax.scatter(pts[:, 0], pts[:, 1], s=0.05, c="0.78", lw=0, rasterized=True, label="map points", zorder=0)
+    ax.scatter(pts[:, 0], pts[:, 1], s=size, c="0.7", lw=0, rasterized=True, label="map points", zorder=0)
+    if limits is not None:
+        ax.set_xlim(*limits[0])
+        ax.set_ylim(*limits[1])
 
 
 def plot_trajectory(
@@ -89,7 +97,9 @@ def plot_trajectory(
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=110)
     if map_points is not None:
-        draw_map_points(ax, map_points)
+        map_axes(ax, gt, pred)
+        ax.set_autoscale_on(False)
+        draw_map_points(ax, map_points, size=0.6)
     ax.plot(gt[:, 0], gt[:, 1], color="0.75" if map_points is None else "0.45", lw=2.0, label="ground truth",
             zorder=1)
     if mode == "success" and verified is not None:
