@@ -141,8 +141,8 @@ def main(argv=None) -> int:
             f"| latency p50 first half -> second half | "
             f"{np.median([r['latency_p50_ms'] for r in rows[:max(1, half)]]):.1f} -> "
             f"{np.median([r['latency_p50_ms'] for r in rows[half:]]):.1f} ms | flat |",
-            f"| latency p95 (median of the windows) | {np.median([r['latency_p95_ms'] for r in rows]):.1f} ms | "
-            f"flat |"]
+            f"| latency p95 (median of the windows) | "
+            f"{np.median([r['latency_p95_ms'] for r in rows]):.1f} ms | flat |"]
     (args.out / "soak.md").write_text("\n".join(text) + "\n")
     print("\n".join(text))
     return 0
