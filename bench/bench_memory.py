@@ -20,6 +20,8 @@ import platform
 import sys
 from pathlib import Path
 
+from node_report import machine
+
 MB = 1024 ** 2
 
 
@@ -29,16 +31,6 @@ def rss_mb() -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     raise RuntimeError("no VmRSS in /proc/self/status (this benchmark reads Linux's)")
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def tensor_mb(*tensors) -> float:
@@ -107,8 +99,8 @@ def main(argv=None) -> int:
     loc = Localizer(est, params)  # the model half (the map above stays held, as in the node)
     secs = loc.warmup()
     step("warm-up (one model pass, its activations)", f"{secs:.2f} s")
-    print(f"bench_memory: {cpu_name()}, {os.cpu_count()} logical cores, Python {platform.python_version()}, "
-          f"torch {torch.__version__}, numpy {np.__version__}\n")
+    print(f"bench_memory: Python {platform.python_version()}, torch {torch.__version__}, numpy "
+          f"{np.__version__}; " + "; ".join(machine()) + "\n")
     print("| part | RSS added (MiB) | what it holds |\n|---|---:|---|")
     for name, mb, detail in rows:
         print(f"| {name} | {mb:.0f} | {detail} |")

@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from bevdiffloc_core.estimates import PoseEstimate
 from bevdiffloc_core.geometry import euler_to_matrix, inv_se3, pose2d_of, se3, se3_from_pose2d, wrap_angle
 from bevdiffloc_core.result import ESTIMATOR_ERROR, NON_FINITE_POSE, POSE, REJECTED, Result
 
@@ -113,8 +114,6 @@ class PoseOutput:
 
     def verified(self, out: Result, verdict, in_bounds: bool) -> Result:
         """A verified registration (``mapping.Verdict``) -> POSE; ``in_bounds``: inside the trained area."""
-        from bevdiffloc_core.estimator import PoseEstimate
-
         x, y, yaw = (float(a) for a in verdict.pose)
         est = PoseEstimate(x=x, y=y, yaw=yaw, covariance=verdict.cov3, confidence=float(verdict.inlier_ratio),
                            samples=np.zeros((0, 3)), in_bounds=in_bounds)

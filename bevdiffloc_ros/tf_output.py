@@ -67,6 +67,7 @@ class TfOutput:
         self._last: np.ndarray | None = None  # T_map_odom
         self._pending: tuple[int, np.ndarray] | None = None  # (stamp, T_map_base) waiting for odometry
         self.sent = 0
+        self._warned_child = False
         p = params()
         if p.odom_topic:
             from nav_msgs.msg import Odometry
@@ -93,6 +94,12 @@ class TfOutput:
 
     def _on_odometry(self, msg) -> None:
         stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        base = self._params().base_frame
+        if msg.child_frame_id not in ("", base) and not self._warned_child:
+            self._warned_child = True
+            self._node.get_logger().warning(
+                f"odometry on {self.subscription.topic_name} is of frame {msg.child_frame_id!r}, not "
+                f"base_frame {base!r}: map -> odom assumes it moves base_frame; set base_frame or remap")
         with self._lock:
             self.odometry.add(stamp, se3_of_pose_msg(msg.pose.pose))
             if self._pending is not None:
