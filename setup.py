@@ -26,6 +26,7 @@ EXECUTABLES = {
     "evaluate": "bevdiffloc_core.cli.evaluate:main",
     "bag_to_poses": "bevdiffloc_core.cli.bag_to_poses:main",
     "build_map": "bevdiffloc_core.cli.build_map:main",
+    "compact_checkpoint": "bevdiffloc_core.cli.compact_checkpoint:main",
 }
 
 setup(

@@ -30,7 +30,8 @@ import torch.nn.functional as F
 
 from bevdiffloc_core.geometry import wrap_angle
 
-__all__ = ["FeatureDatabase", "KINDS", "consensus", "LOOKUP_K", "LOOKUP_RADIUS"]
+__all__ = ["FeatureDatabase", "KINDS", "consensus", "principal_axes", "LOOKUP_K", "LOOKUP_RADIUS",
+           "THIN_YAW_DEG"]
 
 #: entry kinds (``FeatureDatabase.kinds`` holds their index)
 KINDS = ("real", "augmented", "bank")
@@ -38,8 +39,24 @@ KINDS = ("real", "augmented", "bank")
 #: best (REFERENCE §12b)
 LOOKUP_K = 8
 LOOKUP_RADIUS = 4.0
+#: the yaw side of a pose cell of :meth:`FeatureDatabase.thinned` (degrees)
+THIN_YAW_DEG = 10.0
+#: the graph search (:meth:`FeatureDatabase.use_graph`): links a node, candidates a search, and
+#: candidates while it is built
+GRAPH_M = 16
+GRAPH_EF = 256
+GRAPH_EF_CONSTRUCTION = 40
 #: how many more entries than k a query with exclusion ranks before it skips the near-copies
 EXCLUDE_ROOM = 256
+
+
+def principal_axes(x: torch.Tensor, dims: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows x (N, D) -> (their mean (D,), the ``dims`` principal axes (D, dims)): the top right
+    singular vectors of (at most 50,000 evenly spaced) centred rows."""
+    sub = x[:: max(1, len(x) // 50000)]
+    centre = sub.mean(0)
+    _, _, v = torch.linalg.svd(sub - centre, full_matrices=False)
+    return centre, v[:dims].T.contiguous()
 
 
 def consensus(poses: np.ndarray, radius: float = LOOKUP_RADIUS) -> tuple[np.ndarray, np.ndarray]:
@@ -72,7 +89,7 @@ class FeatureDatabase:
                  kinds: np.ndarray | None = None, *, standardise: bool = False, dims: int = 0,
                  mean: torch.Tensor | None = None, std: torch.Tensor | None = None,
                  centre: torch.Tensor | None = None, basis: torch.Tensor | None = None,
-                 unit_keys: bool = False) -> None:
+                 unit_keys: bool = False, feature_dim: int = 0) -> None:
         f = torch.as_tensor(features).float()
         if f.dim() != 2 or len(f) == 0:
             raise ValueError(f"a feature database needs features (N, D) with N >= 1, got {tuple(f.shape)}")
@@ -92,17 +109,15 @@ class FeatureDatabase:
             if dims and self.basis is None:
                 if not 0 < dims < f.shape[1]:
                     raise ValueError(f"dims must be in (0, {f.shape[1]}), got {dims}")
-                self.centre = z.mean(0)
-                # principal axes of the (standardised) features: the top right singular vectors
-                _, _, v = torch.linalg.svd(z[:: max(1, n // 50000)] - self.centre, full_matrices=False)
-                self.basis = v[:dims].T.contiguous()
+                self.centre, self.basis = principal_axes(F.normalize(z, dim=1), dims)
         if self.standardise and (self.mean is None or self.std is None):
             raise ValueError("a standardised database needs its mean and std")
-        self.feature_dim = int(self.mean.shape[0]) if self.mean is not None else (
-            int(self.basis.shape[0]) if self.basis is not None else int(f.shape[1]))
+        self.feature_dim = int(feature_dim) or (int(self.mean.shape[0]) if self.mean is not None else (
+            int(self.basis.shape[0]) if self.basis is not None else int(f.shape[1])))
         self.keys = f if unit_keys else self.transform(f)
         self._codes: tuple | None = None
         self._coarse: tuple | None = None  # (centre, basis, coarse keys, candidates): use_coarse
+        self._graph = None  # a faiss HNSW index of the keys: use_graph
 
     def use_coarse(self, dims: int = 64, candidates: int = 512) -> FeatureDatabase:
         """Search in two passes from now on: rank every entry by its key's ``dims`` principal
@@ -111,15 +126,42 @@ class FeatureDatabase:
         in the coarse ranking (recall of the 24 best: 0.9994 on the shipped database). Queries with
         near-copy exclusion (training) stay exact. ``dims`` 0 switches back to exact search. It sets
         the search of this object, so of every estimator and model that shares it."""
+        self._graph = None
         if not dims or dims >= self.key_dim or candidates >= len(self):
             self._coarse = None
             return self
-        sub = self.keys[:: max(1, len(self) // 50000)]
-        centre = sub.mean(0)
-        _, _, v = torch.linalg.svd(sub - centre, full_matrices=False)
-        basis = v[:dims].T.contiguous()
+        centre, basis = principal_axes(self.keys, dims)
         self._coarse = (centre, basis, ((self.keys - centre) @ basis).contiguous(), int(candidates))
         return self
+
+    def use_graph(self, m: int = GRAPH_M, ef: int = GRAPH_EF, threads: int = 1) -> FeatureDatabase:
+        """Search a navigable graph of the keys from now on (faiss's HNSW, inner product: ``m`` links
+        a node, ``ef`` candidates a search): a query then visits a few thousand entries, not all of
+        them, so its time grows with the log of the size, not the size (``bench/bench_scale.py``,
+        docs/results/bench/scale.md). Built here, on ``threads`` threads (one: the same graph every
+        time). Queries with near-copy exclusion, or for more than ``ef`` entries, stay exact. ``m`` 0
+        switches back. It sets the search of this object, as :meth:`use_coarse` does."""
+        if not m:
+            self._graph = None
+            return self
+        try:
+            import faiss
+        except ImportError as exc:  # pragma: no cover - a dependency of the package
+            raise RuntimeError("database_search 'graph' needs faiss: "
+                               "pip install -r requirements.txt") from exc
+        faiss.omp_set_num_threads(max(1, int(threads)))
+        graph = faiss.IndexHNSWFlat(self.key_dim, int(m), faiss.METRIC_INNER_PRODUCT)
+        graph.hnsw.efConstruction = GRAPH_EF_CONSTRUCTION
+        graph.hnsw.efSearch = int(ef)
+        graph.add(np.ascontiguousarray(self.keys.numpy(), dtype=np.float32))
+        faiss.omp_set_num_threads(1)  # queries: one thread, as every search of the node
+        self._graph, self._coarse = graph, None
+        return self
+
+    @property
+    def graph(self) -> bool:
+        """Whether queries search the graph (:meth:`use_graph`)."""
+        return self._graph is not None
 
     @property
     def coarse(self) -> bool:
@@ -156,8 +198,8 @@ class FeatureDatabase:
         f = torch.as_tensor(features).float()
         if self.standardise:
             f = (f - self.mean) / self.std
-        if self.basis is not None:
-            f = (f - self.centre) @ self.basis
+        if self.basis is not None:  # the unit vector's principal components
+            f = (F.normalize(f, dim=-1) - self.centre) @ self.basis
         return F.normalize(f, dim=-1)
 
     def query(self, features: torch.Tensor, k: int, query_ids: np.ndarray | None = None, exclude: int = -1,
@@ -184,6 +226,10 @@ class FeatureDatabase:
         db_ids = torch.as_tensor(self.ids) if qid is not None else None
         sims = [torch.empty((0, k))]
         idx = [torch.empty((0, k), dtype=torch.long)]
+        if self._graph is not None and qid is None and k <= self._graph.hnsw.efSearch:
+            sims, idx = self._graph.search(np.ascontiguousarray(q.numpy()), k)
+            return (torch.from_numpy(sims).reshape(*lead, k).to(device),
+                    torch.from_numpy(idx).long().reshape(*lead, k).to(device))
         # two passes only for plain queries (no exclusion) that want no more than the candidates
         coarse = self._coarse if qid is None and self._coarse and k <= self._coarse[3] else None
         step = min(chunk, 64) if coarse is not None else chunk  # the candidates' keys: 64 x C x D floats
@@ -306,20 +352,59 @@ class FeatureDatabase:
         return self._like(torch.cat([self.keys, self.transform(f)]), np.concatenate([self.poses, poses]),
                           np.concatenate([self.ids, ids]), np.concatenate([self.kinds, kinds]))
 
+    def thinned(self, cell: float, yaw_deg: float = THIN_YAW_DEG) -> FeatureDatabase:
+        """This database with one entry per pose cell of ``cell`` metres x ``cell`` metres x
+        ``yaw_deg`` degrees: the first entry in the database's order (real frames come before their
+        augmented encodings and the bank views, so a recorded frame is kept where one falls). The
+        lookup and the hypotheses read poses, and entries of one cell show nearly the same view: on the
+        town's validation drives 1.75 m x 10° keeps 36 % of the entries and costs the lookup 1.5 points
+        of SR, 1 m x 10° keeps 60 % for 0.3 (docs/results/bench/compact.md). ``cell`` 0 returns this
+        database."""
+        if cell <= 0:
+            return self
+        if yaw_deg <= 0:
+            raise ValueError(f"the yaw cell must be > 0 degrees, got {yaw_deg}")
+        cells = np.stack([np.floor(self.poses[:, 0] / cell), np.floor(self.poses[:, 1] / cell),
+                          np.floor((wrap_angle(self.poses[:, 2]) + math.pi) / math.radians(yaw_deg))], 1)
+        _, first = np.unique(cells.astype(np.int64), axis=0, return_index=True)
+        keep = np.sort(first)
+        return self._like(self.keys[torch.as_tensor(keep)], self.poses[keep], self.ids[keep],
+                          self.kinds[keep])
+
+    def projected(self, dims: int) -> FeatureDatabase:
+        """This database with its keys projected onto their ``dims`` principal axes (and queries the
+        same way: :meth:`transform`); a projected database is returned as it is (``dims`` 0 too)."""
+        if not dims or self.basis is not None:
+            return self
+        if not 0 < dims < self.key_dim:
+            raise ValueError(f"dims must be in (0, {self.key_dim}), got {dims}")
+        centre, basis = principal_axes(self.keys, dims)
+        keys = F.normalize((self.keys - centre) @ basis, dim=1)
+        return FeatureDatabase(keys, self.poses, self.ids, self.kinds, standardise=self.standardise,
+                               mean=self.mean, std=self.std, centre=centre, basis=basis, unit_keys=True,
+                               feature_dim=self.dim)
+
+    def nbytes(self) -> int:
+        """Bytes of the stored form (:meth:`state`): int8 keys, float32 poses, int32 ids, kinds."""
+        return len(self) * (self.key_dim + 3 * 4 + 2 * 4 + 1)
+
     def _like(self, keys, poses, ids, kinds) -> FeatureDatabase:
         return FeatureDatabase(keys, poses, ids, kinds, standardise=self.standardise, mean=self.mean,
-                               std=self.std, centre=self.centre, basis=self.basis, unit_keys=True)
+                               std=self.std, centre=self.centre, basis=self.basis, unit_keys=True,
+                               feature_dim=self.dim)
 
     def state(self) -> dict:
         """Plain tensors for a checkpoint (``torch.load(weights_only=True)`` reads them back)."""
         d = {"keys": torch.round(self.keys * 127).clamp(-127, 127).to(torch.int8),
-             "poses": torch.as_tensor(self.poses, dtype=torch.float64),
+             "poses": torch.as_tensor(self.poses, dtype=torch.float32),  # 0.1 mm at 1 km
              "ids": torch.as_tensor(self.ids, dtype=torch.int32),
              "kinds": torch.as_tensor(self.kinds, dtype=torch.uint8),
              "standardise": self.standardise}
         for name in ("mean", "std", "centre", "basis"):
             if getattr(self, name) is not None:
                 d[name] = getattr(self, name).clone()
+        if self.basis is not None:
+            d["feature_dim"] = self.dim
         return d
 
     @classmethod
@@ -333,7 +418,7 @@ class FeatureDatabase:
             kinds = d["kinds"].numpy().reshape(n)
             return cls(keys, poses, ids, kinds, standardise=bool(d.get("standardise", False)),
                        mean=d.get("mean"), std=d.get("std"), centre=d.get("centre"), basis=d.get("basis"),
-                       unit_keys=True)
+                       unit_keys=True, feature_dim=int(d["feature_dim"]) if "feature_dim" in d else 0)
         except (KeyError, AttributeError, RuntimeError, ValueError, TypeError) as e:
             raise ValueError(f"{where} is not a feature database ({type(e).__name__}: {e}); "
                              f"rebuild it with the staged recipe") from e

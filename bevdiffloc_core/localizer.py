@@ -25,6 +25,7 @@ construction.
 
 from __future__ import annotations
 
+import ctypes
 import time
 
 import numpy as np
@@ -97,7 +98,19 @@ def load_localizer(params: LocalizerParams, model: PoseModel | None = None) -> L
         model = load_estimator(params)
     elif params.pipelined:
         model.share()  # two threads (encoder and denoiser) use it: one torch thread each
-    return Localizer(model, params, load_verifier(params, model, f"checkpoint {model.name}"))
+    loc = Localizer(model, params, load_verifier(params, model, f"checkpoint {model.name}"))
+    release_free_heap()
+    return loc
+
+
+def release_free_heap() -> None:
+    """Give the heap the start-up freed (the checkpoint's file contents, the map's build arrays) back
+    to the system, so it is not counted resident for the node's life: glibc's ``malloc_trim`` (about
+    33 MiB with the shipped model and map, ``bench/bench_memory.py``); elsewhere nothing."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 class _Deferred:

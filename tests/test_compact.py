@@ -1,0 +1,187 @@
+"""A database that stays small: thinning by pose cell, keys projected onto principal axes, float16
+weights, and the compact_checkpoint tool that applies all three to a trained model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from bevdiffloc_core.database import FeatureDatabase
+
+torch.set_num_threads(1)
+
+
+def _line_db(n=24, d=16, seed=0):
+    """Entries along a street, 0.5 m apart, each once at yaw 0 and once at yaw 0.02 rad (one yaw cell),
+    then the same positions turned by 90 degrees (another yaw cell); real kind first."""
+    rng = np.random.default_rng(seed)
+    x = np.repeat(np.arange(n) * 0.5, 2)
+    yaw = np.tile([0.0, 0.02], n)
+    poses = np.concatenate([np.column_stack([x, np.zeros(2 * n), yaw]),
+                            np.column_stack([x, np.zeros(2 * n), yaw + math.pi / 2])])
+    m = len(poses)
+    kinds = np.concatenate([np.zeros(2 * n, np.uint8), np.ones(2 * n, np.uint8)])
+    ids = np.column_stack([np.zeros(m, int), np.arange(m)])
+    return FeatureDatabase(torch.as_tensor(rng.normal(size=(m, d)), dtype=torch.float32), poses, ids, kinds)
+
+
+def test_thinning_keeps_the_first_entry_of_each_pose_cell():
+    db = _line_db()
+    assert db.thinned(0) is db
+    thin = db.thinned(1.0, yaw_deg=10)
+    # 24 positions over 12 m -> 12 one-metre cells, x 2 yaw cells; the two yaws 0.02 rad apart share one
+    assert len(thin) == 24 and thin.counts() == {"real": 12, "augmented": 12, "bank": 0}
+    cells = {(math.floor(x), round(y / (math.pi / 2))) for x, _, y in thin.poses}
+    assert len(cells) == 24
+    # the first entry of each cell, in the database's order: even positions at yaw 0
+    kept = thin.ids[:, 1]
+    assert np.all(np.diff(kept) > 0) and np.all(kept[:12] == np.arange(0, 48, 4))
+    torch.testing.assert_close(thin.keys, db.keys[torch.as_tensor(kept)])
+    assert torch.equal(thin.query(db.keys[kept] * 3.0, 1)[1][:, 0], torch.arange(24))
+    with pytest.raises(ValueError, match="yaw"):
+        db.thinned(1.0, yaw_deg=0)
+
+
+def test_projected_keys_search_like_the_full_ones_where_the_features_are_low_dimensional():
+    rng = np.random.default_rng(2)
+    f = rng.normal(size=(400, 5)) @ rng.normal(size=(5, 40)) + 0.01 * rng.normal(size=(400, 40))
+    f = torch.as_tensor(f, dtype=torch.float32)
+    db = FeatureDatabase(f, np.zeros((400, 3)))
+    small = db.projected(8)
+    assert small.key_dim == 8 and small.dim == 40 and small.projected(4) is small and db.projected(0) is db
+    q = f[:60] + 0.01 * torch.as_tensor(rng.normal(size=(60, 40)), dtype=torch.float32)
+    (_, ref), (_, got) = db.query(q, 5), small.query(q, 5)
+    assert np.mean([len(set(a.tolist()) & set(b.tolist())) / 5 for a, b in zip(ref, got, strict=True)]) > 0.95
+    # a query is projected as the keys were: an entry's own feature finds it, at any scale
+    assert torch.equal(small.query(f * 7.0, 1)[1][:, 0], torch.arange(400))
+    back = FeatureDatabase.from_state(small.state())
+    assert back.dim == 40 and back.key_dim == 8 and back.state()["poses"].dtype == torch.float32
+    assert torch.equal(back.query(f, 1)[1][:, 0], torch.arange(400))
+    assert small.nbytes() == 400 * (8 + 21)
+    with pytest.raises(ValueError, match="dims"):
+        db.projected(40)
+
+
+def _checkpoint(tmp_path, with_map=True):
+    """A tiny guided model with a 96-entry database, saved (with a map file beside it)."""
+    from bevdiffloc_core.bev import BEVConfig
+    from bevdiffloc_core.checkpoint import save_checkpoint
+    from bevdiffloc_core.mapping.pointmap import map_path_for
+    from bevdiffloc_core.model import BEVDiffLoc, ModelConfig, PoseCodec
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(bev=BEVConfig(half_size=12.8, resolution=0.8, leaf=0.8, saturation=5), num_rotations=1,
+                      cnn_stem=4, cnn_widths=(4, 8), cnn_blocks=(1, 1), pooling="mean", den_dim=16,
+                      den_layers=1, den_heads=2, den_ff=32, den_time_dim=8, guide_k=2, name="tiny")
+    model = BEVDiffLoc(cfg).eval()
+    db = _line_db(d=cfg.feature_dim)
+    model.set_database(db, PoseCodec([0.0, 0.0], [5.0, 5.0]))
+    path = save_checkpoint(tmp_path / "full.pt", model, pose_stats=PoseCodec([0.0, 0.0], [5.0, 5.0]),
+                           map_info={}, train_info={"steps": 3})
+    if with_map:
+        map_path_for(path).write_bytes(b"map")
+    return model, path
+
+
+def test_float16_weights_load_into_the_float32_model(tmp_path):
+    from bevdiffloc_core.checkpoint import load_checkpoint, save_checkpoint
+    from bevdiffloc_core.model import PoseCodec
+
+    model, full = _checkpoint(tmp_path, with_map=False)
+    half = save_checkpoint(tmp_path / "half.pt", model, pose_stats=PoseCodec([0.0, 0.0], [5.0, 5.0]),
+                           map_info={}, half_weights=True)
+    stored = torch.load(half, weights_only=True)["state_dict"]
+    assert all(v.dtype == torch.float16 for v in stored.values() if v.is_floating_point())
+    back, _ = load_checkpoint(half)
+    for (name, p), q in zip(model.state_dict().items(), back.state_dict().values(), strict=True):
+        assert q.dtype == p.dtype, name
+        if p.is_floating_point():
+            torch.testing.assert_close(q, p.half().float(), atol=0, rtol=0)
+
+
+def test_compact_checkpoint_thins_projects_and_keeps_the_map(tmp_path, capsys):
+    from bevdiffloc_core.checkpoint import load_checkpoint
+    from bevdiffloc_core.cli import compact_checkpoint
+    from bevdiffloc_core.mapping.pointmap import map_path_for
+
+    _, full = _checkpoint(tmp_path)
+    out = tmp_path / "small" / "model.pt"
+    assert compact_checkpoint.main([str(full), str(out), "--cell", "1.0", "--dims", "4"]) == 0
+    text = capsys.readouterr().out
+    assert "96 -> 24 entries (12 real, 12 augmented)" in text and "keys of 4" in text
+    assert map_path_for(out).read_bytes() == b"map"
+    model, meta = load_checkpoint(out)
+    db = model.database
+    assert len(db) == 24 and db.key_dim == 4 and db.dim == model.config.feature_dim
+    assert meta["train_info"]["steps"] == 3
+    assert meta["train_info"]["compact"] == {"cell_m": 1.0, "yaw_deg": 10.0, "dims": 4, "entries_before": 96,
+                                             "entries": 24, "half_weights": True}
+    assert out.stat().st_size < full.stat().st_size
+    # the model still guides its denoiser with the smaller database
+    feats = torch.randn(3, model.config.feature_dim)
+    sims, idx = model.retrieve(feats)
+    assert idx.shape == (3, model.config.guide_k) and int(idx.max()) < 24
+
+
+def test_compact_checkpoint_refuses_bad_input(tmp_path, capsys):
+    from bevdiffloc_core.checkpoint import save_checkpoint
+    from bevdiffloc_core.cli import compact_checkpoint
+    from bevdiffloc_core.model import BEVDiffLoc, PoseCodec
+
+    _, full = _checkpoint(tmp_path)
+    assert compact_checkpoint.main([str(full), str(tmp_path / "o.pt"), "--yaw", "0"]) == 2
+    assert "--yaw" in capsys.readouterr().err
+    assert compact_checkpoint.main([str(tmp_path / "missing.pt"), str(tmp_path / "o.pt")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    from test_checkpoint import tiny_config
+
+    plain = save_checkpoint(tmp_path / "plain.pt", BEVDiffLoc(tiny_config()).eval(),
+                            pose_stats=PoseCodec([0.0, 0.0], [1.0, 1.0]), map_info={})
+    assert compact_checkpoint.main([str(plain), str(tmp_path / "o.pt")]) == 2
+    assert "no feature database" in capsys.readouterr().err
+    assert not (tmp_path / "o.pt").exists()
+
+
+def test_graph_search_finds_the_exact_neighbours_and_stays_exact_where_it_must():
+    rng = np.random.default_rng(3)
+    f = rng.normal(size=(3000, 6)) @ rng.normal(size=(6, 32)) + 0.05 * rng.normal(size=(3000, 32))
+    f = torch.as_tensor(f, dtype=torch.float32)
+    ids = np.column_stack([np.zeros(3000, int), np.arange(3000)])
+    db = FeatureDatabase(f, np.zeros((3000, 3)), ids)
+    q = f[:80] + 0.05 * torch.as_tensor(rng.normal(size=(80, 32)), dtype=torch.float32)
+    ref_s, ref_i = db.query(q, 24)
+    assert not db.graph and db.use_graph() is db and db.graph
+    s, i = db.query(q.reshape(8, 10, 32), 24)  # any leading shape, as the exact search
+    assert s.shape == (8, 10, 24) and i.dtype == torch.long
+    s, i = s.reshape(80, 24), i.reshape(80, 24)
+    recall = np.mean([len(set(a.tolist()) & set(b.tolist())) / 24 for a, b in zip(i, ref_i, strict=True)])
+    assert recall > 0.97
+    assert torch.all(s[:, :-1] >= s[:, 1:] - 1e-6)
+    same = (i == ref_i).all(dim=1)
+    torch.testing.assert_close(s[same], ref_s[same], atol=1e-5, rtol=0)
+    # the same graph every time it is built
+    again = FeatureDatabase(f, np.zeros((3000, 3)), ids).use_graph()
+    assert torch.equal(again.query(q, 24)[1], i)
+    # exclusion (training queries) and k beyond the graph's candidates stay exact; coarse replaces it
+    plain = FeatureDatabase(f, np.zeros((3000, 3)), ids)
+    assert torch.equal(db.query(q, 5, query_ids=ids[:80], exclude=2)[1],
+                       plain.query(q, 5, query_ids=ids[:80], exclude=2)[1])
+    assert torch.equal(db.query(q, 200)[1], plain.query(q, 200)[1])
+    assert not db.use_coarse(dims=8, candidates=200).graph and db.coarse
+    assert not db.use_graph(0).graph
+
+
+def test_the_estimator_searches_the_graph_when_asked(tmp_path):
+    from test_database import _guided_estimator
+
+    from bevdiffloc_core.estimator import Estimator
+
+    est, scans, poses = _guided_estimator(tmp_path)
+    assert not est.database.graph
+    graph = Estimator(est.model, est.meta, threads=1, thread_policy="fixed", database_search="graph")
+    assert graph.database.graph
+    with pytest.raises(ValueError, match="database_search"):
+        Estimator(est.model, est.meta, threads=1, thread_policy="fixed", database_search="hnsw")
