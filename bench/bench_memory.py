@@ -94,8 +94,10 @@ def main(argv=None) -> int:
         step("map search structures (small_gicp cloud + covariances, KdTree, voxel map; scipy KdTree)",
              f"cloud points + covariances alone {n * (4 + 16) * 8 / MB:.0f} MiB (float64); built in "
              f"{matcher.build_seconds:.1f} s")
-    from bevdiffloc_core.localizer import Localizer
+    from bevdiffloc_core.localizer import Localizer, release_free_heap
 
+    release_free_heap()  # as load_localizer does once the node's parts are built
+    step("start-up's freed heap given back (malloc_trim)")
     loc = Localizer(est, params)  # the model half (the map above stays held, as in the node)
     secs = loc.warmup()
     step("warm-up (one model pass, its activations)", f"{secs:.2f} s")

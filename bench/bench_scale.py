@@ -12,11 +12,11 @@ offset by a multiple of the map's extent, its ids a new sequence), so every copy
 places. These rows are labelled "jittered". The queries are real scans of held-out drives (every
 ``--every``-th scan, at its 4 exact turns, as the node queries), coded by the checkpoint's encoder.
 
-Each row: entries; the graph search (``FeatureDatabase.use_graph``, the same settings at every size:
-16 links a node, 256 candidates a search): its build time, the time of one scan's query (4 turns,
+Each row: entries; the inverted file (``FeatureDatabase.use_index``, the same settings at every size:
+cells of 512 entries, 8 cells read a query): its build time, the time of one scan's query (4 turns,
 one thread: p50 and p95), the recall of the exact
 24 nearest (entries, and places: the distinct training frames among them), its memory (the keys and the
-graph); the exact search's time per scan for comparison.
+index); the exact search's time per scan for comparison.
 
 **Map rows.** The shipped map tiled 1x, 4x, 16x (copies side by side, each the town's area): the time
 to build the registration's structures from the file's points (the node's start-up), the resident
@@ -114,11 +114,11 @@ def database_rows(db, feats, sizes, extent, seed, exact_scans, threads=1):
         gc.collect()
         rss0 = rss_mb()
         t0 = time.perf_counter()
-        big.use_graph(threads=threads)
+        big.use_index(threads=threads)
         build = time.perf_counter() - t0
-        for s in range(min(5, len(q))):  # warm-up: the first searches fault the graph's pages in
+        for s in range(min(5, len(q))):  # warm-up: the first searches fault the index's pages in
             big.query(feats[s], K)
-        graph_mb = rss_mb() - rss0
+        index_mb = rss_mb() - rss0
         times = []
         found = []
         for s in range(len(q)):
@@ -129,7 +129,7 @@ def database_rows(db, feats, sizes, extent, seed, exact_scans, threads=1):
         found = np.concatenate(found)
         truth = exact_topk(big.keys, flat)
         rec_e, rec_p = recall(found, truth, big.ids)
-        big.use_graph(0)
+        big.use_index(0)
         ex = []
         for s in range(min(exact_scans, len(q))):
             t1 = time.perf_counter()
@@ -138,9 +138,9 @@ def database_rows(db, feats, sizes, extent, seed, exact_scans, threads=1):
         rows.append({"factor": factor, "entries": len(big), "build_s": build,
                      "p50_ms": 1e3 * float(np.median(times)), "p95_ms": 1e3 * float(np.percentile(times, 95)),
                      "recall": rec_e, "recall_places": rec_p,
-                     "keys_mb": big.keys.numel() * 4 / MB, "graph_mb": graph_mb,
+                     "keys_mb": big.keys.numel() * 4 / MB, "index_mb": index_mb,
                      "stored_mb": big.nbytes() / 1e6, "exact_ms": 1e3 * float(np.median(ex))})
-        print(f"  {factor}x: {len(big):,} entries, graph built in {build:.1f} s, "
+        print(f"  {factor}x: {len(big):,} entries, index built in {build:.1f} s, "
               f"p50 {rows[-1]['p50_ms']:.2f} ms, "
               f"recall {rec_e:.4f} / places {rec_p:.4f}", file=sys.stderr, flush=True)
         del big
@@ -203,7 +203,7 @@ def main(argv=None) -> int:
                    help="scans timed with the exact search (default 20)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--build-threads", type=int, default=1,
-                   help="threads that build each graph (default 1, as the node; queries use one)")
+                   help="threads that build each index (default 1, as the node; queries use one)")
     args = p.parse_args(argv)
     import torch
 
@@ -225,9 +225,9 @@ def main(argv=None) -> int:
           f"(every {args.every}th) at 4 turns; k = {K}\n")
     rows = database_rows(db, feats, args.sizes, extent, args.seed, args.exact_scans, args.build_threads)
     base = next((r["p50_ms"] for r in rows if r["factor"] == 1), rows[0]["p50_ms"])
-    print("| database | entries | graph build | query p50 / p95 (a scan, 4 turns) | vs 1x | "
+    print("| database | entries | index build | query p50 / p95 (a scan, 4 turns) | vs 1x | "
           "recall@24 entries / "
-          "places | keys + graph in memory | stored (int8) | exact search, a scan |")
+          "places | keys + index in memory | stored (int8) | exact search, a scan |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in sorted(rows, key=lambda r: r["factor"]):
         what = ("the checkpoint's (real encodings)" if r["factor"] == 1
@@ -235,7 +235,7 @@ def main(argv=None) -> int:
         print(f"| {what} | {r['entries']:,} | {r['build_s']:.1f} s | "
               f"{r['p50_ms']:.2f} / {r['p95_ms']:.2f} ms | "
               f"{r['p50_ms'] / base:.2f}x | {r['recall']:.4f} / {r['recall_places']:.4f} | "
-              f"{r['keys_mb'] + r['graph_mb']:.0f} MiB | {r['stored_mb']:.1f} MB | {r['exact_ms']:.1f} ms |")
+              f"{r['keys_mb'] + r['index_mb']:.0f} MiB | {r['stored_mb']:.1f} MB | {r['exact_ms']:.1f} ms |")
     if not args.no_map:
         from bevdiffloc_core.bags import BagReader
 

@@ -41,11 +41,12 @@ LOOKUP_K = 8
 LOOKUP_RADIUS = 4.0
 #: the yaw side of a pose cell of :meth:`FeatureDatabase.thinned` (degrees)
 THIN_YAW_DEG = 10.0
-#: the graph search (:meth:`FeatureDatabase.use_graph`): links a node, candidates a search, and
-#: candidates while it is built
-GRAPH_M = 16
-GRAPH_EF = 256
-GRAPH_EF_CONSTRUCTION = 40
+#: the inverted file (:meth:`FeatureDatabase.use_index`): entries a cell, cells a query reads, links
+#: of the graph over the cells' centres, k-means samples a cell
+INDEX_CELL = 512
+INDEX_PROBES = 8
+INDEX_CENTRE_LINKS = 32
+INDEX_TRAIN_PER_CELL = 64
 #: how many more entries than k a query with exclusion ranks before it skips the near-copies
 EXCLUDE_ROOM = 256
 
@@ -117,7 +118,7 @@ class FeatureDatabase:
         self.keys = f if unit_keys else self.transform(f)
         self._codes: tuple | None = None
         self._coarse: tuple | None = None  # (centre, basis, coarse keys, candidates): use_coarse
-        self._graph = None  # a faiss HNSW index of the keys: use_graph
+        self._index = None  # a faiss inverted file of the keys: use_index
 
     def use_coarse(self, dims: int = 64, candidates: int = 512) -> FeatureDatabase:
         """Search in two passes from now on: rank every entry by its key's ``dims`` principal
@@ -126,7 +127,7 @@ class FeatureDatabase:
         in the coarse ranking (recall of the 24 best: 0.9994 on the shipped database). Queries with
         near-copy exclusion (training) stay exact. ``dims`` 0 switches back to exact search. It sets
         the search of this object, so of every estimator and model that shares it."""
-        self._graph = None
+        self._index = None
         if not dims or dims >= self.key_dim or candidates >= len(self):
             self._coarse = None
             return self
@@ -134,34 +135,42 @@ class FeatureDatabase:
         self._coarse = (centre, basis, ((self.keys - centre) @ basis).contiguous(), int(candidates))
         return self
 
-    def use_graph(self, m: int = GRAPH_M, ef: int = GRAPH_EF, threads: int = 1) -> FeatureDatabase:
-        """Search a navigable graph of the keys from now on (faiss's HNSW, inner product: ``m`` links
-        a node, ``ef`` candidates a search): a query then visits a few thousand entries, not all of
-        them, so its time grows with the log of the size, not the size (``bench/bench_scale.py``,
-        docs/results/bench/scale.md). Built here, on ``threads`` threads (one: the same graph every
-        time). Queries with near-copy exclusion, or for more than ``ef`` entries, stay exact. ``m`` 0
-        switches back. It sets the search of this object, as :meth:`use_coarse` does."""
-        if not m:
-            self._graph = None
+    def use_index(self, cell_size: int = INDEX_CELL, probes: int = INDEX_PROBES,
+                  threads: int = 1) -> FeatureDatabase:
+        """Search an inverted file of the keys from now on (faiss's IVF, inner product): the entries are
+        split into cells of about ``cell_size`` around k-means centres (a graph over the centres finds
+        the nearest ones), and a query reads only its ``probes`` nearest cells. Its cost then stays
+        about the same however many entries there are (``bench/bench_scale.py``,
+        docs/results/bench/scale.md: recall of the exact 24 nearest >= 0.997 from 1x to 16x).
+        Built here, on ``threads`` threads (one, with faiss's fixed seed: the same index every time).
+        Queries with near-copy exclusion stay exact. ``cell_size`` 0 switches back. It sets the search
+        of this object, as :meth:`use_coarse` does."""
+        if not cell_size:
+            self._index = None
             return self
         try:
             import faiss
         except ImportError as exc:  # pragma: no cover - a dependency of the package
-            raise RuntimeError("database_search 'graph' needs faiss: "
+            raise RuntimeError("database_search 'ivf' needs faiss: "
                                "pip install -r requirements.txt") from exc
+        keys = np.ascontiguousarray(self.keys.numpy(), dtype=np.float32)
+        cells = max(1, len(keys) // int(cell_size))
         faiss.omp_set_num_threads(max(1, int(threads)))
-        graph = faiss.IndexHNSWFlat(self.key_dim, int(m), faiss.METRIC_INNER_PRODUCT)
-        graph.hnsw.efConstruction = GRAPH_EF_CONSTRUCTION
-        graph.hnsw.efSearch = int(ef)
-        graph.add(np.ascontiguousarray(self.keys.numpy(), dtype=np.float32))
+        centres = faiss.IndexHNSWFlat(self.key_dim, INDEX_CENTRE_LINKS, faiss.METRIC_INNER_PRODUCT)
+        index = faiss.IndexIVFFlat(centres, self.key_dim, cells, faiss.METRIC_INNER_PRODUCT)
+        # k-means on evenly spaced entries, at most INDEX_TRAIN_PER_CELL a cell
+        index.train(keys[:: max(1, len(keys) // (cells * INDEX_TRAIN_PER_CELL))])
+        index.add(keys)
+        index.nprobe = min(int(probes), cells)
+        centres.hnsw.efSearch = max(64, 2 * index.nprobe)
         faiss.omp_set_num_threads(1)  # queries: one thread, as every search of the node
-        self._graph, self._coarse = graph, None
+        self._index, self._coarse = index, None
         return self
 
     @property
-    def graph(self) -> bool:
-        """Whether queries search the graph (:meth:`use_graph`)."""
-        return self._graph is not None
+    def indexed(self) -> bool:
+        """Whether queries search the inverted file (:meth:`use_index`)."""
+        return self._index is not None
 
     @property
     def coarse(self) -> bool:
@@ -226,10 +235,11 @@ class FeatureDatabase:
         db_ids = torch.as_tensor(self.ids) if qid is not None else None
         sims = [torch.empty((0, k))]
         idx = [torch.empty((0, k), dtype=torch.long)]
-        if self._graph is not None and qid is None and k <= self._graph.hnsw.efSearch:
-            sims, idx = self._graph.search(np.ascontiguousarray(q.numpy()), k)
-            return (torch.from_numpy(sims).reshape(*lead, k).to(device),
-                    torch.from_numpy(idx).long().reshape(*lead, k).to(device))
+        if self._index is not None and qid is None:
+            found_s, found_i = self._index.search(np.ascontiguousarray(q.numpy()), k)
+            if (found_i >= 0).all():  # else the cells read held fewer than k entries: search exactly
+                return (torch.from_numpy(found_s).reshape(*lead, k).to(device),
+                        torch.from_numpy(found_i).long().reshape(*lead, k).to(device))
         # two passes only for plain queries (no exclusion) that want no more than the candidates
         coarse = self._coarse if qid is None and self._coarse and k <= self._coarse[3] else None
         step = min(chunk, 64) if coarse is not None else chunk  # the candidates' keys: 64 x C x D floats

@@ -83,7 +83,7 @@ class Estimator:
             :meth:`set_covariance`, fitted by ``tools/model_alone.py --fit``.
         query_turns: the exact 90° turns of each scan whose features are looked up in the feature
             database (:meth:`code`): 1 (the scan as it is) or 4 (every heading of the same place).
-        database_search: "graph" (``FeatureDatabase.use_graph``), "coarse" (two passes,
+        database_search: "ivf" (an inverted file, ``FeatureDatabase.use_index``), "coarse" (two passes,
             ``FeatureDatabase.use_coarse``: about half the time of
             a full pass over the shipped database) or "exact".
     """
@@ -125,8 +125,8 @@ class Estimator:
         self.database = self.net.database
         if database_search not in DATABASE_SEARCHES:
             raise ValueError(f"database_search must be one of {DATABASE_SEARCHES}, got {database_search!r}")
-        if self.database is not None and database_search == "graph":
-            self.database.use_graph()
+        if self.database is not None and database_search == "ivf":
+            self.database.use_index()
         elif self.database is not None:
             self.database.use_coarse(COARSE_DIMS if database_search == "coarse" else 0, COARSE_CANDIDATES)
         # neighbours a frame keeps: the denoiser's guidance and the lookup's consensus

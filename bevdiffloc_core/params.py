@@ -121,8 +121,8 @@ PARAMS: tuple[Param, ...] = (
     Param("query_turns", int, 4, "exact 90-degree turns of each scan looked up in the feature database",
           choices=(1, 4), **_ROFF),
     Param("database_search", str, "coarse", "coarse (64 principal components, then the 512 best exactly; "
-          "about 2x faster), exact, or graph (an HNSW graph built at start: for databases of millions of "
-          "entries)", choices=("coarse", "exact", "graph"), **_ROFF),
+          "about 2x faster), exact, or ivf (an inverted file built at start: cells of 512 entries, 8 read "
+          "a query; for databases of millions of entries)", choices=("coarse", "exact", "ivf"), **_ROFF),
     Param("tuple_spacing", float, 0.2, "s between the tuple's 3 frames (past only: t-0.4, t-0.2, t)", **_POS,
           **_OFF),
     Param("tuple_spacing_frames", int, 0, "0 = tuples by stamp; N = by frame index i-2N, i-N, i instead "

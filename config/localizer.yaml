@@ -16,7 +16,7 @@
     num_samples: 8                  # pose samples per scan (pose = densest cluster; covariance and confidence from it)
     model_pose: fused               # the model's own pose: fused (denoiser samples + nearest database entries), denoiser or lookup (database alone)
     query_turns: 4                  # exact 90-degree turns of each scan looked up in the feature database
-    database_search: coarse         # coarse (64 principal components, then the 512 best exactly; about 2x faster), exact, or graph (an HNSW graph built at start: for databases of millions of entries)
+    database_search: coarse         # coarse (64 principal components, then the 512 best exactly; about 2x faster), exact, or ivf (an inverted file built at start: cells of 512 entries, 8 read a query; for databases of millions of entries)
     tuple_spacing: 0.2              # s between the tuple's 3 frames (past only: t-0.4, t-0.2, t)
     tuple_spacing_frames: 0         # 0 = tuples by stamp; N = by frame index i-2N, i-N, i instead (exact only)
     tuple_tolerance: 0.05           # s a cached scan may be off a wanted stamp

@@ -1,5 +1,6 @@
 """A database that stays small: thinning by pose cell, keys projected onto principal axes, float16
-weights, and the compact_checkpoint tool that applies all three to a trained model."""
+weights, the compact_checkpoint tool that applies all three to a trained model, and the inverted
+file that keeps a large database's query cost flat."""
 
 from __future__ import annotations
 
@@ -145,7 +146,7 @@ def test_compact_checkpoint_refuses_bad_input(tmp_path, capsys):
     assert not (tmp_path / "o.pt").exists()
 
 
-def test_graph_search_finds_the_exact_neighbours_and_stays_exact_where_it_must():
+def test_the_inverted_file_finds_the_exact_neighbours_and_stays_exact_where_it_must():
     rng = np.random.default_rng(3)
     f = rng.normal(size=(3000, 6)) @ rng.normal(size=(6, 32)) + 0.05 * rng.normal(size=(3000, 32))
     f = torch.as_tensor(f, dtype=torch.float32)
@@ -153,7 +154,7 @@ def test_graph_search_finds_the_exact_neighbours_and_stays_exact_where_it_must()
     db = FeatureDatabase(f, np.zeros((3000, 3)), ids)
     q = f[:80] + 0.05 * torch.as_tensor(rng.normal(size=(80, 32)), dtype=torch.float32)
     ref_s, ref_i = db.query(q, 24)
-    assert not db.graph and db.use_graph() is db and db.graph
+    assert not db.indexed and db.use_index(cell_size=100, probes=8) is db and db.indexed
     s, i = db.query(q.reshape(8, 10, 32), 24)  # any leading shape, as the exact search
     assert s.shape == (8, 10, 24) and i.dtype == torch.long
     s, i = s.reshape(80, 24), i.reshape(80, 24)
@@ -162,26 +163,28 @@ def test_graph_search_finds_the_exact_neighbours_and_stays_exact_where_it_must()
     assert torch.all(s[:, :-1] >= s[:, 1:] - 1e-6)
     same = (i == ref_i).all(dim=1)
     torch.testing.assert_close(s[same], ref_s[same], atol=1e-5, rtol=0)
-    # the same graph every time it is built
-    again = FeatureDatabase(f, np.zeros((3000, 3)), ids).use_graph()
+    # the same index every time it is built
+    again = FeatureDatabase(f, np.zeros((3000, 3)), ids).use_index(cell_size=100, probes=8)
     assert torch.equal(again.query(q, 24)[1], i)
-    # exclusion (training queries) and k beyond the graph's candidates stay exact; coarse replaces it
+    # exclusion (training queries), and k beyond what the cells read hold, stay exact; coarse replaces it
     plain = FeatureDatabase(f, np.zeros((3000, 3)), ids)
     assert torch.equal(db.query(q, 5, query_ids=ids[:80], exclude=2)[1],
                        plain.query(q, 5, query_ids=ids[:80], exclude=2)[1])
-    assert torch.equal(db.query(q, 200)[1], plain.query(q, 200)[1])
-    assert not db.use_coarse(dims=8, candidates=200).graph and db.coarse
-    assert not db.use_graph(0).graph
+    assert torch.equal(db.query(q, 2000)[1], plain.query(q, 2000)[1])
+    assert not db.use_coarse(dims=8, candidates=200).indexed and db.coarse
+    assert not db.use_index(0).indexed
 
 
-def test_the_estimator_searches_the_graph_when_asked(tmp_path):
+def test_the_estimator_searches_the_inverted_file_when_asked(tmp_path):
     from test_database import _guided_estimator
 
     from bevdiffloc_core.estimator import Estimator
 
     est, scans, poses = _guided_estimator(tmp_path)
-    assert not est.database.graph
-    graph = Estimator(est.model, est.meta, threads=1, thread_policy="fixed", database_search="graph")
-    assert graph.database.graph
+    assert not est.database.indexed
+    ivf = Estimator(est.model, est.meta, threads=1, thread_policy="fixed", database_search="ivf")
+    assert ivf.database.indexed
+    code = ivf.code_batch([scans[2]])[0]  # 6 entries, one cell: the exact neighbours
+    assert ivf.database.query(code.feature[None], 1)[1][0, 0] == 2
     with pytest.raises(ValueError, match="database_search"):
         Estimator(est.model, est.meta, threads=1, thread_policy="fixed", database_search="hnsw")

@@ -153,7 +153,7 @@ def test_everything_is_derived_from_the_one_table():
     assert OFFLINE_PARAMS == tuple(p.name for p in PARAMS if p.offline) and "qos" not in OFFLINE_PARAMS
     assert (QOS_CHOICES, PRECISION_CHOICES, MODEL_POSE_CHOICES) == (
         ("sensor_data", "reliable"), ("float32", "bfloat16"), ("fused", "denoiser", "lookup"))
-    assert (DATABASE_SEARCH_CHOICES, QUERY_TURNS_CHOICES) == (("coarse", "exact", "graph"), (1, 4))
+    assert (DATABASE_SEARCH_CHOICES, QUERY_TURNS_CHOICES) == (("coarse", "exact", "ivf"), (1, 4))
     p = LocalizerParams()
     assert all(default_of(n) == getattr(p, n) and type(default_of(n)) is type(getattr(p, n)) for n in names)
     default_of("base_to_sensor").append(1.0)  # a fresh list: the default is unchanged
@@ -163,7 +163,7 @@ def test_everything_is_derived_from_the_one_table():
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"database_search": "fast"}, "must be one of coarse, exact, graph"),
+    ({"database_search": "fast"}, "must be one of coarse, exact, ivf"),
     ({"query_turns": 2}, "must be 1 or 4"),
     ({"model_pose": "best"}, "must be one of fused, denoiser, lookup"),
     ({"early_accept_ratio": 0.0}, r"must be in \(0, 1\]"),
