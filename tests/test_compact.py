@@ -188,3 +188,37 @@ def test_the_estimator_searches_the_inverted_file_when_asked(tmp_path):
     assert ivf.database.query(code.feature[None], 1)[1][0, 0] == 2
     with pytest.raises(ValueError, match="database_search"):
         Estimator(est.model, est.meta, threads=1, thread_policy="fixed", database_search="hnsw")
+
+
+def test_compact_sweep_scores_each_variant(tmp_path, capsys):
+    from scenes import TINY_MODEL, line_bags
+
+    from bevdiffloc_core.bev import BEVConfig
+    from bevdiffloc_core.checkpoint import load_checkpoint, save_checkpoint
+    from bevdiffloc_core.model import BEVDiffLoc, PoseCodec, get_preset
+    from tools import compact_sweep
+    from tools.lookup_ablation import encode_scans, score
+
+    bags = line_bags(tmp_path / "bags", sequences=1, frames=12)
+    torch.manual_seed(0)
+    cfg = get_preset("small", **{k: v for k, v in TINY_MODEL.items() if k != "bev"}).replace(
+        bev=BEVConfig(**TINY_MODEL["bev"]))
+    model = BEVDiffLoc(cfg).eval()
+    feats, gts, idx = encode_scans(model, bags, every=1)
+    db = FeatureDatabase(feats.reshape(-1, feats.shape[-1]), np.repeat(gts, 4, axis=0),
+                         np.repeat(idx, 4, axis=0))
+    db.poses[:, 2] -= np.tile(np.arange(4) * math.pi / 2, len(gts))  # turn r: the scan turned by r x 90°
+    codec = PoseCodec([0.0, 0.0], [5.0, 5.0])
+    model.set_database(db, codec)
+    ckpt = save_checkpoint(tmp_path / "m.pt", model, pose_stats=codec, map_info={})
+    assert compact_sweep.main([bags[0], "--checkpoint", str(ckpt), "--every", "1",
+                               "--variant", "0:10:0", "--variant", "1000:10:4"]) == 0
+    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| ") and "cell" not in r]
+    assert len(rows) == 2
+    # each row is the variant's own lookup, scored: the full database first, then 1 km cells on 4 axes
+    saved = load_checkpoint(ckpt)[0].database  # int8 keys, as the tool reads them
+    for row, small in zip(rows, (saved, saved.thinned(1000, 10).projected(4)), strict=True):
+        sr = score(small.lookup(feats)[0], gts)["sr"]
+        assert row.split(" | ")[1:3] == [str(small.key_dim), f"{len(small):,}"] and f"| {sr:.1f} % |" in row
+    assert rows[0].startswith(f"| none | {model.config.feature_dim} | 48 |")
+    assert rows[1].startswith("| 1000 m x 10° | 4 |")
