@@ -63,6 +63,8 @@ database:
   wide_shift: 8           # the opposite-direction drives run (lookup SR +7.1 points on validation)
   views: [0, 1, 2]        # every view of the encoder split's bank tuples
   standardise: false
+  thin_cell: 0.0          # > 0: one entry per pose cell of thin_cell m x thin_yaw degrees (a smaller
+  thin_yaw: 10.0          # database; docs/results/bench/compact.md); dims > 0 projects the keys
 denoiser:
   guide_k: 8
   class_guidance: false

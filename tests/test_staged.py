@@ -110,6 +110,20 @@ def test_run_all_writes_a_checkpoint_the_estimator_uses_and_resumes(bags, tmp_pa
     out = capsys.readouterr().out
     assert "bank:" in out and "rendered" in out
     assert "resumed at step 4 of 4" in out
+    # database.thin_cell: the stage keeps one entry per pose cell, as FeatureDatabase.thinned does
+    import dataclasses
+
+    from bevdiffloc_core.train.staged import database, prepare, run_cache
+
+    quiet = lambda *_: None  # noqa: E731
+    prep = prepare(cfg, log=quiet)
+    feats = run_cache(cfg, prep, model, log=quiet)
+    full = database(cfg, prep, model, feats, log=quiet)
+    thin_cfg = dataclasses.replace(cfg, database=dataclasses.replace(cfg.database, thin_cell=2.0))
+    thin = database(thin_cfg, prep, model, feats, log=quiet)
+    assert len(thin) < len(full) and np.array_equal(thin.poses, full.thinned(2.0, 10.0).poses)
+    with pytest.raises(ValueError, match="thin_yaw"):
+        dataclasses.replace(cfg.database, thin_yaw=0.0)
 
 
 def test_cli_runs_the_staged_recipe_and_refuses_end_to_end_keys(bags, tmp_path, capsys):

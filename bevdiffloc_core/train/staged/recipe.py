@@ -50,7 +50,9 @@ class DatabaseConfig:
     shifts of up to ``wide_shift`` px (far enough to reach the other lanes of the street, where drives
     the opposite way run), the bank views ``views`` (0 oldest .. 2 newest) of the encoder split's
     tuples; ``standardise``: z-score each dimension before the cosine; ``dims`` > 0: keys projected
-    onto the database's ``dims`` principal axes (less memory read per query)."""
+    onto the database's ``dims`` principal axes (less memory read per query); ``thin_cell`` > 0: one
+    entry kept per pose cell of ``thin_cell`` metres x ``thin_yaw`` degrees
+    (``FeatureDatabase.thinned``), so the denoiser trains with the database the node will search."""
 
     copies: int = 15
     max_shift: int = 4
@@ -59,13 +61,15 @@ class DatabaseConfig:
     views: tuple[int, ...] = (0, 1, 2)
     standardise: bool = False
     dims: int = 0
+    thin_cell: float = 0.0
+    thin_yaw: float = 10.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "views", tuple(int(v) for v in self.views))
-        if min(self.copies, self.max_shift, self.wide_copies, self.wide_shift, self.dims) < 0 or \
-                any(v not in (0, 1, 2) for v in self.views):
-            raise ValueError("database: copies, max_shift, wide_copies, wide_shift and dims must be >= 0 "
-                             "and views a subset of [0, 1, 2]")
+        sizes = (self.copies, self.max_shift, self.wide_copies, self.wide_shift, self.dims, self.thin_cell)
+        if min(sizes) < 0 or not self.thin_yaw > 0 or any(v not in (0, 1, 2) for v in self.views):
+            raise ValueError("database: copies, max_shift, wide_copies, wide_shift, dims and thin_cell must "
+                             "be >= 0, thin_yaw > 0 and views a subset of [0, 1, 2]")
 
     @classmethod
     def from_dict(cls, d: dict | None) -> DatabaseConfig:
@@ -249,7 +253,7 @@ def database(cfg: StagedConfig, prep: Prepared, model: BEVDiffLoc, cache: Featur
         kinds.append(2)
     kind = np.concatenate([np.full(len(p), k, np.uint8) for p, k in zip(poses, kinds, strict=True)])
     db = FeatureDatabase(torch.cat(feats), np.concatenate(poses), np.concatenate(ids), kind,
-                         standardise=dc.standardise, dims=dc.dims)
+                         standardise=dc.standardise, dims=dc.dims).thinned(dc.thin_cell, dc.thin_yaw)
     log(f"database: {db} in {time.perf_counter() - t0:.0f} s")
     return db
 
