@@ -34,17 +34,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench_memory import rss_mb
 from node_report import machine
 
 K = 24
 MB = 1024 ** 2
-
-
-def rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS in /proc/self/status (this benchmark reads Linux's)")
 
 
 def place_spread(keys, ids) -> np.ndarray:
