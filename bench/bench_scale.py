@@ -77,7 +77,7 @@ def scaled(db, factor: int, extent: float, rng):
         ids.append(i)
     return FeatureDatabase(torch.cat(keys), np.concatenate(poses), np.concatenate(ids),
                            np.tile(db.kinds, factor), standardise=db.standardise, mean=db.mean, std=db.std,
-                           centre=db.centre, basis=db.basis, unit_keys=True, feature_dim=db.dim)
+                           centre=db.centre, basis=db.basis, unit_keys=True)
 
 
 def exact_topk(keys, q, k=K, chunk=256):
@@ -142,7 +142,7 @@ def database_rows(db, feats, sizes, extent, seed, exact_scans, threads=1):
     return rows
 
 
-def map_rows(point_map, sizes, scan, pose, turns=3):
+def map_rows(point_map, sizes, scan, pose, repeats=8):
     """Tiled copies of the map: start-up, memory and a tracking step (``pose``: the scan's T_map_sensor)."""
     from bevdiffloc_core.geometry import se3_from_pose2d
     from bevdiffloc_core.mapping.matcher import MapMatcher
@@ -167,14 +167,14 @@ def map_rows(point_map, sizes, scan, pose, turns=3):
         mem = rss_mb() - rss0
         T = pose @ se3_from_pose2d(0.3, -0.2, 0.01, 0.0)  # where tracking's prediction would put it
         steps = []
-        for _ in range(turns + 5):
+        for _ in range(repeats):
             t1 = time.perf_counter()
             prepared = matcher.prepare(scan)
             matcher.register(prepared, T, coarse=False)
             steps.append(time.perf_counter() - t1)
         area = factor * float(np.prod(hi - lo)) / 1e6
         rows.append({"factor": factor, "points": len(big), "area_km2": area, "build_s": build, "mem_mb": mem,
-                     "mb_per_km2": mem / area, "step_ms": 1e3 * float(np.median(steps[2:]))})
+                     "mb_per_km2": mem / area, "step_ms": 1e3 * float(np.median(steps[2:]))})  # 2 warm-ups
         print(f"  map {factor}x: {len(big):,} points, built in {build:.1f} s, {mem:.0f} MiB", file=sys.stderr,
               flush=True)
         del matcher, big

@@ -90,7 +90,7 @@ class FeatureDatabase:
                  kinds: np.ndarray | None = None, *, standardise: bool = False, dims: int = 0,
                  mean: torch.Tensor | None = None, std: torch.Tensor | None = None,
                  centre: torch.Tensor | None = None, basis: torch.Tensor | None = None,
-                 unit_keys: bool = False, feature_dim: int = 0) -> None:
+                 unit_keys: bool = False) -> None:
         f = torch.as_tensor(features).float()
         if f.dim() != 2 or len(f) == 0:
             raise ValueError(f"a feature database needs features (N, D) with N >= 1, got {tuple(f.shape)}")
@@ -113,8 +113,8 @@ class FeatureDatabase:
                 self.centre, self.basis = principal_axes(F.normalize(z, dim=1), dims)
         if self.standardise and (self.mean is None or self.std is None):
             raise ValueError("a standardised database needs its mean and std")
-        self.feature_dim = int(feature_dim) or (int(self.mean.shape[0]) if self.mean is not None else (
-            int(self.basis.shape[0]) if self.basis is not None else int(f.shape[1])))
+        self.feature_dim = int(self.mean.shape[0]) if self.mean is not None else (
+            int(self.basis.shape[0]) if self.basis is not None else int(f.shape[1]))
         self.keys = f if unit_keys else self.transform(f)
         self._codes: tuple | None = None
         self._coarse: tuple | None = None  # (centre, basis, coarse keys, candidates): use_coarse
@@ -141,7 +141,7 @@ class FeatureDatabase:
         split into cells of about ``cell_size`` around k-means centres (a graph over the centres finds
         the nearest ones), and a query reads only its ``probes`` nearest cells. Its cost then stays
         about the same however many entries there are (``bench/bench_scale.py``,
-        docs/results/bench/scale.md: recall of the exact 24 nearest >= 0.997 from 1x to 16x).
+        docs/results/bench/scale.md: recall of the exact 24 nearest >= 0.98 from 1x to 64x).
         Built here, on ``threads`` threads (one, with faiss's fixed seed: the same index every time).
         Queries with near-copy exclusion stay exact. ``cell_size`` 0 switches back. It sets the search
         of this object, as :meth:`use_coarse` does."""
@@ -366,10 +366,9 @@ class FeatureDatabase:
         """This database with one entry per pose cell of ``cell`` metres x ``cell`` metres x
         ``yaw_deg`` degrees: the first entry in the database's order (real frames come before their
         augmented encodings and the bank views, so a recorded frame is kept where one falls). The
-        lookup and the hypotheses read poses, and entries of one cell show nearly the same view: on the
-        town's validation drives 1.75 m x 10° keeps 36 % of the entries and costs the lookup 1.5 points
-        of SR, 1 m x 10° keeps 60 % for 0.3 (docs/results/bench/compact.md). ``cell`` 0 returns this
-        database."""
+        lookup and the hypotheses read poses, and entries of one cell show nearly the same view
+        (docs/results/bench/compact.md: on the town's validation drives 1.75 m x 10° keeps 36 % of the
+        entries, 1 m x 10° 60 %). ``cell`` 0 returns this database."""
         if cell <= 0:
             return self
         if yaw_deg <= 0:
@@ -391,8 +390,7 @@ class FeatureDatabase:
         centre, basis = principal_axes(self.keys, dims)
         keys = F.normalize((self.keys - centre) @ basis, dim=1)
         return FeatureDatabase(keys, self.poses, self.ids, self.kinds, standardise=self.standardise,
-                               mean=self.mean, std=self.std, centre=centre, basis=basis, unit_keys=True,
-                               feature_dim=self.dim)
+                               mean=self.mean, std=self.std, centre=centre, basis=basis, unit_keys=True)
 
     def nbytes(self) -> int:
         """Bytes of the stored form (:meth:`state`): int8 keys, float32 poses, int32 ids, kinds."""
@@ -400,8 +398,7 @@ class FeatureDatabase:
 
     def _like(self, keys, poses, ids, kinds) -> FeatureDatabase:
         return FeatureDatabase(keys, poses, ids, kinds, standardise=self.standardise, mean=self.mean,
-                               std=self.std, centre=self.centre, basis=self.basis, unit_keys=True,
-                               feature_dim=self.dim)
+                               std=self.std, centre=self.centre, basis=self.basis, unit_keys=True)
 
     def state(self) -> dict:
         """Plain tensors for a checkpoint (``torch.load(weights_only=True)`` reads them back)."""
@@ -413,8 +410,6 @@ class FeatureDatabase:
         for name in ("mean", "std", "centre", "basis"):
             if getattr(self, name) is not None:
                 d[name] = getattr(self, name).clone()
-        if self.basis is not None:
-            d["feature_dim"] = self.dim
         return d
 
     @classmethod
@@ -428,7 +423,7 @@ class FeatureDatabase:
             kinds = d["kinds"].numpy().reshape(n)
             return cls(keys, poses, ids, kinds, standardise=bool(d.get("standardise", False)),
                        mean=d.get("mean"), std=d.get("std"), centre=d.get("centre"), basis=d.get("basis"),
-                       unit_keys=True, feature_dim=int(d["feature_dim"]) if "feature_dim" in d else 0)
+                       unit_keys=True)
         except (KeyError, AttributeError, RuntimeError, ValueError, TypeError) as e:
             raise ValueError(f"{where} is not a feature database ({type(e).__name__}: {e}); "
                              f"rebuild it with the staged recipe") from e

@@ -83,9 +83,9 @@ class Estimator:
             :meth:`set_covariance`, fitted by ``tools/model_alone.py --fit``.
         query_turns: the exact 90° turns of each scan whose features are looked up in the feature
             database (:meth:`code`): 1 (the scan as it is) or 4 (every heading of the same place).
-        database_search: "ivf" (an inverted file, ``FeatureDatabase.use_index``), "coarse" (two passes,
-            ``FeatureDatabase.use_coarse``: about half the time of
-            a full pass over the shipped database) or "exact".
+        database_search: "coarse" (two passes, ``FeatureDatabase.use_coarse``: about half the time of
+            a full pass over the shipped database), "exact", or "ivf" (an inverted file,
+            ``FeatureDatabase.use_index``, for databases of millions of entries).
     """
 
     def __init__(self, model: BEVDiffLoc, meta: dict, device: str | torch.device = "cpu",

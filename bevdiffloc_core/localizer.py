@@ -106,7 +106,7 @@ def load_localizer(params: LocalizerParams, model: PoseModel | None = None) -> L
 def release_free_heap() -> None:
     """Give the heap the start-up freed (the checkpoint's file contents, the map's build arrays) back
     to the system, so it is not counted resident for the node's life: glibc's ``malloc_trim`` (about
-    33 MiB with the shipped model and map, ``bench/bench_memory.py``); elsewhere nothing."""
+    36 MiB with the shipped model and map, ``bench/bench_memory.py``); elsewhere nothing."""
     try:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):

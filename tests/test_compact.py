@@ -135,6 +135,9 @@ def test_compact_checkpoint_refuses_bad_input(tmp_path, capsys):
     _, full = _checkpoint(tmp_path)
     assert compact_checkpoint.main([str(full), str(tmp_path / "o.pt"), "--yaw", "0"]) == 2
     assert "--yaw" in capsys.readouterr().err
+    assert compact_checkpoint.main([str(full), str(tmp_path / "o.pt"), "--dims", "999"]) == 2
+    err = capsys.readouterr().err
+    assert "--dims 999" in err and "full.pt" in err and "0 to keep them" in err
     assert compact_checkpoint.main([str(tmp_path / "missing.pt"), str(tmp_path / "o.pt")]) == 2
     assert "does not exist" in capsys.readouterr().err
     from test_checkpoint import tiny_config
@@ -217,7 +220,8 @@ def test_compact_sweep_scores_each_variant(tmp_path, capsys):
     assert len(rows) == 2
     # each row is the variant's own lookup, scored: the full database first, then 1 km cells on 4 axes
     saved = load_checkpoint(ckpt)[0].database  # int8 keys, as the tool reads them
-    for row, small in zip(rows, (saved, saved.thinned(1000, 10).projected(4)), strict=True):
+    stored = FeatureDatabase.from_state(saved.thinned(1000, 10).projected(4).state())
+    for row, small in zip(rows, (saved, stored), strict=True):
         sr = score(small.lookup(feats)[0], gts)["sr"]
         assert row.split(" | ")[1:3] == [str(small.key_dim), f"{len(small):,}"] and f"| {sr:.1f} % |" in row
     assert rows[0].startswith(f"| none | {model.config.feature_dim} | 48 |")

@@ -2,7 +2,8 @@
 at a time (the choice behind ``compact_checkpoint``'s defaults, docs/results/bench/compact.md).
 
 Every ``--every``-th scan of the bags is coded once at its 4 exact turns; each variant is the
-checkpoint's database through ``FeatureDatabase.thinned(cell, yaw)`` and ``projected(dims)``, scored by
+checkpoint's database through ``FeatureDatabase.thinned(cell, yaw)`` and ``projected(dims)``, stored
+and read back (int8 keys, as a checkpoint holds them), scored by
 its lookup (the consensus of the 8 best over the turns). Prints a Markdown table. Run it on
 validation drives only::
 
@@ -34,6 +35,7 @@ def main(argv=None) -> int:
                    help="cell metres : yaw degrees : axes (0 = keep); repeatable")
     args = p.parse_args(argv)
     from bevdiffloc_core.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
+    from bevdiffloc_core.database import FeatureDatabase
     from tools.lookup_ablation import encode_scans, score
 
     torch.set_num_threads(1)
@@ -43,7 +45,7 @@ def main(argv=None) -> int:
     print(f"{len(gts)} scans of {', '.join(b.name for b in args.bags)} (every {args.every}th); {full}")
     print("| cell | axes | entries | keys (int8) | lookup SR | median e_t |\n|---|---:|---:|---:|---:|---:|")
     for cell, yaw, dims in args.variant:
-        db = full.thinned(cell, yaw).projected(dims)
+        db = FeatureDatabase.from_state(full.thinned(cell, yaw).projected(dims).state())  # as stored: int8
         pred, _ = db.lookup(feats)
         s = score(pred, gts)
         where = f"{cell:g} m x {yaw:g}°" if cell else "none"

@@ -35,13 +35,15 @@ import shutil
 import sys
 from pathlib import Path
 
-__all__ = ["main", "build_parser", "compact", "CELL", "YAW_DEG", "DIMS"]
+__all__ = ["main", "build_parser", "compact", "CELL", "DIMS"]
 
 #: the compaction measured in docs/results/bench/compact.md (see the module docstring)
-CELL, YAW_DEG, DIMS = 1.75, 10.0, 128
+CELL, DIMS = 1.75, 128
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from bevdiffloc_core.database import THIN_YAW_DEG
+
     p = argparse.ArgumentParser(prog="compact_checkpoint", description="Thin a checkpoint's feature "
                                 "database by pose, project its keys and store the weights as float16.")
     p.add_argument("checkpoint", type=Path, help="the trained model (.pt)")
@@ -49,8 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cell", type=float, default=CELL,
                    help=f"side of a pose cell in metres, one entry kept per cell (default {CELL}; "
                         "0 = keep all)")
-    p.add_argument("--yaw", type=float, default=YAW_DEG,
-                   help=f"yaw side of a pose cell in degrees (default {YAW_DEG:g})")
+    p.add_argument("--yaw", type=float, default=THIN_YAW_DEG,
+                   help=f"yaw side of a pose cell in degrees (default {THIN_YAW_DEG:g})")
     p.add_argument("--dims", type=int, default=DIMS,
                    help=f"principal axes the keys are projected onto (default {DIMS}; "
                         "0 = keep the full width)")
@@ -58,8 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def compact(src: Path, dst: Path, cell: float = CELL, yaw_deg: float = YAW_DEG, dims: int = DIMS,
-            half_weights: bool = True) -> dict:
+def compact(src: Path, dst: Path, cell: float, yaw_deg: float, dims: int, half_weights: bool = True) -> dict:
     """Write the compact checkpoint ``dst`` of ``src`` -> a summary (entries and bytes before and after)."""
     from bevdiffloc_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from bevdiffloc_core.mapping.pointmap import map_path_for
@@ -68,7 +69,10 @@ def compact(src: Path, dst: Path, cell: float = CELL, yaw_deg: float = YAW_DEG, 
     db = model.database
     if db is None:
         raise CheckpointError(f"checkpoint {src} has no feature database: nothing to compact")
-    small = db.thinned(cell, yaw_deg).projected(dims if dims and dims < db.key_dim else 0)
+    if dims >= db.key_dim:
+        raise ValueError(f"--dims {dims}: the keys of checkpoint {src} have {db.key_dim} dimensions; give "
+                         f"fewer, or 0 to keep them")
+    small = db.thinned(cell, yaw_deg).projected(dims)
     model.set_database(small, meta["codec"])
     info = dict(meta["train_info"])
     info["compact"] = {"cell_m": float(cell), "yaw_deg": float(yaw_deg), "dims": int(small.key_dim),

@@ -28,7 +28,7 @@ import torch
 
 from ...bev import BEVConfig
 from ...checkpoint import save_checkpoint
-from ...database import FeatureDatabase
+from ...database import THIN_YAW_DEG, FeatureDatabase
 from ...model.network import BEVDiffLoc
 from ...model.presets import get_preset
 from ..config import coerce_numbers, strict_from_dict
@@ -62,7 +62,7 @@ class DatabaseConfig:
     standardise: bool = False
     dims: int = 0
     thin_cell: float = 0.0
-    thin_yaw: float = 10.0
+    thin_yaw: float = THIN_YAW_DEG
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "views", tuple(int(v) for v in self.views))
