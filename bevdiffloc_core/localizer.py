@@ -26,12 +26,13 @@ construction.
 from __future__ import annotations
 
 import ctypes
+import threading
 import time
 
 import numpy as np
 
 from bevdiffloc_core import scan_input
-from bevdiffloc_core.mapping.loader import load_verifier
+from bevdiffloc_core.mapping.loader import load_verifier, map_file
 from bevdiffloc_core.mapping.stage import MapStage
 from bevdiffloc_core.params import LocalizerParams, ParamError, checkpoint_path
 from bevdiffloc_core.pose_output import PoseOutput, covariance6, sensor_to_base, yaw_quaternion
@@ -90,17 +91,67 @@ def load_estimator(params: LocalizerParams):
     return est
 
 
-def load_localizer(params: LocalizerParams, model: PoseModel | None = None) -> Localizer:
+def load_localizer(params: LocalizerParams, model: PoseModel | None = None, warmup: bool = False) -> Localizer:
     """The Localizer of ``params``: its model (``model``, or :func:`load_estimator`) and its map
     (``mapping.loader.load_verifier``). The node and every tool build it here. Raises CheckpointError /
-    MapError naming the file and the fix."""
+    MapError naming the file and the fix.
+
+    ``warmup``: run the model's warm-up (:meth:`Localizer.warmup`) on a thread of its own while the
+    map's structures are built, so the first scan is not slow and the start-up is not longer by it;
+    its seconds are in ``Localizer.warmup_seconds``. The warm-up draws no random numbers the scans use
+    (its seed is the parameters', or a generator of its own), so the poses are those of a warm-up
+    run before the first scan."""
     if model is None:
         model = load_estimator(params)
     elif params.pipelined:
         model.share()  # two threads (encoder and denoiser) use it: one torch thread each
-    loc = Localizer(model, params, load_verifier(params, model, f"checkpoint {model.name}"))
+    warm = _WarmUp(model, params) if warmup else None
+    try:
+        verifier = load_verifier(params, model, f"checkpoint {model.name}")
+    finally:
+        seconds = warm.join() if warm is not None else 0.0
+    loc = Localizer(model, params, verifier)
+    loc.warmup_seconds = seconds
     release_free_heap()
     return loc
+
+
+def warm_model(model: PoseModel, params: LocalizerParams, steps: int, repeats: int = 2) -> float:
+    """Run the model ``repeats`` times on a synthetic cloud (no buffer is touched); returns seconds taken.
+    With ``seed`` -1 it samples from a generator of its own, so the scans' draws are not moved."""
+    rng = np.random.default_rng(0)
+    ang, rad = rng.uniform(-np.pi, np.pi, 20000), rng.uniform(3.0, 40.0, 20000)
+    pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-1.5, 3.0, 20000)], 1)
+    seed = params.seed if params.seed >= 0 else 0
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        code = model.code_batch([pts.astype(np.float32)])[0]
+        model.estimate([(code,) * model.tuple_size], params.num_samples, steps, seed, params.model_pose)
+    return time.perf_counter() - t0
+
+
+class _WarmUp:
+    """:func:`warm_model` on a thread of its own; :meth:`join` returns its seconds or raises its error."""
+
+    def __init__(self, model: PoseModel, params: LocalizerParams) -> None:
+        path = map_file(params)
+        steps = params.hypothesis_steps if path is not None and path.is_file() else params.steps
+        self._out: list = []
+        self._thread = threading.Thread(target=self._run, args=(model, params, steps), name="model-warmup",
+                                        daemon=True)
+        self._thread.start()
+
+    def _run(self, model, params, steps) -> None:
+        try:
+            self._out.append(warm_model(model, params, steps))
+        except BaseException as exc:  # re-raised by join, in the caller's thread
+            self._out.append(exc)
+
+    def join(self) -> float:
+        self._thread.join()
+        if isinstance(self._out[0], BaseException):
+            raise self._out[0]
+        return self._out[0]
 
 
 def release_free_heap() -> None:
@@ -144,6 +195,7 @@ class Localizer:
         self.tuples = TupleStage(self.params, model.tuple_size)
         self.output = PoseOutput(self.params)
         self.map = MapStage(verifier, model, self.params) if verifier is not None else None
+        self.warmup_seconds = 0.0  # load_localizer(warmup=True): the warm-up run beside the map's build
         self._apply(self.params)
 
     @property
@@ -350,13 +402,6 @@ class Localizer:
         return out
 
     def warmup(self, repeats: int = 2) -> float:
-        """Run the model once on a synthetic cloud (the buffer is untouched); returns seconds taken."""
-        rng = np.random.default_rng(0)
-        ang, rad = rng.uniform(-np.pi, np.pi, 20000), rng.uniform(3.0, 40.0, 20000)
-        pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-1.5, 3.0, 20000)], 1)
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            code = self.model.code_batch([pts.astype(np.float32)])[0]
-            self.model.estimate([(code,) * self.model.tuple_size], self.params.num_samples, self.steps,
-                                self.seed, self.params.model_pose)
-        return time.perf_counter() - t0
+        """Run the model on a synthetic cloud (the buffer is untouched); returns seconds taken
+        (:func:`warm_model`)."""
+        return warm_model(self.model, self.params, self.steps, repeats)

@@ -194,7 +194,7 @@ PARAMS: tuple[Param, ...] = (
     Param("turn_hypotheses", int, 24, "neighbours of each 90-degree turn of the scan, yaw turned back "
           "(0 = none)", low=0, **_OFF),
     Param("registration_covariance_scale", list, [0.0, 0.0], "[xy, yaw] factors of the inverse-Hessian "
-          "covariance; 0 = the map's calibrated ones ([30, 3.3] without)", low=0,
+          "covariance; 0 = the map's calibrated ones ([44, 3.1] without)", low=0,
           rule=f"{_XY_YAW} (0 = the map's calibrated scale)", **_OFF),
     Param("registration_covariance_floor", list, [0.05, 0.0017], "[xy m, yaw rad] standard deviations "
           "added to the registration covariance (the map's voxels' error)", **_POS, rule=_XY_YAW, **_OFF),

@@ -105,7 +105,7 @@ class LocalizerNode(Node):
             self.checkpoint_path = str(checkpoint_path(self.params.checkpoint))
         else:
             self.checkpoint_path = self.params.checkpoint or "(estimator given in-process)"
-        self.localizer = load_localizer(self.params, estimator)
+        self.localizer = load_localizer(self.params, estimator, warmup=self.params.warmup)
         self.estimator, self.verifier = self.localizer.model, self.localizer.verifier
         if self.verifier is None:
             self.get_logger().info("map: none; publishing the model's poses, unverified")
@@ -116,8 +116,8 @@ class LocalizerNode(Node):
                                    f"tracking {'on' if self.params.tracking else 'off'}")
         self._log_parameters()
         if self.params.warmup:
-            secs = self.localizer.warmup()
-            self.get_logger().info(f"model warmed up in {secs:.2f} s")
+            self.get_logger().info(f"model warmed up in {self.localizer.warmup_seconds:.2f} s (beside "
+                                   "the map's build)")
         # objects alive now (modules, the model) live as long as the node: keep them out of the
         # collector's full passes, which would otherwise stall a scan for 0.1-0.2 s every few seconds
         gc.collect()

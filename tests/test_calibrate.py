@@ -188,7 +188,7 @@ def test_calibration_is_deterministic_for_a_seed(sim_bags, sim_map):
 def test_build_map_without_calibration_has_none(sim_bags):
     m = build_map(sim_bags, voxel=0.4, progress=False)
     assert "calibration" not in m.info
-    assert calibrated(LocalizerParams(), m) == (0.9, [30.0, 3.3])
+    assert calibrated(LocalizerParams(), m) == (0.9, [44.0, 3.1])
 
 
 def test_calibration_survives_save_and_load(sim_map, tmp_path):
@@ -232,14 +232,14 @@ def test_explicit_parameters_win_per_component():
 
 
 def test_uncalibrated_maps_use_0_9_and_30_3_3():
-    assert calibrated(LocalizerParams(), _map(None)) == (0.9, [30.0, 3.3])
-    assert calibrated(LocalizerParams(), None) == (0.9, [30.0, 3.3])
+    assert calibrated(LocalizerParams(), _map(None)) == (0.9, [44.0, 3.1])
+    assert calibrated(LocalizerParams(), None) == (0.9, [44.0, 3.1])
     cfg = verifier_config(LocalizerParams())
-    assert cfg.accept_ratio == 0.9 and (cfg.cov_scale_xy, cfg.cov_scale_yaw) == (30.0, 3.3)
+    assert cfg.accept_ratio == 0.9 and (cfg.cov_scale_xy, cfg.cov_scale_yaw) == (44.0, 3.1)
     # a calibration that fitted no covariance scale (too few right registrations) keeps the defaults
-    assert calibrated(LocalizerParams(), _map({"verify_ratio": 0.8})) == (0.8, [30.0, 3.3])
+    assert calibrated(LocalizerParams(), _map({"verify_ratio": 0.8})) == (0.8, [44.0, 3.1])
     assert calibrated(LocalizerParams(registration_covariance_scale=[0.0, 9.0]), _map(None)) == (
-        0.9, [30.0, 9.0])
+        0.9, [44.0, 9.0])
 
 
 def test_zero_is_a_valid_parameter_and_negatives_are_not():

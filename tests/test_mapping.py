@@ -245,3 +245,25 @@ def test_maps_of_converted_oxford_and_nclt_bags(tmp_path):
         assert m.info["map_origin"] == origin and len(m) == _hit_voxels([bag], 0.4, 2)
         d, _ = cKDTree(_static_points_in_world(bag)).query(m.points.astype(np.float64))
         assert d.max() < 0.4  # every map point is a mean of world points of its voxel
+
+
+def test_occupied_cells_settle_the_inlier_test_exactly():
+    from scipy.spatial import cKDTree
+
+    from bevdiffloc_core.mapping import MapError
+    from bevdiffloc_core.mapping.matcher import OccupiedCells
+
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-20, 20, (5000, 3)) * [1, 1, 0.2]
+    cells = OccupiedCells(pts, 1.0 / np.sqrt(3.0) * (1 - 1e-9))
+    q = np.concatenate([pts + rng.normal(0, 0.3, pts.shape), rng.uniform(-40, 40, (2000, 3))])
+    near = cells.contains(q)
+    assert 0 < near.sum() < len(q) and not near[-1000:][np.abs(q[-1000:]).max(1) > 25].any()
+    d, _ = cKDTree(pts).query(q)
+    assert (d[near] <= 1.0).all()  # a point in an occupied cell is within the inlier distance
+    same = {tuple(k) for k in np.floor(pts / cells.cell).astype(int)}
+    assert near.tolist() == [tuple(k) in same for k in np.floor(q / cells.cell).astype(int)]
+    with pytest.raises(MapError, match="cell > 0"):
+        OccupiedCells(pts, 0.0)
+    with pytest.raises(MapError, match="tiles"):
+        OccupiedCells(np.array([[0.0, 0.0, 0.0], [1e18, 1e18, 1e3]]), 0.5)

@@ -82,6 +82,72 @@ def test_a_real_scan_3m_off_registers_back_to_10cm(shipped, frames):
     assert np.median(errors) < 0.1 and max(errors) < 0.25, errors
 
 
+def test_the_registration_target_is_the_map_averaged_into_target_voxels(shipped):
+    from bevdiffloc_core.mapping.matcher import MatcherConfig
+
+    _, ver = shipped
+    m = ver.matcher
+    voxel = MatcherConfig().target_voxel
+    assert voxel > m.map.voxel
+    cells = np.unique(np.floor(m.map.points.astype(np.float64) / voxel).astype(np.int64), axis=0)
+    assert m.target_points == len(cells) < len(m.map) / 3
+    # the inlier test keeps the map's own points, and the occupied cells change none of its answers
+    assert m._inlier_tree.n == len(m.map)
+
+
+def test_the_inlier_ratio_is_the_share_within_the_distance_of_a_map_point(shipped, frames):
+    from scipy.spatial import cKDTree
+
+    m = shipped[1].matcher
+    tree = cKDTree(m.map.points)
+    for frame in frames[::50]:
+        scan = m.prepare(frame.points)
+        for dx in (0.0, 0.6, 4.0):
+            T = np.asarray(frame.pose).copy()
+            T[0, 3] += dx
+            p = scan.fine_points @ T[:3, :3].T + T[:3, 3]
+            d, _ = tree.query(p, distance_upper_bound=m.config.inlier_distance * (1 + 1e-9))
+            assert m.inlier_ratio(scan, T) == np.count_nonzero(np.isfinite(d)) / len(p)
+
+
+def _local_map(shipped, frame, half: float = 80.0):
+    from bevdiffloc_core.mapping import PointMap
+
+    pts = shipped[1].matcher.map.points
+    near = np.all(np.abs(pts[:, :2] - frame.pose[:2, 3]) < half, axis=1)
+    return PointMap(points=pts[near], voxel=shipped[1].matcher.map.voxel)
+
+
+def test_target_voxel_at_the_maps_voxel_registers_to_the_maps_points(shipped, frames):
+    from bevdiffloc_core.mapping.matcher import MapMatcher, MatcherConfig
+
+    local = _local_map(shipped, frames[0])
+    own = MapMatcher(local, MatcherConfig(target_voxel=0.0))
+    assert own.target_points == len(local)
+    T = np.asarray(frames[0].pose).copy()
+    T[:2, 3] += [0.3, -0.2]
+    for matcher in (own, MapMatcher(local)):
+        reg = matcher.register(matcher.prepare(frames[0].points), T)
+        assert np.linalg.norm(reg.T[:2, 3] - frames[0].pose[:2, 3]) < 0.15
+        assert reg.inlier_ratio > 0.9
+
+
+def test_the_maps_structures_do_not_depend_on_the_build_threads(shipped, frames):
+    from bevdiffloc_core.mapping.matcher import MapMatcher
+
+    local = _local_map(shipped, frames[0])
+    one, two = MapMatcher(local, build_threads=1), MapMatcher(local, build_threads=2)
+    assert one.target_points == two.target_points
+    np.testing.assert_array_equal(np.asarray(one.cloud.covs()), np.asarray(two.cloud.covs()))
+    np.testing.assert_array_equal(np.asarray(one.voxels.voxel_covs()), np.asarray(two.voxels.voxel_covs()))
+    T = np.asarray(frames[0].pose).copy()
+    T[:2, 3] += [1.5, 0.5]
+    a = one.register(one.prepare(frames[0].points), T)
+    b = two.register(two.prepare(frames[0].points), T)
+    np.testing.assert_array_equal(a.T, b.T)
+    assert a.inlier_ratio == b.inlier_ratio
+
+
 def test_inside_the_map_verified_outside_not(shipped, frames):
     from scenes import wall_scene
 
@@ -310,3 +376,22 @@ def test_map_eval_global_mode_buffers_frames_with_their_database_neighbours(ship
     rows = map_eval.run_bag(loc, SAMPLE, global_every=50, progress=False)
     assert len(rows) == 2 and len(added) >= 140
     assert all(getattr(c, "codes", None) is not None for c in added)
+
+
+def test_the_warm_up_beside_the_maps_build_gives_the_poses_of_a_warm_up_before(shipped, frames):
+    from bevdiffloc_core.localizer import load_localizer
+    from bevdiffloc_core.params import LocalizerParams
+
+    est, _ = shipped
+    params = LocalizerParams(threads=1)
+    beside = load_localizer(params, est, warmup=True)
+    assert beside.warmup_seconds > 0
+    before = load_localizer(params, est)
+    assert before.warmup_seconds == 0.0
+    before.warmup()
+    for frame in frames[:8]:
+        a, b = beside.feed(frame), before.feed(frame)
+        assert a.kind == b.kind
+        if a.pose is not None:
+            np.testing.assert_array_equal(a.pose, b.pose)
+            assert a.verified == b.verified

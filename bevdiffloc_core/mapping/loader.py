@@ -27,7 +27,7 @@ __all__ = ["map_file", "load_verifier", "verifier_config", "calibrated"]
 def calibrated(params: LocalizerParams, point_map: PointMap | None) -> tuple[float, list[float]]:
     """The verification threshold and registration covariance scales [xy, yaw] in effect: the
     parameters where they are > 0, else the map's calibration (``build_map --calibrate``), else the
-    uncalibrated defaults (0.9, [30, 3.3])."""
+    uncalibrated defaults (0.9, [44, 3.1])."""
     cal = (point_map.info.get("calibration") if point_map is not None else None) or {}
     ratio = params.verify_ratio or float(cal.get("verify_ratio") or UNCALIBRATED_VERIFY_RATIO)
     fitted = cal.get("registration_covariance_scale") or UNCALIBRATED_COVARIANCE_SCALE

@@ -3,20 +3,30 @@
 small_gicp (PyPI ``small_gicp``) does the registration; nothing here iterates correspondences itself.
 Settings measured on the synthetic benchmark (docs/results/synth_small_map/report.md):
 
-* **coarse** stage: GICP against the map's KdTree, the scan at ``coarse_source`` (1.2 m) voxels,
+* **target**: the map's points averaged into ``target_voxel`` (0.8 m) voxels, with their covariances;
+  both stages register to it (the shipped map: 2.0 M points -> 0.53 M, so the start-up's kd-tree and
+  covariances take a quarter of the time and memory);
+* **coarse** stage: GICP against the target's KdTree, the scan at ``coarse_source`` (1.2 m) voxels,
   correspondences up to ``coarse_distance`` (4 m): the wide basin that repairs a model pose metres off;
-* **fine** stage: VGICP on a Gaussian voxel map of ``fine_voxel`` (1 m), the scan at
+* **fine** stage: VGICP on a Gaussian voxel map of the target at ``fine_voxel`` (1 m), the scan at
   ``fine_source`` (0.8 m), correspondences up to ``fine_distance`` (1 m); tracking uses it alone;
 * **inlier ratio**: the share of the fine-stage scan points within ``inlier_distance`` (1 m) of a
-  map point after registration. Right poses score near 1, wrong ones far lower.
+  map point (the map's own points, not the target's) after registration. Right poses score near 1,
+  wrong ones far lower. Exact and cheap: a point in a cell of side ``inlier_distance / sqrt(3)`` that holds a map point is
+  within the distance of it (a sorted array of the occupied cells says so); only the others ask
+  scipy's KdTree.
 
 Poses are ``T_map_sensor`` (4 x 4). All iteration counts are fixed, so a result does not depend on
-the host's speed. Thread-safe: the map structures are read-only after construction, and every call
+the host's speed. The start-up builds on ``build_threads`` (default: every CPU this process may
+use); the structures do not depend on it (the nearest neighbours are exact). Thread-safe: the map structures are read-only after construction, and every call
 takes its own ``threads``.
 """
 
 from __future__ import annotations
 
+import math
+import os
+import threading
 import time
 from dataclasses import dataclass
 
@@ -25,13 +35,15 @@ from scipy.spatial import cKDTree
 
 from bevdiffloc_core.mapping.pointmap import MapError, PointMap
 
-__all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration"]
+__all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration", "OccupiedCells"]
 
 
 @dataclass(frozen=True)
 class MatcherConfig:
-    """Registration settings (metres, iterations); see the module docstring."""
+    """Registration settings (metres, iterations); see the module docstring. ``target_voxel`` at or
+    below the map's own voxel registers to the map's points themselves."""
 
+    target_voxel: float = 0.8
     coarse_source: float = 1.2
     coarse_distance: float = 4.0
     coarse_iterations: int = 15
@@ -78,10 +90,47 @@ class Registration:
     seconds: float
 
 
+class OccupiedCells:
+    """The cells of side ``cell`` (metres, a grid anchored at the origin) that hold at least one of
+    ``points`` (N, 3): a sorted array of their keys. :meth:`contains` says of each query point whether
+    its cell holds one, so whether a point lies within ``cell * sqrt(3)`` of one is settled without a
+    search for most points of a registered scan."""
+
+    def __init__(self, points: np.ndarray, cell: float) -> None:
+        if not (math.isfinite(cell) and cell > 0) or len(points) == 0:
+            raise MapError(f"occupied cells need points and a cell > 0 (got {len(points)} points, cell {cell})")
+        self.cell = float(cell)
+        idx = np.floor(np.asarray(points, np.float64) / self.cell).astype(np.int64)
+        self.lo = idx.min(0)
+        self.dims = idx.max(0) - self.lo + 1
+        if float(np.prod(self.dims.astype(np.float64))) >= 2.0 ** 62:
+            raise MapError(f"map spans {self.dims.tolist()} cells of {self.cell:.3f} m: too large to index; "
+                           "split it into tiles")
+        self.keys = np.unique(self._key(idx - self.lo))
+
+    def _key(self, rel: np.ndarray) -> np.ndarray:
+        return (rel[:, 0] * self.dims[1] + rel[:, 1]) * self.dims[2] + rel[:, 2]
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def contains(self, q: np.ndarray) -> np.ndarray:
+        """(M,) bool: whether each point of ``q`` (M, 3) falls in an occupied cell."""
+        rel = np.floor(np.asarray(q, np.float64) / self.cell).astype(np.int64) - self.lo
+        inside = np.all((rel >= 0) & (rel < self.dims), axis=1)
+        out = np.zeros(len(rel), bool)
+        k = self._key(rel[inside])
+        i = np.searchsorted(self.keys, k)
+        i[i == len(self.keys)] = 0
+        out[inside] = self.keys[i] == k
+        return out
+
+
 class MapMatcher:
     """Registration of scans against one :class:`PointMap` (see the module docstring)."""
 
-    def __init__(self, point_map: PointMap, config: MatcherConfig | None = None, threads: int = 1) -> None:
+    def __init__(self, point_map: PointMap, config: MatcherConfig | None = None, threads: int = 1,
+                 build_threads: int = 0) -> None:
         try:
             import small_gicp
         except ImportError as exc:  # pragma: no cover - a dependency of the package
@@ -95,16 +144,42 @@ class MapMatcher:
         self.threads = max(1, int(threads))
         t0 = time.perf_counter()
         pts = point_map.points.astype(np.float64)
-        self.cloud = small_gicp.PointCloud(pts)
-        self.tree = small_gicp.KdTree(self.cloud, num_threads=self.threads)
-        small_gicp.estimate_covariances(self.cloud, self.tree, num_neighbors=self.config.neighbours,
-                                        num_threads=self.threads)
-        self.voxels = small_gicp.GaussianVoxelMap(self.config.fine_voxel)
-        self.voxels.insert(self.cloud)
         # the inlier test's nearest neighbours: scipy's KdTree releases the GIL while it searches, so the
-        # other pipeline thread (the model) runs meanwhile; small_gicp's search holds it (measured)
-        self._inlier_tree = cKDTree(pts, leafsize=16, balanced_tree=False, compact_nodes=False)
+        # other pipeline thread (the model) runs meanwhile; small_gicp's search holds it (measured). Its
+        # build releases it too: it runs beside small_gicp's
+        trees: list = []
+
+        def build_inlier_tree() -> None:
+            try:
+                trees.append((cKDTree(pts, leafsize=16, balanced_tree=False, compact_nodes=False),
+                              OccupiedCells(pts, self.config.inlier_distance / math.sqrt(3.0) * (1 - 1e-9))))
+            except BaseException as exc:  # re-raised in the caller's thread below
+                trees.append(exc)
+
+        inlier = threading.Thread(target=build_inlier_tree, name="map-inlier-tree")
+        inlier.start()
+        try:
+            bt = build_threads if build_threads > 0 else _cpus()
+            c = self.config
+            if c.target_voxel > point_map.voxel:  # one thread: the target's order does not depend on it
+                self.cloud = small_gicp.voxelgrid_sampling(pts, c.target_voxel, num_threads=1)
+            else:
+                self.cloud = small_gicp.PointCloud(pts)
+            self.tree = small_gicp.KdTree(self.cloud, num_threads=bt)
+            small_gicp.estimate_covariances(self.cloud, self.tree, num_neighbors=c.neighbours, num_threads=bt)
+            self.voxels = small_gicp.GaussianVoxelMap(c.fine_voxel)
+            self.voxels.insert(self.cloud)
+        finally:
+            inlier.join()
+        if isinstance(trees[0], BaseException):
+            raise trees[0]
+        self._inlier_tree, self._inlier_cells = trees[0]
         self.build_seconds = time.perf_counter() - t0
+
+    @property
+    def target_points(self) -> int:
+        """Points of the registration target (the map's points at ``target_voxel``)."""
+        return int(self.cloud.size())
 
     def prepare(self, points: np.ndarray) -> Scan:
         """Scan points (N, 3) in the sensor frame -> a :class:`Scan` for :meth:`register`: points beyond
@@ -140,9 +215,13 @@ class MapMatcher:
         if max_points and len(pts) > max_points:
             pts = pts[:: -(-len(pts) // max_points)]
         p = pts @ T[:3, :3].T + T[:3, 3]
-        d, _ = self._inlier_tree.query(p, distance_upper_bound=self.config.inlier_distance * (1 + 1e-9),
-                                       workers=threads)
-        return float(np.count_nonzero(np.isfinite(d))) / len(p)
+        near = self._inlier_cells.contains(p)  # certainly within the distance: no search
+        n = int(np.count_nonzero(near))
+        if n < len(p):
+            d, _ = self._inlier_tree.query(p[~near], workers=threads,
+                                           distance_upper_bound=self.config.inlier_distance * (1 + 1e-9))
+            n += int(np.count_nonzero(np.isfinite(d)))
+        return n / len(p)
 
     def register(self, scan: Scan, T_init: np.ndarray, coarse: bool = True, threads: int = 1) -> Registration:
         """Refine ``T_init`` (T_map_sensor): the coarse stage (when ``coarse``), then the fine stage."""
@@ -162,3 +241,12 @@ class MapMatcher:
         ratio = self.inlier_ratio(scan, T, threads)
         return Registration(T=T, inlier_ratio=ratio, hessian=np.asarray(r.H),
                             iterations=iterations + int(r.iterations), seconds=time.perf_counter() - t0)
+
+
+def _cpus() -> int:
+    """CPUs this process may use (its affinity), at most 8."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        n = os.cpu_count() or 1
+    return max(1, min(8, n))
