@@ -82,13 +82,13 @@ def test_a_real_scan_3m_off_registers_back_to_10cm(shipped, frames):
     assert np.median(errors) < 0.1 and max(errors) < 0.25, errors
 
 
-def test_the_registration_target_is_the_map_averaged_into_target_voxels(shipped):
+def test_a_large_maps_registration_target_is_averaged_into_voxels_under_the_budget(shipped):
     from bevdiffloc_core.mapping.matcher import MatcherConfig
 
     _, ver = shipped
     m = ver.matcher
-    voxel = MatcherConfig().target_voxel
-    assert voxel > m.map.voxel
+    voxel = m.target_voxel
+    assert voxel == 2 * m.map.voxel and m.target_points <= MatcherConfig().target_points
     cells = np.unique(np.floor(m.map.points.astype(np.float64) / voxel).astype(np.int64), axis=0)
     assert m.target_points == len(cells) < len(m.map) / 3
     # the inlier test keeps the map's own points, and the occupied cells change none of its answers
@@ -118,25 +118,30 @@ def _local_map(shipped, frame, half: float = 80.0):
     return PointMap(points=pts[near], voxel=shipped[1].matcher.map.voxel)
 
 
-def test_target_voxel_at_the_maps_voxel_registers_to_the_maps_points(shipped, frames):
+def test_a_small_map_registers_to_its_own_points(shipped, frames):
     from bevdiffloc_core.mapping.matcher import MapMatcher, MatcherConfig
 
     local = _local_map(shipped, frames[0])
-    own = MapMatcher(local, MatcherConfig(target_voxel=0.0))
-    assert own.target_points == len(local)
+    own = MapMatcher(local)
+    assert own.target_points == len(local) < MatcherConfig().target_points
+    assert own.target_voxel == local.voxel
+    averaged = MapMatcher(local, MatcherConfig(target_points=len(local) // 2))
+    assert averaged.target_voxel == 2 * local.voxel and averaged.target_points <= len(local) // 2
+    assert MapMatcher(local, MatcherConfig(target_points=0)).target_points == len(local)
     T = np.asarray(frames[0].pose).copy()
     T[:2, 3] += [0.3, -0.2]
-    for matcher in (own, MapMatcher(local)):
+    for matcher in (own, averaged):
         reg = matcher.register(matcher.prepare(frames[0].points), T)
         assert np.linalg.norm(reg.T[:2, 3] - frames[0].pose[:2, 3]) < 0.15
         assert reg.inlier_ratio > 0.9
 
 
 def test_the_maps_structures_do_not_depend_on_the_build_threads(shipped, frames):
-    from bevdiffloc_core.mapping.matcher import MapMatcher
+    from bevdiffloc_core.mapping.matcher import MapMatcher, MatcherConfig
 
     local = _local_map(shipped, frames[0])
-    one, two = MapMatcher(local, build_threads=1), MapMatcher(local, build_threads=2)
+    cfg = MatcherConfig(target_points=len(local) // 2)
+    one, two = MapMatcher(local, cfg, build_threads=1), MapMatcher(local, cfg, build_threads=2)
     assert one.target_points == two.target_points
     np.testing.assert_array_equal(np.asarray(one.cloud.covs()), np.asarray(two.cloud.covs()))
     np.testing.assert_array_equal(np.asarray(one.voxels.voxel_covs()), np.asarray(two.voxels.voxel_covs()))

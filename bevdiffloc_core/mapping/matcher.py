@@ -3,9 +3,13 @@
 small_gicp (PyPI ``small_gicp``) does the registration; nothing here iterates correspondences itself.
 Settings measured on the synthetic benchmark (docs/results/synth_small_map/report.md):
 
-* **target**: the map's points averaged into ``target_voxel`` (0.8 m) voxels, with their covariances;
-  both stages register to it (the shipped map: 2.0 M points -> 0.53 M, so the start-up's kd-tree and
-  covariances take a quarter of the time and memory);
+* **target**: what both stages register to, with its point covariances: the map's own points when
+  it has at most ``target_points`` (600 k), else the map averaged into voxels of 2, 3, 4... times its
+  own, the first that brings it under (the shipped town's map: 2.0 M points at 0.4 m -> 0.53 M at
+  0.8 m, so the start-up's kd-tree and covariances take a quarter of the time and memory). A small
+  map keeps its points: on a real map (kitti00_a's even key frames, 288 k points) the 0.8 m target
+  let a wrong registration of the calibration score 0.922 instead of 0.862, and only 46 % of the
+  right ones passed its threshold instead of 96 %;
 * **coarse** stage: GICP against the target's KdTree, the scan at ``coarse_source`` (1.2 m) voxels,
   correspondences up to ``coarse_distance`` (4 m): the wide basin that repairs a model pose metres off;
 * **fine** stage: VGICP on a Gaussian voxel map of the target at ``fine_voxel`` (1 m), the scan at
@@ -40,10 +44,10 @@ __all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration", "OccupiedCells
 
 @dataclass(frozen=True)
 class MatcherConfig:
-    """Registration settings (metres, iterations); see the module docstring. ``target_voxel`` at or
-    below the map's own voxel registers to the map's points themselves."""
+    """Registration settings (metres, iterations, points); see the module docstring. ``target_points``
+    0 registers to the map's own points whatever their number."""
 
-    target_voxel: float = 0.8
+    target_points: int = 600_000
     coarse_source: float = 1.2
     coarse_distance: float = 4.0
     coarse_iterations: int = 15
@@ -161,9 +165,12 @@ class MapMatcher:
         try:
             bt = build_threads if build_threads > 0 else _cpus()
             c = self.config
-            if c.target_voxel > point_map.voxel:  # one thread: the target's order does not depend on it
-                self.cloud = small_gicp.voxelgrid_sampling(pts, c.target_voxel, num_threads=1)
-            else:
+            self.cloud, self.target_voxel, k = None, point_map.voxel, 1
+            while 0 < c.target_points < (len(pts) if self.cloud is None else self.cloud.size()) and k < 64:
+                k += 1  # one thread: the target's order does not depend on the host
+                self.target_voxel = k * point_map.voxel
+                self.cloud = small_gicp.voxelgrid_sampling(pts, self.target_voxel, num_threads=1)
+            if self.cloud is None:
                 self.cloud = small_gicp.PointCloud(pts)
             self.tree = small_gicp.KdTree(self.cloud, num_threads=bt)
             small_gicp.estimate_covariances(self.cloud, self.tree, num_neighbors=c.neighbours, num_threads=bt)
@@ -178,7 +185,8 @@ class MapMatcher:
 
     @property
     def target_points(self) -> int:
-        """Points of the registration target (the map's points at ``target_voxel``)."""
+        """Points of the registration target (the map's points averaged into ``target_voxel``, which is
+        the map's own voxel when they are its points)."""
         return int(self.cloud.size())
 
     def prepare(self, points: np.ndarray) -> Scan:
