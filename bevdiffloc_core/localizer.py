@@ -143,7 +143,7 @@ class _WarmUp:
 
     def _run(self, model, params, steps) -> None:
         try:
-            self._out.append(warm_model(model, params, steps))
+            self._out.append(warm_model(model, params, steps, repeats=1))
         except BaseException as exc:  # re-raised by join, in the caller's thread
             self._out.append(exc)
 

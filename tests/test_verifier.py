@@ -100,14 +100,23 @@ def test_the_inlier_ratio_is_the_share_within_the_distance_of_a_map_point(shippe
 
     m = shipped[1].matcher
     tree = cKDTree(m.map.points)
-    for frame in frames[::50]:
-        scan = m.prepare(frame.points)
-        for dx in (0.0, 0.6, 4.0):
-            T = np.asarray(frame.pose).copy()
-            T[0, 3] += dx
-            p = scan.fine_points @ T[:3, :3].T + T[:3, 3]
-            d, _ = tree.query(p, distance_upper_bound=m.config.inlier_distance * (1 + 1e-9))
-            assert m.inlier_ratio(scan, T) == np.count_nonzero(np.isfinite(d)) / len(p)
+    assert m.wait_cells(timeout=60)
+    cells = m._inlier_cells
+    try:
+        for frame in frames[::50]:
+            scan = m.prepare(frame.points)
+            for dx in (0.0, 0.6, 4.0):
+                T = np.asarray(frame.pose).copy()
+                T[0, 3] += dx
+                p = scan.fine_points @ T[:3, :3].T + T[:3, 3]
+                d, _ = tree.query(p, distance_upper_bound=m.config.inlier_distance * (1 + 1e-9))
+                want = np.count_nonzero(np.isfinite(d)) / len(p)
+                m._inlier_cells = cells
+                assert m.inlier_ratio(scan, T) == want
+                m._inlier_cells = None  # before the cells are sorted: the KdTree alone
+                assert m.inlier_ratio(scan, T) == want
+    finally:
+        m._inlier_cells = cells
 
 
 def _local_map(shipped, frame, half: float = 80.0):

@@ -16,9 +16,9 @@ Settings measured on the synthetic benchmark (docs/results/synth_small_map/repor
   ``fine_source`` (0.8 m), correspondences up to ``fine_distance`` (1 m); tracking uses it alone;
 * **inlier ratio**: the share of the fine-stage scan points within ``inlier_distance`` (1 m) of a
   map point (the map's own points, not the target's) after registration. Right poses score near 1,
-  wrong ones far lower. Exact and cheap: a point in a cell of side ``inlier_distance / sqrt(3)`` that holds a map point is
-  within the distance of it (a sorted array of the occupied cells says so); only the others ask
-  scipy's KdTree.
+  wrong ones far lower. Exact and cheap: a point in a cell of side ``inlier_distance / sqrt(3)``
+  that holds a map point is within the distance of it (a sorted array of the occupied cells, built on
+  a thread after the start-up, says so); only the others ask scipy's KdTree.
 
 Poses are ``T_map_sensor`` (4 x 4). All iteration counts are fixed, so a result does not depend on
 the host's speed. The start-up builds on ``build_threads`` (default: every CPU this process may
@@ -110,7 +110,8 @@ class OccupiedCells:
         if float(np.prod(self.dims.astype(np.float64))) >= 2.0 ** 62:
             raise MapError(f"map spans {self.dims.tolist()} cells of {self.cell:.3f} m: too large to index; "
                            "split it into tiles")
-        self.keys = np.unique(self._key(idx - self.lo))
+        keys = np.sort(self._key(idx - self.lo))  # np.unique takes 25x as long on 2 M keys (numpy 2.4)
+        self.keys = keys[np.concatenate(([True], keys[1:] != keys[:-1]))]
 
     def _key(self, rel: np.ndarray) -> np.ndarray:
         return (rel[:, 0] * self.dims[1] + rel[:, 1]) * self.dims[2] + rel[:, 2]
@@ -150,13 +151,14 @@ class MapMatcher:
         pts = point_map.points.astype(np.float64)
         # the inlier test's nearest neighbours: scipy's KdTree releases the GIL while it searches, so the
         # other pipeline thread (the model) runs meanwhile; small_gicp's search holds it (measured). Its
-        # build releases it too: it runs beside small_gicp's
+        # build runs beside small_gicp's. The occupied cells only save searches (every answer is the
+        # same without them): they are sorted on a thread of their own after the start-up, and the
+        # inlier test uses them once they are there (the shipped map: 0.3 s of the start-up saved)
         trees: list = []
 
         def build_inlier_tree() -> None:
             try:
-                trees.append((cKDTree(pts, leafsize=16, balanced_tree=False, compact_nodes=False),
-                              OccupiedCells(pts, self.config.inlier_distance / math.sqrt(3.0) * (1 - 1e-9))))
+                trees.append(cKDTree(pts, leafsize=16, balanced_tree=False, compact_nodes=False))
             except BaseException as exc:  # re-raised in the caller's thread below
                 trees.append(exc)
 
@@ -180,8 +182,24 @@ class MapMatcher:
             inlier.join()
         if isinstance(trees[0], BaseException):
             raise trees[0]
-        self._inlier_tree, self._inlier_cells = trees[0]
+        self._inlier_tree = trees[0]
         self.build_seconds = time.perf_counter() - t0
+        self._inlier_cells: OccupiedCells | None = None
+        self._cells_thread = threading.Thread(target=self._build_cells, args=(pts,), name="map-inlier-cells",
+                                              daemon=True)
+        self._cells_thread.start()
+
+    def _build_cells(self, pts: np.ndarray) -> None:
+        try:
+            self._inlier_cells = OccupiedCells(pts, self.config.inlier_distance / math.sqrt(3.0) * (1 - 1e-9))
+        except (MapError, MemoryError):  # a map too large to index: the KdTree answers every point
+            pass
+
+    def wait_cells(self, timeout: float | None = None) -> bool:
+        """Wait until the occupied cells are sorted (the inlier test's answers do not depend on them);
+        True when they are in use."""
+        self._cells_thread.join(timeout)
+        return self._inlier_cells is not None
 
     @property
     def target_points(self) -> int:
@@ -223,7 +241,8 @@ class MapMatcher:
         if max_points and len(pts) > max_points:
             pts = pts[:: -(-len(pts) // max_points)]
         p = pts @ T[:3, :3].T + T[:3, 3]
-        near = self._inlier_cells.contains(p)  # certainly within the distance: no search
+        cells = self._inlier_cells
+        near = cells.contains(p) if cells is not None else np.zeros(len(p), bool)  # certainly within: no search
         n = int(np.count_nonzero(near))
         if n < len(p):
             d, _ = self._inlier_tree.query(p[~near], workers=threads,
