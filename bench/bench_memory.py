@@ -70,7 +70,8 @@ def main(argv=None) -> int:
     db = model.database
     db_detail = f"network weights {weights:.1f} MiB"
     if db is not None:
-        db_detail += (f"; database {len(db):,} entries: keys {tensor_mb(db.keys):.1f} MiB ({db.keys.dtype}), "
+        db_detail += (f"; database {len(db):,} entries: keys {tensor_mb(db.keys):.1f} MiB ({db.keys.dtype}) "
+                      f"and as stored {tensor_mb(db._q8):.1f} MiB (int8), "
                       f"poses {db.poses.nbytes / MB:.1f} MiB, ids {db.ids.nbytes / MB:.1f} MiB")
     step(f"checkpoint {path.name} ({path.stat().st_size / MB:.1f} MiB on disk)", db_detail)
     from bevdiffloc_core.estimator import Estimator
@@ -78,8 +79,9 @@ def main(argv=None) -> int:
     est = Estimator(model, meta, threads=1, query_turns=params.query_turns,
                     database_search=params.database_search)
     coarse = est.database._coarse if est.database is not None else None
+    held = "" if est.database is None or est.database._keys is not None else "; float32 keys let go (int8 held)"
     step("Estimator (inference copy, coarse search keys)",
-         f"coarse keys {tensor_mb(coarse[2]):.1f} MiB" if coarse else "")
+         (f"coarse keys {tensor_mb(coarse[2]):.1f} MiB" if coarse else "") + held)
     from bevdiffloc_core.mapping.loader import map_file
     from bevdiffloc_core.mapping.matcher import MapMatcher
     from bevdiffloc_core.mapping.pointmap import PointMap
@@ -90,10 +92,12 @@ def main(argv=None) -> int:
         step(f"point map {mpath.name} ({mpath.stat().st_size / MB:.1f} MiB on disk)",
              f"{len(point_map):,} points, {point_map.points.nbytes / MB:.1f} MiB")
         matcher = MapMatcher(point_map)
-        n = len(point_map)
-        step("map search structures (small_gicp cloud + covariances, KdTree, voxel map; scipy KdTree)",
-             f"cloud points + covariances alone {n * (4 + 16) * 8 / MB:.0f} MiB (float64); built in "
-             f"{matcher.build_seconds:.1f} s")
+        matcher.wait_cells()
+        n = matcher.target_points
+        step("map search structures (small_gicp target + covariances, KdTree, voxel map; scipy KdTree and "
+             "occupied cells)",
+             f"target {n:,} points at {matcher.target_voxel:.1f} m: points + covariances alone "
+             f"{n * (4 + 16) * 8 / MB:.0f} MiB (float64); built in {matcher.build_seconds:.1f} s")
     from bevdiffloc_core.localizer import Localizer, release_free_heap
 
     release_free_heap()  # as load_localizer does once the node's parts are built

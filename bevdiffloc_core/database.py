@@ -115,10 +115,39 @@ class FeatureDatabase:
             raise ValueError("a standardised database needs its mean and std")
         self.feature_dim = int(self.mean.shape[0]) if self.mean is not None else (
             int(self.basis.shape[0]) if self.basis is not None else int(f.shape[1]))
-        self.keys = f if unit_keys else self.transform(f)
+        self._keys = f if unit_keys else self.transform(f)
+        self._q8: torch.Tensor | None = None  # the stored int8 keys and each row's norm: from_state
+        self._norms: torch.Tensor | None = None
         self._codes: tuple | None = None
         self._coarse: tuple | None = None  # (centre, basis, coarse keys, candidates): use_coarse
         self._index = None  # a faiss inverted file of the keys: use_index
+
+    @property
+    def keys(self) -> torch.Tensor:
+        """The unit keys (N, key_dim) float32; made again from the int8 ones (the same values) when
+        :meth:`quantised` let them go."""
+        if self._keys is None:
+            self._keys = self._q8.float() / self._norms
+        return self._keys
+
+    @property
+    def _stored(self) -> torch.Tensor:
+        return self._keys if self._keys is not None else self._q8
+
+    def quantised(self) -> FeatureDatabase:
+        """Hold the keys as the checkpoint stores them (int8, each row's norm): a quarter of the memory
+        (the shipped model: 214 -> 55 MiB). The second pass makes its candidates' rows float, to the
+        values :meth:`from_state` gave, so every answer is the same; a search that reads every key makes
+        them all float again. A database not read from a checkpoint keeps its float keys."""
+        if self._q8 is not None:
+            self._keys = None
+        return self
+
+    def _rows(self, idx: torch.Tensor) -> torch.Tensor:
+        """Keys of the entries ``idx`` (any shape) -> (..., key_dim) float32."""
+        if self._keys is not None:
+            return self._keys[idx]
+        return self._q8[idx].float() / self._norms[idx]
 
     def use_coarse(self, dims: int = 64, candidates: int = 512) -> FeatureDatabase:
         """Search in two passes from now on: rank every entry by its key's ``dims`` principal
@@ -189,7 +218,7 @@ class FeatureDatabase:
     @property
     def key_dim(self) -> int:
         """The width of the stored keys (``dims`` when projected, else D)."""
-        return int(self.keys.shape[1])
+        return int(self._stored.shape[1])
 
     def counts(self) -> dict[str, int]:
         """Entries of each kind."""
@@ -225,7 +254,7 @@ class FeatureDatabase:
                              f"{self.dim}")
         lead, device = f.shape[:-1], f.device
         k = int(min(max(1, k), len(self)))
-        q = self.transform(f.reshape(-1, self.dim).to(self.keys.device))
+        q = self.transform(f.reshape(-1, self.dim).to(self._stored.device))
         qid = None
         if query_ids is not None and exclude >= 0:
             qid = torch.as_tensor(np.asarray(query_ids).reshape(-1, 2))
@@ -249,7 +278,7 @@ class FeatureDatabase:
                 _, basis, ckeys, cand = coarse
                 # the constant centre . q term is the same for every entry, so ranking needs none
                 near = (ckeys @ (qa @ basis).T).T.topk(cand, dim=1)[1]
-                exact = torch.einsum("qd,qrd->qr", qa, self.keys[near])
+                exact = torch.einsum("qd,qrd->qr", qa, self._rows(near))
                 v, j = exact.topk(k, dim=1)
                 sims.append(v)
                 idx.append(near.gather(1, j))
@@ -416,14 +445,20 @@ class FeatureDatabase:
     def from_state(cls, d: dict, where: str = "database") -> FeatureDatabase:
         """Inverse of :meth:`state`; a malformed entry raises ValueError naming ``where``."""
         try:
-            keys = F.normalize(d["keys"].float(), dim=1)
+            q8 = d["keys"]
+            x = q8.float()
+            norms = x.norm(2, 1, keepdim=True).clamp_min(1e-12)  # F.normalize's own steps, kept for _rows
+            keys = x / norms
             n = len(keys)
             poses = d["poses"].double().numpy().reshape(n, 3)
             ids = d["ids"].long().numpy().reshape(n, 2)
             kinds = d["kinds"].numpy().reshape(n)
-            return cls(keys, poses, ids, kinds, standardise=bool(d.get("standardise", False)),
-                       mean=d.get("mean"), std=d.get("std"), centre=d.get("centre"), basis=d.get("basis"),
-                       unit_keys=True)
+            db = cls(keys, poses, ids, kinds, standardise=bool(d.get("standardise", False)),
+                     mean=d.get("mean"), std=d.get("std"), centre=d.get("centre"), basis=d.get("basis"),
+                     unit_keys=True)
+            if q8.dtype == torch.int8 and q8.shape == keys.shape:
+                db._q8, db._norms = q8, norms
+            return db
         except (KeyError, AttributeError, RuntimeError, ValueError, TypeError) as e:
             raise ValueError(f"{where} is not a feature database ({type(e).__name__}: {e}); "
                              f"rebuild it with the staged recipe") from e

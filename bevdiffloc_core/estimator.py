@@ -129,6 +129,8 @@ class Estimator:
             self.database.use_index()
         elif self.database is not None:
             self.database.use_coarse(COARSE_DIMS if database_search == "coarse" else 0, COARSE_CANDIDATES)
+            if database_search == "coarse":  # the second pass reads only its candidates' rows
+                self.database.quantised()
         # neighbours a frame keeps: the denoiser's guidance and the lookup's consensus
         self.neighbours_k = max(int(self.config.guide_k), LOOKUP_K) if self.database is not None else 0
         #: nearest entries kept per turn (>= neighbours_k; the localizer raises it to what its map

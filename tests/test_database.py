@@ -297,3 +297,30 @@ def test_coarse_search_finds_the_exact_neighbours_and_stays_exact_where_it_must(
     # a database too small for two passes searches exactly
     small, sf = _db(n=40, d=8)
     assert not small.use_coarse(dims=4, candidates=64).coarse
+
+
+def test_a_checkpoints_database_holds_int8_keys_and_answers_as_with_float_ones():
+    import torch.nn.functional as F
+
+    rng = np.random.default_rng(2)
+    basis = rng.normal(size=(6, 48))
+    f = torch.as_tensor(rng.normal(size=(3000, 6)) @ basis + 0.05 * rng.normal(size=(3000, 48)),
+                        dtype=torch.float32)
+    state = FeatureDatabase(f, rng.normal(size=(3000, 3)), standardise=True).state()
+    ref, db = FeatureDatabase.from_state(state), FeatureDatabase.from_state(state)
+    assert torch.equal(ref.keys, F.normalize(state["keys"].float(), dim=1))  # what from_state always gave
+    q = f[:64] + 0.05 * torch.as_tensor(rng.normal(size=(64, 48)), dtype=torch.float32)
+    for d in (ref, db):
+        d.use_coarse(dims=8, candidates=200)
+    assert db.quantised() is db and db._keys is None and db.key_dim == 48
+    for k in (1, 10, 150):
+        a, b = ref.query(q, k), db.query(q, k)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    assert db._keys is None  # the two passes read only the candidates' rows
+    # an exact search (exclusion) makes every key float again, to the same values
+    ex = db.query(q, 5, query_ids=np.zeros((64, 2), int), exclude=0)
+    assert torch.equal(db.keys, ref.keys)
+    assert torch.equal(ex[1], ref.query(q, 5, query_ids=np.zeros((64, 2), int), exclude=0)[1])
+    # a database built in memory has no int8 form: it keeps its keys
+    mem = FeatureDatabase(f, np.zeros((3000, 3)))
+    assert mem.quantised()._keys is not None
