@@ -35,7 +35,8 @@ setup(
     packages=find_packages(
         include=["bevdiffloc_core", "bevdiffloc_core.*", "bevdiffloc_ros", "bevdiffloc_ros.*"]
     ),
-    package_data={"bevdiffloc_core": ["models/*.pt", "models/*.json", "models/*.map.npz"], "bevdiffloc_ros": ["config/*"]},
+    package_data={"bevdiffloc_core": ["models/*.pt", "models/*.json", "models/*.map.npz"],
+                  "bevdiffloc_ros": ["config/*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

@@ -79,7 +79,8 @@ def main(argv=None) -> int:
     est = Estimator(model, meta, threads=1, query_turns=params.query_turns,
                     database_search=params.database_search)
     coarse = est.database._coarse if est.database is not None else None
-    held = "" if est.database is None or est.database._keys is not None else "; float32 keys let go (int8 held)"
+    held = ("" if est.database is None or est.database._keys is not None
+            else "; float32 keys let go (int8 held)")
     step("Estimator (inference copy, coarse search keys)",
          (f"coarse keys {tensor_mb(coarse[2]):.1f} MiB" if coarse else "") + held)
     from bevdiffloc_core.mapping.loader import map_file

@@ -85,7 +85,8 @@ def main(argv=None) -> int:
     print("\n".join(machine()))
     print("\n| part | seconds |\n|---|---:|")
     print(f"| registration structures built | {med['structures']:.2f} |")
-    print(f"| model warm-up (parameter warmup), on a thread beside the two rows above | ({med['warmup']:.2f}) |")
+    print(f"| model warm-up (parameter warmup), on a thread beside the two rows above | "
+          f"({med['warmup']:.2f}) |")
     print(f"| load_localizer: the map file read and checked, the two rows above | {med['load']:.2f} |")
     print(f"| scans fed up to the first verified pose ({med['scans']:.0f}; the first tuple spans "
           f"{2 * params.tuple_spacing:.1f} s of sensor time) | {med['first_pose']:.2f} |")

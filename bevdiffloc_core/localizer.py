@@ -91,7 +91,8 @@ def load_estimator(params: LocalizerParams):
     return est
 
 
-def load_localizer(params: LocalizerParams, model: PoseModel | None = None, warmup: bool = False) -> Localizer:
+def load_localizer(params: LocalizerParams, model: PoseModel | None = None,
+                   warmup: bool = False) -> Localizer:
     """The Localizer of ``params``: its model (``model``, or :func:`load_estimator`) and its map
     (``mapping.loader.load_verifier``). The node and every tool build it here. Raises CheckpointError /
     MapError naming the file and the fix.

@@ -4,12 +4,13 @@ small_gicp (PyPI ``small_gicp``) does the registration; nothing here iterates co
 Settings measured on the synthetic benchmark (docs/results/synth_small_map/report.md):
 
 * **target**: what both stages register to, with its point covariances: the map's own points when
-  it has at most ``target_points`` (600 k), else the map averaged into voxels of 2, 3, 4... times its
-  own, the first that brings it under (the shipped town's map: 2.0 M points at 0.4 m -> 0.53 M at
-  0.8 m, so the start-up's kd-tree and covariances take a quarter of the time and memory). A small
-  map keeps its points: on a real map (kitti00_a's even key frames, 288 k points) the 0.8 m target
-  let a wrong registration of the calibration score 0.922 instead of 0.862, and only 46 % of the
-  right ones passed its threshold instead of 96 %;
+  it has at most ``target_points`` (600 k), else the map averaged into voxels of twice its own (the
+  shipped town's map: 2.0 M points at 0.4 m -> 0.53 M at 0.8 m, so the start-up's kd-tree and
+  covariances take a quarter of the time and memory; a larger map is never averaged further: its
+  cost grows with its area, and it is tiled, docs/results/bench/scale.md). A small map keeps its
+  points: on a real map (kitti00_a's even key frames, 288 k points) the 0.8 m target let a wrong
+  registration of the calibration score 0.922 instead of 0.862, and only 46 % of the right ones
+  passed its threshold instead of 96 %;
 * **coarse** stage: GICP against the target's KdTree, the scan at ``coarse_source`` (1.2 m) voxels,
   correspondences up to ``coarse_distance`` (4 m): the wide basin that repairs a model pose metres off;
 * **fine** stage: VGICP on a Gaussian voxel map of the target at ``fine_voxel`` (1 m), the scan at
@@ -22,8 +23,8 @@ Settings measured on the synthetic benchmark (docs/results/synth_small_map/repor
 
 Poses are ``T_map_sensor`` (4 x 4). All iteration counts are fixed, so a result does not depend on
 the host's speed. The start-up builds on ``build_threads`` (default: every CPU this process may
-use); the structures do not depend on it (the nearest neighbours are exact). Thread-safe: the map structures are read-only after construction, and every call
-takes its own ``threads``.
+use); the structures do not depend on it (the nearest neighbours are exact). Thread-safe: the map
+structures are read-only after construction, and every call takes its own ``threads``.
 """
 
 from __future__ import annotations
@@ -39,7 +40,11 @@ from scipy.spatial import cKDTree
 
 from bevdiffloc_core.mapping.pointmap import MapError, PointMap
 
-__all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration", "OccupiedCells"]
+__all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration", "OccupiedCells", "TARGET_SCALE"]
+
+#: a map above ``MatcherConfig.target_points`` registers to its points averaged into voxels this many
+#: times its own
+TARGET_SCALE = 2
 
 
 @dataclass(frozen=True)
@@ -102,7 +107,8 @@ class OccupiedCells:
 
     def __init__(self, points: np.ndarray, cell: float) -> None:
         if not (math.isfinite(cell) and cell > 0) or len(points) == 0:
-            raise MapError(f"occupied cells need points and a cell > 0 (got {len(points)} points, cell {cell})")
+            raise MapError(f"occupied cells need points and a cell > 0 (got {len(points)} points, "
+                           f"cell {cell})")
         self.cell = float(cell)
         idx = np.floor(np.asarray(points, np.float64) / self.cell).astype(np.int64)
         self.lo = idx.min(0)
@@ -167,12 +173,11 @@ class MapMatcher:
         try:
             bt = build_threads if build_threads > 0 else _cpus()
             c = self.config
-            self.cloud, self.target_voxel, k = None, point_map.voxel, 1
-            while 0 < c.target_points < (len(pts) if self.cloud is None else self.cloud.size()) and k < 64:
-                k += 1  # one thread: the target's order does not depend on the host
-                self.target_voxel = k * point_map.voxel
+            self.target_voxel = point_map.voxel
+            if 0 < c.target_points < len(pts):  # one thread: the target's order does not depend on the host
+                self.target_voxel = TARGET_SCALE * point_map.voxel
                 self.cloud = small_gicp.voxelgrid_sampling(pts, self.target_voxel, num_threads=1)
-            if self.cloud is None:
+            else:
                 self.cloud = small_gicp.PointCloud(pts)
             self.tree = small_gicp.KdTree(self.cloud, num_threads=bt)
             small_gicp.estimate_covariances(self.cloud, self.tree, num_neighbors=c.neighbours, num_threads=bt)
@@ -242,7 +247,8 @@ class MapMatcher:
             pts = pts[:: -(-len(pts) // max_points)]
         p = pts @ T[:3, :3].T + T[:3, 3]
         cells = self._inlier_cells
-        near = cells.contains(p) if cells is not None else np.zeros(len(p), bool)  # certainly within: no search
+        # points certainly within the distance: no search
+        near = cells.contains(p) if cells is not None else np.zeros(len(p), bool)
         n = int(np.count_nonzero(near))
         if n < len(p):
             d, _ = self._inlier_tree.query(p[~near], workers=threads,
