@@ -164,6 +164,7 @@ def map_rows(point_map, sizes, scan, pose, repeats=8):
         t0 = time.perf_counter()
         matcher = MapMatcher(big, threads=1)
         build = time.perf_counter() - t0
+        matcher.wait_cells()  # sorted on a thread after the start-up: counted in memory, not in start-up
         mem = rss_mb() - rss0
         T = pose @ se3_from_pose2d(0.3, -0.2, 0.01, 0.0)  # where tracking's prediction would put it
         steps = []
@@ -174,6 +175,7 @@ def map_rows(point_map, sizes, scan, pose, repeats=8):
             steps.append(time.perf_counter() - t1)
         area = factor * float(np.prod(hi - lo)) / 1e6
         rows.append({"factor": factor, "points": len(big), "area_km2": area, "build_s": build, "mem_mb": mem,
+                     "target": f"{matcher.target_points:,} at {matcher.target_voxel:.1f} m",
                      "mb_per_km2": mem / area, "step_ms": 1e3 * float(np.median(steps[2:]))})  # 2 warm-ups
         print(f"  map {factor}x: {len(big):,} points, built in {build:.1f} s, {mem:.0f} MiB", file=sys.stderr,
               flush=True)
@@ -236,13 +238,13 @@ def main(argv=None) -> int:
         with BagReader(args.queries[0]) as reader:
             frame = next(f for f in reader if f.pose is not None and len(f.points))
         mrows = map_rows(point_map, args.map_sizes, frame.points[:, :3], np.asarray(frame.pose, np.float64))
-        print("\n| map | points | area | start-up (structures built) | memory | per km² | "
-              "tracking step (fine "
-              "registration, p50) |")
-        print("|---|---:|---:|---:|---:|---:|---:|")
+        print("\n| map | points | registration target | area | start-up (structures built) | memory | "
+              "per km² | tracking step (fine registration, p50) |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|")
         for r in mrows:
             what = "the shipped map" if r["factor"] == 1 else f"{r['factor']}x (tiled copies)"
-            print(f"| {what} | {r['points']:,} | {r['area_km2']:.2f} km² | {r['build_s']:.1f} s | "
+            print(f"| {what} | {r['points']:,} | {r['target']} | {r['area_km2']:.2f} km² | "
+                  f"{r['build_s']:.1f} s | "
                   f"{r['mem_mb']:.0f} MiB | {r['mb_per_km2']:.0f} MiB | {r['step_ms']:.1f} ms |")
     return 0
 
