@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from bevdiffloc_core.geometry import wrap_angle
+from bevdiffloc_core.ivf import INDEX_CELL, INDEX_PROBES, inverted_file
 
 __all__ = ["FeatureDatabase", "KINDS", "consensus", "principal_axes", "LOOKUP_K", "LOOKUP_RADIUS",
            "THIN_YAW_DEG"]
@@ -41,12 +42,6 @@ LOOKUP_K = 8
 LOOKUP_RADIUS = 4.0
 #: the yaw side of a pose cell of :meth:`FeatureDatabase.thinned` (degrees)
 THIN_YAW_DEG = 10.0
-#: the inverted file (:meth:`FeatureDatabase.use_index`): entries a cell, cells a query reads, links
-#: of the graph over the cells' centres, k-means samples a cell
-INDEX_CELL = 512
-INDEX_PROBES = 8
-INDEX_CENTRE_LINKS = 32
-INDEX_TRAIN_PER_CELL = 64
 #: how many more entries than k a query with exclusion ranks before it skips the near-copies
 EXCLUDE_ROOM = 256
 
@@ -166,34 +161,13 @@ class FeatureDatabase:
 
     def use_index(self, cell_size: int = INDEX_CELL, probes: int = INDEX_PROBES,
                   threads: int = 1) -> FeatureDatabase:
-        """Search an inverted file of the keys from now on (faiss's IVF, inner product): the entries are
-        split into cells of about ``cell_size`` around k-means centres (a graph over the centres finds
-        the nearest ones), and a query reads only its ``probes`` nearest cells. Its cost then stays
-        about the same however many entries there are (``bench/bench_scale.py``,
-        docs/results/bench/scale.md: recall of the exact 24 nearest >= 0.98 from 1x to 64x).
-        Built here, on ``threads`` threads (one, with faiss's fixed seed: the same index every time).
-        Queries with near-copy exclusion stay exact. ``cell_size`` 0 switches back. It sets the search
-        of this object, as :meth:`use_coarse` does."""
-        if not cell_size:
-            self._index = None
-            return self
-        try:
-            import faiss
-        except ImportError as exc:  # pragma: no cover - a dependency of the package
-            raise RuntimeError("database_search 'ivf' needs faiss: "
-                               "pip install -r requirements.txt") from exc
-        keys = np.ascontiguousarray(self.keys.numpy(), dtype=np.float32)
-        cells = max(1, len(keys) // int(cell_size))
-        faiss.omp_set_num_threads(max(1, int(threads)))
-        centres = faiss.IndexHNSWFlat(self.key_dim, INDEX_CENTRE_LINKS, faiss.METRIC_INNER_PRODUCT)
-        index = faiss.IndexIVFFlat(centres, self.key_dim, cells, faiss.METRIC_INNER_PRODUCT)
-        # k-means on evenly spaced entries, at most INDEX_TRAIN_PER_CELL a cell
-        index.train(keys[:: max(1, len(keys) // (cells * INDEX_TRAIN_PER_CELL))])
-        index.add(keys)
-        index.nprobe = min(int(probes), cells)
-        centres.hnsw.efSearch = max(64, 2 * index.nprobe)
-        faiss.omp_set_num_threads(1)  # queries: one thread, as every search of the node
-        self._index, self._coarse = index, None
+        """Search an inverted file of the keys from now on (:func:`bevdiffloc_core.ivf.inverted_file`:
+        faiss's IVF, a query reads its ``probes`` nearest cells of about ``cell_size`` entries), built
+        here on ``threads`` threads. Queries with near-copy exclusion stay exact. ``cell_size`` 0
+        switches back. It sets the search of this object, as :meth:`use_coarse` does."""
+        self._index = inverted_file(self.keys.numpy(), cell_size, probes, threads) if cell_size else None
+        if self._index is not None:
+            self._coarse = None
         return self
 
     @property
