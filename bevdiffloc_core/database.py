@@ -129,12 +129,16 @@ class FeatureDatabase:
     def _stored(self) -> torch.Tensor:
         return self._keys if self._keys is not None else self._q8
 
-    def quantised(self) -> FeatureDatabase:
+    def quantised(self, on: bool = True) -> FeatureDatabase:
         """Hold the keys as the checkpoint stores them (int8, each row's norm): a quarter of the memory
         (the shipped model: 214 -> 55 MiB). The second pass makes its candidates' rows float, to the
         values :meth:`from_state` gave, so every answer is the same; a search that reads every key makes
-        them all float again. A database not read from a checkpoint keeps its float keys."""
-        if self._q8 is not None:
+        them all float again. A database not read from a checkpoint keeps its float keys. ``on`` False:
+        keep the float keys only (for a search that reads them all) and let the int8 ones go."""
+        if not on:
+            self.keys  # noqa: B018 - made float first, when they were let go
+            self._q8 = self._norms = None
+        elif self._q8 is not None:
             self._keys = None
         return self
 

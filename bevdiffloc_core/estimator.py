@@ -126,11 +126,11 @@ class Estimator:
         if database_search not in DATABASE_SEARCHES:
             raise ValueError(f"database_search must be one of {DATABASE_SEARCHES}, got {database_search!r}")
         if self.database is not None and database_search == "ivf":
-            self.database.use_index()
+            self.database.use_index().quantised(False)
         elif self.database is not None:
             self.database.use_coarse(COARSE_DIMS if database_search == "coarse" else 0, COARSE_CANDIDATES)
-            if database_search == "coarse":  # the second pass reads only its candidates' rows
-                self.database.quantised()
+            # the second pass reads only its candidates' rows; the exact search reads every float key
+            self.database.quantised(database_search == "coarse")
         # neighbours a frame keeps: the denoiser's guidance and the lookup's consensus
         self.neighbours_k = max(int(self.config.guide_k), LOOKUP_K) if self.database is not None else 0
         #: nearest entries kept per turn (>= neighbours_k; the localizer raises it to what its map

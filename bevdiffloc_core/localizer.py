@@ -109,8 +109,11 @@ def load_localizer(params: LocalizerParams, model: PoseModel | None = None,
     warm = _WarmUp(model, params) if warmup else None
     try:
         verifier = load_verifier(params, model, f"checkpoint {model.name}")
-    finally:
-        seconds = warm.join() if warm is not None else 0.0
+    except BaseException:
+        if warm is not None:
+            warm.join(raise_error=False)  # the map's error (naming the file and the fix) is the one told
+        raise
+    seconds = warm.join() if warm is not None else 0.0
     loc = Localizer(model, params, verifier)
     loc.warmup_seconds = seconds
     release_free_heap()
@@ -148,10 +151,12 @@ class _WarmUp:
         except BaseException as exc:  # re-raised by join, in the caller's thread
             self._out.append(exc)
 
-    def join(self) -> float:
+    def join(self, raise_error: bool = True) -> float:
         self._thread.join()
         if isinstance(self._out[0], BaseException):
-            raise self._out[0]
+            if raise_error:
+                raise self._out[0]
+            return 0.0
         return self._out[0]
 
 

@@ -116,8 +116,8 @@ class LocalizerNode(Node):
                                    f"tracking {'on' if self.params.tracking else 'off'}")
         self._log_parameters()
         if self.params.warmup:
-            self.get_logger().info(f"model warmed up in {self.localizer.warmup_seconds:.2f} s (beside "
-                                   "the map's build)")
+            beside = " (beside the map's build)" if self.verifier is not None else ""
+            self.get_logger().info(f"model warmed up in {self.localizer.warmup_seconds:.2f} s{beside}")
         # objects alive now (modules, the model) live as long as the node: keep them out of the
         # collector's full passes, which would otherwise stall a scan for 0.1-0.2 s every few seconds
         gc.collect()

@@ -321,6 +321,9 @@ def test_a_checkpoints_database_holds_int8_keys_and_answers_as_with_float_ones()
     ex = db.query(q, 5, query_ids=np.zeros((64, 2), int), exclude=0)
     assert torch.equal(db.keys, ref.keys)
     assert torch.equal(ex[1], ref.query(q, 5, query_ids=np.zeros((64, 2), int), exclude=0)[1])
+    # float keys only (the exact search and the inverted file read them all): the int8 ones go
+    assert db.quantised(False)._q8 is None and torch.equal(db.keys, ref.keys)
+    assert db.quantised()._keys is not None  # nothing left to hold them as int8
     # a database built in memory has no int8 form: it keeps its keys
     mem = FeatureDatabase(f, np.zeros((3000, 3)))
     assert mem.quantised()._keys is not None

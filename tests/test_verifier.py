@@ -409,3 +409,19 @@ def test_the_warm_up_beside_the_maps_build_gives_the_poses_of_a_warm_up_before(s
         if a.pose is not None:
             np.testing.assert_array_equal(a.pose, b.pose)
             assert a.verified == b.verified
+
+
+def test_a_missing_map_is_the_error_told_when_the_warm_up_runs_beside_it(shipped, tmp_path, monkeypatch):
+    from bevdiffloc_core import localizer as core
+    from bevdiffloc_core.mapping import MapError
+    from bevdiffloc_core.params import LocalizerParams
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("warm-up failed")
+
+    monkeypatch.setattr(core, "warm_model", broken)
+    missing = tmp_path / "nowhere.map.npz"
+    with pytest.raises(MapError, match="nowhere.map.npz"):
+        core.load_localizer(LocalizerParams(threads=1, map=str(missing)), shipped[0], warmup=True)
+    with pytest.raises(RuntimeError, match="warm-up failed"):  # nothing else failed: the warm-up's error
+        core.load_localizer(LocalizerParams(threads=1, map="none"), shipped[0], warmup=True)

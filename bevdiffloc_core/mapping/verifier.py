@@ -52,7 +52,7 @@ from bevdiffloc_core.params import default_of
 
 #: what a map without calibration (``build_map --calibrate``) is verified with: fitted on the simulated
 #: town's validation drives (test_09..11, tracking; the scales refitted for the 0.8 m registration
-#: target, whose errors and Hessians are smaller: [30, 3.3] x [1.46, 0.94])
+#: target, whose covariances held fewer of its smaller errors: [30, 3.3] x [1.46, 0.94])
 UNCALIBRATED_VERIFY_RATIO = 0.9
 UNCALIBRATED_COVARIANCE_SCALE = (44.0, 3.1)
 
