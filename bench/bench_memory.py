@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     release_free_heap()  # as load_localizer does once the node's parts are built
     step("start-up's freed heap given back (malloc_trim)")
     loc = Localizer(est, params)  # the model half (the map above stays held, as in the node)
-    secs = loc.warmup()
+    secs = loc.warmup(repeats=1)  # as the node: one pass
     step("warm-up (one model pass, its activations)", f"{secs:.2f} s")
     print(f"bench_memory: Python {platform.python_version()}, torch {torch.__version__}, numpy "
           f"{np.__version__}; " + "; ".join(machine()) + "\n")
