@@ -89,6 +89,9 @@ def stage_costs(feeder, params, templates, n, rate, base, paced: bool) -> tuple[
     from bevdiffloc_core.localizer import POSE, Result, load_localizer
     from bevdiffloc_ros.messages import hypotheses_message, pose_message
 
+    # the registration's parts are timed where they run: in this process (map_process false), so each
+    # stage's time is its own call's; the node's own figures (bench_node's table) use its parameters
+    params = params.replace(map_process=False)
     loc = load_localizer(params)
     if params.warmup:
         loc.warmup()

@@ -32,7 +32,8 @@ import time
 import numpy as np
 
 from bevdiffloc_core import scan_input
-from bevdiffloc_core.mapping.loader import load_verifier, map_file
+from bevdiffloc_core.mapping.loader import load_verifier, map_file, start_map_process
+from bevdiffloc_core.mapping.remote import RemoteVerifier
 from bevdiffloc_core.mapping.stage import MapStage
 from bevdiffloc_core.params import LocalizerParams, ParamError, checkpoint_path
 from bevdiffloc_core.pose_output import PoseOutput, covariance6, sensor_to_base, yaw_quaternion
@@ -92,7 +93,7 @@ def load_estimator(params: LocalizerParams):
 
 
 def load_localizer(params: LocalizerParams, model: PoseModel | None = None,
-                   warmup: bool = False) -> Localizer:
+                   warmup: bool = False, process=None) -> Localizer:
     """The Localizer of ``params``: its model (``model``, or :func:`load_estimator`) and its map
     (``mapping.loader.load_verifier``). The node and every tool build it here. Raises CheckpointError /
     MapError naming the file and the fix.
@@ -101,14 +102,27 @@ def load_localizer(params: LocalizerParams, model: PoseModel | None = None,
     map's structures are built, so the first scan is not slow and the start-up is not longer by it;
     its seconds are in ``Localizer.warmup_seconds``. The warm-up draws no random numbers the scans use
     (its seed is the parameters', or a generator of its own), so the poses are those of a warm-up
-    run before the first scan."""
-    if model is None:
-        model = load_estimator(params)
-    elif params.pipelined:
-        model.share()  # two threads (encoder and denoiser) use it: one torch thread each
+    run before the first scan.
+
+    With ``map_process`` the map's registration process starts first, so that it loads and builds
+    the map while the model loads (``process``: one :func:`~bevdiffloc_core.mapping.loader.start_map_process`
+    started before a ``model`` given here was loaded)."""
+    if process is None:
+        process = start_map_process(params)  # it builds the map while the model loads
+    try:
+        if model is None:
+            model = load_estimator(params)
+        elif params.pipelined:
+            model.share()  # two threads (encoder and denoiser) use it: one torch thread each
+    except BaseException:
+        if process is not None:
+            process.stop()
+        raise
     warm = _WarmUp(model, params) if warmup else None
     try:
-        verifier = load_verifier(params, model, f"checkpoint {model.name}")
+        verifier = load_verifier(params, model, f"checkpoint {model.name}", process=process)
+        if isinstance(verifier, RemoteVerifier):
+            verifier.wait_ready()  # the first scan finds the map built
     except BaseException:
         if warm is not None:
             warm.join(raise_error=False)  # the map's error (naming the file and the fix) is the one told
@@ -406,6 +420,12 @@ class Localizer:
             out.mode = d.mode
         out.timings["verify"] = time.perf_counter() - t0
         return out
+
+    def close(self) -> None:
+        """Stop what runs beside this Localizer (the map's registration process); idempotent."""
+        close = getattr(self.verifier, "close", None)
+        if close is not None:
+            close()
 
     def warmup(self, repeats: int = 2) -> float:
         """Run the model on a synthetic cloud (the buffer is untouched); returns seconds taken

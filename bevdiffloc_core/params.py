@@ -160,6 +160,8 @@ PARAMS: tuple[Param, ...] = (
     Param("warmup", bool, True, "run the model once at start so the first scan is not slow", **_RO),
     Param("pipelined", bool, True, "encode the next scan while the previous one is denoised (two threads)",
           **_RO),
+    Param("map_process", bool, True, "register against the map in a process of its own, so the model and "
+          "the registration run on two cores (small_gicp holds Python's lock)", **_RO),
     Param("diagnostics_period", float, 1.0, "s between /diagnostics messages", **_POS, **_RO),
     Param("log_period", float, 10.0, "s between status log lines", **_POS, **_RO),
     Param("warn_period", float, 5.0, "s between repeated warnings of one kind", **_POS),

@@ -111,8 +111,12 @@ class LocalizerNode(Node):
             self.get_logger().info("map: none; publishing the model's poses, unverified")
         else:
             m = self.verifier.matcher
+            where = ""
+            if self.params.map_process:
+                where = f", registered in process {self.verifier.pid}"
+                self.verifier.log = self.get_logger().warning  # a restart of that process is told here
             self.get_logger().info(f"map: {m.map.path} ({len(m.map):,} points, prepared in "
-                                   f"{m.build_seconds:.1f} s); "
+                                   f"{m.build_seconds:.1f} s{where}); "
                                    f"tracking {'on' if self.params.tracking else 'off'}")
         self._log_parameters()
         if self.params.warmup:
@@ -382,6 +386,8 @@ class LocalizerNode(Node):
         for worker in (getattr(self, "_worker", None), getattr(self, "_denoiser", None)):
             if worker is not None and worker.is_alive():
                 worker.join(timeout=10.0)
+        if hasattr(self, "localizer"):
+            self.localizer.close()  # the map's registration process
         super().destroy_node()
 
 

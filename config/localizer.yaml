@@ -38,6 +38,7 @@
     relocalize_timeout: 5.0         # s the relocalize service waits for the next localised scan
     warmup: true                    # run the model once at start so the first scan is not slow
     pipelined: true                 # encode the next scan while the previous one is denoised (two threads)
+    map_process: true               # register against the map in a process of its own, so the model and the registration run on two cores (small_gicp holds Python's lock)
     diagnostics_period: 1.0         # s between /diagnostics messages
     log_period: 10.0                # s between status log lines
     warn_period: 5.0                # s between repeated warnings of one kind

@@ -194,7 +194,7 @@ def test_load_verifier_default_named_and_none(tmp_path):
     rng = np.random.default_rng(0)
     PointMap(points=rng.uniform(-20, 20, (2000, 3)), voxel=0.4, info={"map_origin": [0.0, 0.0, 0.0]}).save(
         map_path_for(ckpt))
-    v = load_verifier(LocalizerParams(checkpoint=str(ckpt)), est)
+    v = load_verifier(LocalizerParams(checkpoint=str(ckpt), map_process=False), est)
     assert v is not None and len(v.matcher.map) == 2000
     with pytest.raises(MapError, match="does not belong"):
         load_verifier(LocalizerParams(checkpoint=str(ckpt)),

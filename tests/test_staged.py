@@ -124,6 +124,16 @@ def test_run_all_writes_a_checkpoint_the_estimator_uses_and_resumes(bags, tmp_pa
     assert len(thin) < len(full) and np.array_equal(thin.poses, full.thinned(2.0, 10.0).poses)
     with pytest.raises(ValueError, match="thin_yaw"):
         dataclasses.replace(cfg.database, thin_yaw=0.0)
+    # encoder.steps 0: a model's encoder as it is, a new database and denoiser; no encoder state saved
+    frozen = _config(bags, tmp_path, out_dir=str(tmp_path / "frozen"))
+    frozen["encoder"] = {**frozen["encoder"], "steps": 0, "init_state": str(path)}
+    frozen["database"] = {"thin_cell": 2.0}
+    m2, _ = load_checkpoint(run_all(load_staged_config(frozen), log=quiet))
+    enc = {k: v for k, v in model.state_dict().items() if k.startswith(("mfa.", "vit."))}
+    assert enc and all(torch.equal(v, m2.state_dict()[k]) for k, v in enc.items())
+    assert len(m2.database) == len(thin) and not (tmp_path / "frozen" / "encoder_state.pt").exists()
+    with pytest.raises(ValueError, match="init_state"):
+        load_staged_config({**frozen, "encoder": {**frozen["encoder"], "init_state": None}})
 
 
 def test_cli_runs_the_staged_recipe_and_refuses_end_to_end_keys(bags, tmp_path, capsys):

@@ -36,7 +36,7 @@ def shipped():
     from bevdiffloc_core.mapping.loader import load_verifier
     from bevdiffloc_core.params import LocalizerParams
 
-    params = LocalizerParams(threads=1)
+    params = LocalizerParams(threads=1, map_process=False)  # tests read the matcher's structures
     est = load_estimator(params)
     return est, load_verifier(params, est)
 

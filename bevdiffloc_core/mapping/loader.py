@@ -11,8 +11,9 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from bevdiffloc_core.mapping.matcher import MapMatcher
+from bevdiffloc_core.mapping.matcher import MapMatcher, MatcherConfig
 from bevdiffloc_core.mapping.pointmap import PointMap, map_path_for
+from bevdiffloc_core.mapping.remote import MapProcess, RemoteVerifier
 from bevdiffloc_core.mapping.verifier import (
     UNCALIBRATED_COVARIANCE_SCALE,
     UNCALIBRATED_VERIFY_RATIO,
@@ -21,7 +22,7 @@ from bevdiffloc_core.mapping.verifier import (
 )
 from bevdiffloc_core.params import LocalizerParams, checkpoint_path
 
-__all__ = ["map_file", "load_verifier", "verifier_config", "calibrated"]
+__all__ = ["map_file", "load_verifier", "start_map_process", "verifier_config", "calibrated"]
 
 
 def calibrated(params: LocalizerParams, point_map: PointMap | None) -> tuple[float, list[float]]:
@@ -51,22 +52,43 @@ def verifier_config(params: LocalizerParams, base: VerifierConfig | None = None,
                    cov_floor_yaw=params.registration_covariance_floor[1])
 
 
-def load_verifier(params: LocalizerParams, estimator,
-                  checkpoint_name: str = "the checkpoint") -> MapVerifier | None:
+def load_verifier(params: LocalizerParams, estimator, checkpoint_name: str = "the checkpoint",
+                  process: MapProcess | None = None) -> MapVerifier | RemoteVerifier | None:
     """The map verifier for ``params.map`` ("" = the checkpoint's own map, ``none`` = no map) or None.
 
     The map is checked against the estimator's ``map_info`` (MapError when it belongs to another
     map frame). A missing checkpoint map with ``map: ""`` gives None (the model alone) for models
-    shipped without one; a named map that is missing raises MapError.
+    shipped without one; a named map that is missing raises MapError. With ``map_process`` the
+    registration runs in a process of its own (``mapping.remote``; ``process``: one started already,
+    :func:`start_map_process`), whose build the caller waits for (``RemoteVerifier.wait_ready``).
     """
     path = map_file(params)
-    if path is None:
+    if path is None or (not path.is_file() and params.map == ""):
+        if process is not None:
+            process.stop()
         return None
-    if not path.is_file() and params.map == "":
+    try:
+        point_map = PointMap.load(path)
+        point_map.check_against(estimator.map_info, checkpoint_name)
+        config = verifier_config(params, point_map=point_map)
+    except BaseException:
+        if process is not None:
+            process.stop()
+        raise
+    if params.map_process:
+        return RemoteVerifier(path, point_map, MatcherConfig(), config, process=process)
+    if process is not None:
+        process.stop()
+    return MapVerifier(MapMatcher(point_map), config)
+
+
+def start_map_process(params: LocalizerParams) -> MapProcess | None:
+    """The registration process of ``params``' map, started now (it loads and builds the map while
+    the caller loads the model), or None: no ``map_process``, or no map file."""
+    path = map_file(params)
+    if not params.map_process or path is None or not path.is_file():
         return None
-    point_map = PointMap.load(path)
-    point_map.check_against(estimator.map_info, checkpoint_name)
-    return MapVerifier(MapMatcher(point_map), verifier_config(params, point_map=point_map))
+    return MapProcess(path, MatcherConfig())
 
 
 def map_file(params: LocalizerParams) -> Path | None:

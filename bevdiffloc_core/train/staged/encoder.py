@@ -67,8 +67,11 @@ class EncoderStageConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.batch_size < 1 or self.cells < 1 or self.heading_bins < 1:
-            raise ValueError("encoder stage: steps, batch_size, cells and heading_bins must be >= 1")
+        if self.steps < 0 or self.batch_size < 1 or self.cells < 1 or self.heading_bins < 1:
+            raise ValueError("encoder stage: batch_size, cells and heading_bins must be >= 1 and steps >= 0")
+        if self.steps == 0 and not self.init_state:
+            raise ValueError("encoder stage: steps 0 keeps the encoder of init_state as it is; give "
+                             "encoder.init_state (a model checkpoint, an encoder_state.pt or 'shipped')")
         if not 0.0 <= self.real_share <= 1.0 or not 0.0 <= self.drop < 1.0:
             raise ValueError("encoder stage: real_share must be in [0, 1] and drop in [0, 1)")
 
@@ -182,7 +185,9 @@ def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real
                     same_config=lambda saved: _same_config(saved, cfg),
                     partial=frozenset({"heads"}))  # a state from before the offset head
     start = None
-    if not loop.state_path.is_file() and cfg.init_state:
+    # steps 0: init_state's encoder as it is (a saved state of another run there is neither read nor
+    # touched); nothing is trained or saved and the heads stay fresh
+    if (cfg.steps == 0 or not loop.state_path.is_file()) and cfg.init_state:
         init = _init_path(cfg.init_state)
         if not init.is_file():
             raise ValueError(f"encoder.init_state {init} does not exist; give an encoder_state.pt of a "
@@ -219,7 +224,8 @@ def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real
         extra["heading_acc"] = (lh.argmax(1) == head).float().mean().item()
         return loss, extra
 
-    run_steps(loop, step_fn, start=start, progress=progress, log=log)
+    if cfg.steps:
+        run_steps(loop, step_fn, start=start, progress=progress, log=log)
     model.eval()
     heads.eval()
     return heads
