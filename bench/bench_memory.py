@@ -7,8 +7,10 @@ sizes of the big arrays it holds. A benchmark: it prints a table and asserts not
 The parts, in the node's order: Python with torch and rclpy imported; the checkpoint (the network and
 its feature database); the Estimator (the inference copy of the network, the database's coarse keys);
 the point map file; the map's search structures (small_gicp's cloud with covariances, its KdTree and
-Gaussian voxel map, scipy's KdTree for the inlier test); one warm-up pass of the model. RSS is read from
-/proc/self/status (Linux); the array sizes are counted from the objects themselves.
+Gaussian voxel map, scipy's KdTree for the inlier test); one warm-up pass of the model. With
+``map_process`` (the node's default) the search structures live in the map's registration process,
+whose resident memory is a row of its own and part of the total. RSS is read from /proc/PID/status
+(Linux); the array sizes are counted from the objects themselves.
 """
 
 from __future__ import annotations
@@ -25,9 +27,9 @@ from node_report import machine
 MB = 1024 ** 2
 
 
-def rss_mb() -> float:
-    """Resident set size of this process, MiB (``VmRSS``)."""
-    for line in Path("/proc/self/status").read_text().splitlines():
+def rss_mb(pid: int | str = "self") -> float:
+    """Resident set size of this process (or of ``pid``), MiB (``VmRSS``)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     raise RuntimeError("no VmRSS in /proc/self/status (this benchmark reads Linux's)")
@@ -41,6 +43,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="bench_memory", description=__doc__.split("\n")[0])
     p.add_argument("--checkpoint", default="", help="model ('' = the shipped one)")
     p.add_argument("--map", default="", help="point map ('' = beside the checkpoint)")
+    p.add_argument("--map-process", choices=("true", "false"), default="true",
+                   help="the map_process parameter (default true, as the node)")
     args = p.parse_args(argv)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     rows: list[tuple[str, float, str]] = []
@@ -63,7 +67,8 @@ def main(argv=None) -> int:
     from bevdiffloc_core.checkpoint import load_checkpoint
     from bevdiffloc_core.params import LocalizerParams, checkpoint_path
 
-    params = LocalizerParams(checkpoint=args.checkpoint, map=args.map, threads=1)
+    params = LocalizerParams(checkpoint=args.checkpoint, map=args.map, threads=1,
+                             map_process=args.map_process == "true")
     path = checkpoint_path(params.checkpoint)
     model, meta = load_checkpoint(path)
     weights = sum(t.numel() * t.element_size() for t in model.state_dict().values()) / MB
@@ -87,18 +92,31 @@ def main(argv=None) -> int:
     from bevdiffloc_core.mapping.matcher import MapMatcher
     from bevdiffloc_core.mapping.pointmap import PointMap
 
-    matcher, mpath = None, map_file(params)
+    remote, mpath = None, map_file(params)
     if mpath is not None and mpath.is_file():
         point_map = PointMap.load(mpath)
         step(f"point map {mpath.name} ({mpath.stat().st_size / MB:.1f} MiB on disk)",
              f"{len(point_map):,} points, {point_map.points.nbytes / MB:.1f} MiB")
-        matcher = MapMatcher(point_map)
-        matcher.wait_cells()
-        n = matcher.target_points
-        step("map search structures (small_gicp target + covariances, KdTree, voxel map; scipy KdTree and "
-             "occupied cells)",
-             f"target {n:,} points at {matcher.target_voxel:.1f} m: points + covariances alone "
-             f"{n * (4 + 16) * 8 / MB:.0f} MiB (float64); built in {matcher.build_seconds:.1f} s")
+        what = ("small_gicp target + covariances, KdTree, voxel map; scipy KdTree and occupied cells")
+        if params.map_process:
+            from bevdiffloc_core.mapping.matcher import MatcherConfig
+            from bevdiffloc_core.mapping.remote import RemoteVerifier
+            from bevdiffloc_core.mapping.verifier import VerifierConfig
+
+            remote = RemoteVerifier(mpath, point_map, MatcherConfig(), VerifierConfig())
+            remote.wait_ready()
+            remote.matcher.wait_cells()
+            n = remote.matcher.target_points
+            step(f"map search structures: in the map's process ({what}; its row below)",
+                 f"target {n:,} points at {remote.matcher.target_voxel:.1f} m, built there in "
+                 f"{remote.matcher.build_seconds:.1f} s")
+        else:
+            matcher = MapMatcher(point_map)
+            matcher.wait_cells()
+            n = matcher.target_points
+            step(f"map search structures ({what})",
+                 f"target {n:,} points at {matcher.target_voxel:.1f} m: points + covariances alone "
+                 f"{n * (4 + 16) * 8 / MB:.0f} MiB (float64); built in {matcher.build_seconds:.1f} s")
     from bevdiffloc_core.localizer import Localizer, release_free_heap
 
     release_free_heap()  # as load_localizer does once the node's parts are built
@@ -111,7 +129,15 @@ def main(argv=None) -> int:
     print("| part | RSS added (MiB) | what it holds |\n|---|---:|---|")
     for name, mb, detail in rows:
         print(f"| {name} | {mb:.0f} | {detail} |")
-    print(f"| **total resident** | **{last:.0f}** | |")
+    total = last
+    if remote is not None:
+        child = rss_mb(remote.pid)
+        total += child
+        print(f"| the node's process | {last:.0f} | |")
+        print(f"| the map's registration process (Python, numpy, scipy, small_gicp, the map and its "
+              f"search structures) | {child:.0f} | process {remote.pid} |")
+        remote.close()
+    print(f"| **total resident** | **{total:.0f}** | |")
     return 0
 
 

@@ -7,8 +7,9 @@ it reports and asserts nothing.
 
 The input is the sample bag's scans played forward then backward, again and again (a continuous path
 the track can follow, no jump), stamped at exactly ``--rate`` Hz; every ``--global-every`` s the
-``relocalize`` service forces a global step. Every ``--window`` s it records the node process's
-resident memory (VmRSS) and thread count (/proc), the scans the node skipped (its /diagnostics
+``relocalize`` service forces a global step. Every ``--window`` s it records the resident memory
+(VmRSS) and thread count (/proc) of the node's process and of the processes it started (the map's
+registration process, ``map_process``), each and summed, the scans the node skipped (its /diagnostics
 counter), those within ``--after-global`` s of a forced global step counted apart, and the latency
 from publishing a scan to receiving its pose here (p50, p95). Writes ``soak.csv``, ``soak.png`` and
 ``soak.md`` (the summary against the targets: RSS growth after the first minute <= 5 %, no growth in
@@ -42,6 +43,38 @@ def proc_status(pid: int) -> tuple[float, int]:
         elif line.startswith("Threads:"):
             threads = int(line.split()[1])
     return rss, threads
+
+
+def children_of(pid: int) -> list[int]:
+    """Every process below ``pid`` (its children, theirs...), from /proc/*/stat."""
+    parent: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:  # gone meanwhile
+                continue
+            parent[int(d.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out += kids
+        todo += kids
+    return out
+
+
+def tree_status(pid: int) -> tuple[float, int, float, int]:
+    """(RSS MiB, threads) of ``pid`` and its descendants together, then of ``pid`` alone."""
+    rss, threads = proc_status(pid)
+    total_rss, total_threads = rss, threads
+    for c in children_of(pid):
+        try:
+            r, t = proc_status(c)
+        except OSError:
+            continue
+        total_rss, total_threads = total_rss + r, total_threads + t
+    return total_rss, total_threads, rss, threads
 
 
 def main(argv=None) -> int:
@@ -98,9 +131,10 @@ def main(argv=None) -> int:
                 globals_at.append(t)
                 next_global += args.global_every
             if t >= window_end or k == n - 1:
-                rss, threads = proc_status(node.pid)
+                rss, threads, node_rss, node_threads = tree_status(node.pid)
                 lat = [feeder.received[s] - sent[s] for s in window_stamps if s in feeder.received]
                 rows.append({"t_s": round(t, 1), "rss_mib": round(rss, 1), "threads": threads,
+                             "node_rss_mib": round(node_rss, 1), "node_threads": node_threads,
                              "skipped_total": int(feeder.diag.get("skipped", 0)),
                              "poses": len(lat), "scans": len(window_stamps),
                              "latency_p50_ms": round(1e3 * pct(lat, 50), 1),
@@ -132,8 +166,10 @@ def main(argv=None) -> int:
             "",
             "| measure | value | target |",
             "|---|---|---|",
-            f"| RSS after the first minute -> at the end | {first['rss_mib']:.0f} -> "
-            f"{rows[-1]['rss_mib']:.0f} MiB ({growth:+.1f} %) | <= +5 % |",
+            f"| RSS after the first minute -> at the end (the node and the processes it started) | "
+            f"{first['rss_mib']:.0f} -> {rows[-1]['rss_mib']:.0f} MiB ({growth:+.1f} %) | <= +5 % |",
+            f"| of which the node's process | {first['node_rss_mib']:.0f} -> {rows[-1]['node_rss_mib']:.0f} "
+            "MiB | |",
             f"| threads at start -> at the end | {rows[0]['threads']} -> {rows[-1]['threads']} | no growth |",
             f"| scans skipped while tracking | {tracking} of {n} | 0 |",
             f"| scans skipped within {args.after_global:g} s of a forced global step | {after} "

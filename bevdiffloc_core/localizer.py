@@ -25,7 +25,6 @@ construction.
 
 from __future__ import annotations
 
-import ctypes
 import threading
 import time
 
@@ -35,6 +34,7 @@ from bevdiffloc_core import scan_input
 from bevdiffloc_core.mapping.loader import load_verifier, map_file, start_map_process
 from bevdiffloc_core.mapping.remote import RemoteVerifier
 from bevdiffloc_core.mapping.stage import MapStage
+from bevdiffloc_core.memory import release_free_heap
 from bevdiffloc_core.params import LocalizerParams, ParamError, checkpoint_path
 from bevdiffloc_core.pose_output import PoseOutput, covariance6, sensor_to_base, yaw_quaternion
 from bevdiffloc_core.protocols import PoseModel
@@ -172,16 +172,6 @@ class _WarmUp:
                 raise self._out[0]
             return 0.0
         return self._out[0]
-
-
-def release_free_heap() -> None:
-    """Give the heap the start-up freed (the checkpoint's file contents, the map's build arrays) back
-    to the system, so it is not counted resident for the node's life: glibc's ``malloc_trim`` (about
-    36 MiB with the shipped model and map, ``bench/bench_memory.py``); elsewhere nothing."""
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
 
 
 class _Deferred:

@@ -151,6 +151,8 @@ class LocalizerNode(Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._timers_group = MutuallyExclusiveCallbackGroup()
         self.outputs = NodeOutputs(self, lambda: self.params, self.verifier, self._timers_group, steady)
+        if self.verifier is not None and self.params.map_process:
+            self.verifier.matcher.release_points()  # published; the map's process registers to its own
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
         self._input_group = MutuallyExclusiveCallbackGroup()
         self.subscription = self.create_subscription(PointCloud2, self.params.input_topic, self._on_cloud,

@@ -45,7 +45,10 @@ def test_verified_poses_hypotheses_diagnostics_and_relocalize(running):
     from std_srvs.srv import Trigger
 
     graph, node, frames = running
-    assert node.verifier is not None and len(node.verifier.matcher.map) > 1_000_000
+    # the shipped map (1.96 M points, a target of 527 k) is built in the map's process; the node let its
+    # own copy of the points go once it had published them
+    assert node.verifier is not None and node.verifier.matcher.target_points > 500_000
+    assert node.params.map_process and len(node.verifier.matcher.map) == 0
     reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     poses = Collector(graph, PoseWithCovarianceStamped, "/pose", reliable)
     verified = Collector(graph, PoseWithCovarianceStamped, "/verified_pose", reliable)
@@ -127,7 +130,9 @@ def test_the_map_arrives_once_to_a_late_subscriber(running):
     graph.wait_until(lambda: len(late) == 1, 30.0, "the map cloud")
     msg = late.messages[0]
     most = LocalizerParams().map_cloud_points
-    expected = thinned(node.verifier.matcher.map.points, most)
+    from bevdiffloc_core.mapping import PointMap
+
+    expected = thinned(PointMap.load(node.verifier.path).points, most)  # the node let its copy go
     assert msg.header.frame_id == "map" and 0.5 * most < msg.width * msg.height <= most
     np.testing.assert_array_equal(read_xyz(msg), expected)
     graph.spin_for(0.5)  # nothing more comes: it is sent once

@@ -74,6 +74,10 @@ def test_every_answer_is_the_in_process_verifiers_and_settings_follow(scene):
         for _, pts in scans[1:]:
             remote.track(remote.matcher.prepare(pts), scans[0][0])
         _same(local.track(a, scans[0][0]), remote.track(b, scans[0][0]))
+        # this process's copy of the points may go: the process registers against its own
+        remote.matcher.release_points()
+        assert len(remote.matcher.map) == 0 and len(remote.matcher.map.poses) == len(pm.poses)
+        _same(local.track(a, scans[0][0]), remote.track(b, scans[0][0]))
         # new settings reach the process: nothing is verified at a ratio above 1
         strict = dataclasses.replace(cfg, accept_ratio=1.01)
         remote.config = strict

@@ -22,6 +22,7 @@ parent loads the model.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 import pickle
@@ -39,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from bevdiffloc_core.mapping.pointmap import MapError, PointMap
+from bevdiffloc_core.memory import release_free_heap
 
 __all__ = ["RemoteVerifier", "RemoteScan", "RemoteError", "MapProcess"]
 
@@ -173,6 +175,12 @@ class _RemoteMatcher:
     def wait_cells(self, timeout: float | None = None) -> bool:
         return bool(self._owner._call("wait_cells", timeout))
 
+    def release_points(self) -> None:
+        """Let this process's copy of the map's points go (the map's process registers against its own):
+        for a caller that has used them (the node, once it has published the map) and needs only the
+        map's metadata and poses from here on. ``map`` then holds no points (22 MiB with the shipped map)."""
+        self.map = dataclasses.replace(self.map, points=np.zeros((0, 3), np.float32))
+
 
 class RemoteVerifier:
     """A ``MapVerifier`` of the map file ``path`` in a process of its own (module docstring): the same
@@ -294,6 +302,11 @@ class _Missing:
 
 
 # ---------------------------------------------------------------------- the child
+def _trim_after_cells(matcher) -> None:
+    matcher.wait_cells()
+    release_free_heap()
+
+
 def _serve(conn: Connection) -> None:
     from bevdiffloc_core.mapping.matcher import MapMatcher
     from bevdiffloc_core.mapping.verifier import MapVerifier
@@ -315,7 +328,12 @@ def _serve(conn: Connection) -> None:
                 point_map = PointMap.load(Path(path))
                 matcher = MapMatcher(point_map, matcher_config, build_threads=build_threads)
                 verifier = MapVerifier(matcher)  # its settings follow ("config")
+                # the map's own points are in the structures now (the inlier kd-tree holds a float64
+                # copy); the float32 array is not read after the build: let it go (22 MiB, shipped map)
+                point_map.points = np.zeros((0, 3), np.float32)
                 out = _Info(time.perf_counter() - t0, matcher.target_points, float(matcher.target_voxel))
+                release_free_heap()  # the build's arrays; again once the occupied cells are sorted
+                threading.Thread(target=_trim_after_cells, args=(matcher,), daemon=True).start()
             elif kind == "config":
                 verifier.config = request[1]
                 out = True
