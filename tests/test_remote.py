@@ -129,3 +129,12 @@ def test_the_process_imports_no_torch():
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_a_process_that_cannot_start_is_a_map_error_naming_the_way_out(scene, monkeypatch):
+    def refuse(*args, **kwargs):
+        raise OSError("no such interpreter")
+
+    monkeypatch.setattr(subprocess, "Popen", refuse)
+    with pytest.raises(MapError, match="map_process to false"):
+        MapProcess(scene[0], MatcherConfig())

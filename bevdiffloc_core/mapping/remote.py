@@ -82,6 +82,10 @@ class MapProcess:
             self.proc = subprocess.Popen([sys.executable, "-m", "bevdiffloc_core.mapping.remote",
                                           str(child.fileno())], pass_fds=(child.fileno(),), env=env,
                                          stdin=subprocess.DEVNULL)
+        except OSError as exc:
+            parent.close()
+            raise MapError(f"map {self.path}: could not start its registration process ({exc}); set "
+                           "map_process to false to register in this process") from exc
         except BaseException:
             parent.close()
             raise
@@ -244,7 +248,8 @@ class RemoteVerifier:
                     return self._proc.call(*request)
                 except _Died as exc:
                     if attempt:
-                        raise MapError(f"{exc}, twice in a row; restart the node") from None
+                        raise MapError(f"{exc}, twice in a row; restart the node, or set map_process to "
+                                       "false to register in its own process") from None
                     self._restart(str(exc))
 
     def _scan_call(self, kind: str, scan: RemoteScan, *args):
@@ -262,7 +267,8 @@ class RemoteVerifier:
                     return out
                 except _Died as exc:
                     if attempt:
-                        raise MapError(f"{exc}, twice in a row; restart the node") from None
+                        raise MapError(f"{exc}, twice in a row; restart the node, or set map_process to "
+                                       "false to register in its own process") from None
                     scan.sent_to = None
                     self._restart(str(exc))
             raise MapError(f"the map's registration process lost scan {scan.sid} twice")
