@@ -127,8 +127,13 @@ def load_localizer(params: LocalizerParams, model: PoseModel | None = None,
         if warm is not None:
             warm.join(raise_error=False)  # the map's error (naming the file and the fix) is the one told
         raise
-    seconds = warm.join() if warm is not None else 0.0
-    loc = Localizer(model, params, verifier)
+    try:
+        seconds = warm.join() if warm is not None else 0.0
+        loc = Localizer(model, params, verifier)  # ParamError for what this model cannot do
+    except BaseException:
+        if isinstance(verifier, RemoteVerifier):
+            verifier.close()
+        raise
     loc.warmup_seconds = seconds
     release_free_heap()
     return loc

@@ -67,6 +67,7 @@ from bevdiffloc_core.localizer import (
     load_localizer,
     stamp_ns_of,
 )
+from bevdiffloc_core.mapping.remote import RemoteVerifier
 from bevdiffloc_core.params import LocalizerParams, ParamError, checkpoint_path
 from bevdiffloc_ros.diagnostics import Counters, RateLimiter, buffer_warning, diagnostic_status, flag_warning
 from bevdiffloc_ros.executor import make_executor
@@ -112,7 +113,7 @@ class LocalizerNode(Node):
         else:
             m = self.verifier.matcher
             where = ""
-            if self.params.map_process:
+            if isinstance(self.verifier, RemoteVerifier):
                 where = f", registered in process {self.verifier.pid}"
                 self.verifier.log = self.get_logger().warning  # a restart of that process is told here
             self.get_logger().info(f"map: {m.map.path} ({len(m.map):,} points, prepared in "
@@ -151,7 +152,7 @@ class LocalizerNode(Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._timers_group = MutuallyExclusiveCallbackGroup()
         self.outputs = NodeOutputs(self, lambda: self.params, self.verifier, self._timers_group, steady)
-        if self.verifier is not None and self.params.map_process:
+        if isinstance(self.verifier, RemoteVerifier):
             self.verifier.matcher.release_points()  # published; the map's process registers to its own
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
         self._input_group = MutuallyExclusiveCallbackGroup()

@@ -425,3 +425,12 @@ def test_a_missing_map_is_the_error_told_when_the_warm_up_runs_beside_it(shipped
         core.load_localizer(LocalizerParams(threads=1, map=str(missing)), shipped[0], warmup=True)
     with pytest.raises(RuntimeError, match="warm-up failed"):  # nothing else failed: the warm-up's error
         core.load_localizer(LocalizerParams(threads=1, map="none"), shipped[0], warmup=True)
+    # with the map built in its own process, a failed start stops that process
+    from bevdiffloc_core.mapping.remote import MapProcess
+
+    stopped = []
+    stop = MapProcess.stop
+    monkeypatch.setattr(MapProcess, "stop", lambda self, *a, **k: (stopped.append(self), stop(self, *a, **k)))
+    with pytest.raises(RuntimeError, match="warm-up failed"):
+        core.load_localizer(LocalizerParams(threads=1, map_process=True), shipped[0], warmup=True)
+    assert stopped and stopped[0].proc.poll() is not None

@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import os
-import pickle
 import socket
 import subprocess
 import sys
@@ -236,42 +235,35 @@ class RemoteVerifier:
         self.log(f"{why}; starting it again (the map is built anew)")
         self._proc.stop(timeout=0.5)
         self._proc = MapProcess(self.path, self.matcher.config, self._build_threads)
-        self._proc.ready()
-        self._proc.call("config", self._config)
+        self._send_config = True  # the next _ready gives the new child this verifier's settings
         self.restarts += 1
 
-    def _call(self, *request):
+    def _retrying(self, send):
+        """``send(process)`` under the lock, on a ready child; a child that died is started again
+        once and asked again."""
         with self._lock:
             for attempt in (0, 1):
                 try:
                     self._ready()
-                    return self._proc.call(*request)
+                    return send(self._proc)
                 except _Died as exc:
                     if attempt:
                         raise MapError(f"{exc}, twice in a row; restart the node, or set map_process to "
                                        "false to register in its own process") from None
                     self._restart(str(exc))
 
+    def _call(self, *request):
+        return self._retrying(lambda proc: proc.call(*request))
+
     def _scan_call(self, kind: str, scan: RemoteScan, *args):
-        with self._lock:
-            for attempt in (0, 1, 2):
-                try:
-                    self._ready()
-                    proc = self._proc
-                    first = scan.sent_to is not proc
-                    out = proc.call(kind, scan.sid, scan.points if first else None, *args)
-                    scan.sent_to = proc
-                    if isinstance(out, _Missing):  # evicted there: send the points again
-                        scan.sent_to = None
-                        continue
-                    return out
-                except _Died as exc:
-                    if attempt:
-                        raise MapError(f"{exc}, twice in a row; restart the node, or set map_process to "
-                                       "false to register in its own process") from None
-                    scan.sent_to = None
-                    self._restart(str(exc))
-            raise MapError(f"the map's registration process lost scan {scan.sid} twice")
+        def send(proc: MapProcess):
+            out = proc.call(kind, scan.sid, None if scan.sent_to is proc else scan.points, *args)
+            if isinstance(out, _Missing):  # the child let it go: send its points again
+                out = proc.call(kind, scan.sid, scan.points, *args)
+            scan.sent_to = proc
+            return out
+
+        return self._retrying(send)
 
     def close(self) -> None:
         """Stop the child (idempotent); later calls raise MapError."""
@@ -361,13 +353,8 @@ def _serve(conn: Connection) -> None:
             else:
                 raise ValueError(f"unknown request {kind!r}")
         except Exception as exc:  # told to the parent, which raises it in the caller's thread
-            try:
-                pickle.dumps(exc)
-                err = exc
-            except Exception:
-                err = RemoteError(f"{type(exc).__name__}: {exc}")
-            if not isinstance(err, MapError):
-                err = RemoteError("in the map's registration process:\n" + traceback.format_exc())
+            err = exc if isinstance(exc, MapError) else RemoteError(
+                "in the map's registration process:\n" + traceback.format_exc())
             conn.send(("error", err))
             continue
         conn.send(("ok", out))
