@@ -80,6 +80,35 @@ def scaled(db, factor: int, extent: float, rng):
                            centre=db.centre, basis=db.basis, unit_keys=True)
 
 
+def with_entries(db, extra):
+    """``db`` and the entries of ``extra`` (the same key transform) in one database."""
+    import torch
+
+    from bevdiffloc_core.database import FeatureDatabase
+
+    return FeatureDatabase(torch.cat([db.keys, extra.keys]), np.concatenate([db.poses, extra.poses]),
+                           np.concatenate([db.ids, extra.ids]), np.concatenate([db.kinds, extra.kinds]),
+                           standardise=db.standardise, mean=db.mean, std=db.std, centre=db.centre,
+                           basis=db.basis, unit_keys=True)
+
+
+def grown(db, factor: int, extent: float, rng, real_dir: Path | None):
+    """(the database of ``factor`` x ``db``'s entries, what its extra entries are): real encodings of a
+    larger town's drives (``scale_database.py``) when ``real_dir`` holds enough, else jittered copies."""
+    if factor == 1:
+        return db, "the checkpoint's (real encodings)"
+    if real_dir is not None:
+        from scale_database import scale_entries
+
+        try:
+            extra, drives = scale_entries(db, real_dir, factor)
+        except ValueError as exc:
+            print(f"  {factor}x: {exc}; jittered copies instead", file=sys.stderr, flush=True)
+        else:
+            return with_entries(db, extra), f"{factor}x (real encodings: + {drives} drives of a larger town)"
+    return scaled(db, factor, extent, rng), f"{factor}x (jittered copies)"
+
+
 def exact_topk(keys, q, k=K, chunk=256):
     import torch
 
@@ -97,14 +126,14 @@ def recall(found, truth, ids) -> tuple[float, float]:
     return float(e), float(p)
 
 
-def database_rows(db, feats, sizes, extent, seed, exact_scans, threads=1):
+def database_rows(db, feats, sizes, extent, seed, exact_scans, threads=1, real_dir=None):
 
     rng = np.random.default_rng(seed)
     q = db.transform(feats)  # (S, 4, d) unit keys of the scans' turns
     flat = q.reshape(-1, q.shape[-1])
     rows = []
     for factor in sizes:
-        big = scaled(db, factor, extent, rng)
+        big, what = grown(db, factor, extent, rng, real_dir)
         gc.collect()
         rss0 = rss_mb()
         t0 = time.perf_counter()
@@ -129,7 +158,7 @@ def database_rows(db, feats, sizes, extent, seed, exact_scans, threads=1):
             t1 = time.perf_counter()
             big.query(feats[s], K)
             ex.append(time.perf_counter() - t1)
-        rows.append({"factor": factor, "entries": len(big), "build_s": build,
+        rows.append({"factor": factor, "what": what, "entries": len(big), "build_s": build,
                      "p50_ms": 1e3 * float(np.median(times)), "p95_ms": 1e3 * float(np.percentile(times, 95)),
                      "recall": rec_e, "recall_places": rec_p,
                      "keys_mb": big.keys.numel() * 4 / MB, "index_mb": index_mb,
@@ -198,6 +227,9 @@ def main(argv=None) -> int:
     p.add_argument("--exact-scans", type=int, default=20,
                    help="scans timed with the exact search (default 20)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--real-dir", type=Path, default=None,
+                   help="drives encoded by scale_database.py: the 4x and 16x rows from their real encodings "
+                   "(the sizes they cannot fill: jittered copies)")
     p.add_argument("--build-threads", type=int, default=1,
                    help="threads that build each index (default 1, as the node; queries use one)")
     args = p.parse_args(argv)
@@ -219,16 +251,15 @@ def main(argv=None) -> int:
     print("\n".join(machine()))
     print(f"checkpoint {ckpt}: {db}; queries: {len(gts)} scans of {', '.join(b.name for b in args.queries)} "
           f"(every {args.every}th) at 4 turns; k = {K}\n")
-    rows = database_rows(db, feats, args.sizes, extent, args.seed, args.exact_scans, args.build_threads)
+    rows = database_rows(db, feats, args.sizes, extent, args.seed, args.exact_scans, args.build_threads,
+                          args.real_dir)
     base = next((r["p50_ms"] for r in rows if r["factor"] == 1), rows[0]["p50_ms"])
     print("| database | entries | index build | query p50 / p95 (a scan, 4 turns) | vs 1x | "
           "recall@24 entries / "
           "places | keys + index in memory | stored (int8) | exact search, a scan |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in sorted(rows, key=lambda r: r["factor"]):
-        what = ("the checkpoint's (real encodings)" if r["factor"] == 1
-                else f"{r['factor']}x (jittered copies)")
-        print(f"| {what} | {r['entries']:,} | {r['build_s']:.1f} s | "
+        print(f"| {r['what']} | {r['entries']:,} | {r['build_s']:.1f} s | "
               f"{r['p50_ms']:.2f} / {r['p95_ms']:.2f} ms | "
               f"{r['p50_ms'] / base:.2f}x | {r['recall']:.4f} / {r['recall_places']:.4f} | "
               f"{r['keys_mb'] + r['index_mb']:.0f} MiB | {r['stored_mb']:.1f} MB | {r['exact_ms']:.1f} ms |")

@@ -1,9 +1,14 @@
 """The feature database's inverted file (``FeatureDatabase.use_index``, ``database_search: ivf``):
-faiss's IVF-Flat over inner products, with an HNSW graph over the cells' centres.
+faiss's IVF over inner products, its keys stored as float16 in the cells, with an HNSW graph over the
+cells' centres.
 
 The entries are split into cells of about ``cell_size`` around k-means centres, and a query reads only
 its ``probes`` nearest cells, so its cost stays about the same however many entries there are
-(docs/results/bench/scale.md: recall of the exact 24 nearest >= 0.98 from 1x to 64x).
+(docs/results/bench/scale.md: recall of the exact 24 nearest >= 0.98 from 1x to 64x). A query is
+bound by the memory it reads once the keys no longer fit the CPU's cache: float16 keys read half the
+bytes of float32 ones for the same cells, which took a query at 64x from 2.5x to 1.7x the time of one
+at 1x, with the same recall (0.9825 against 0.9826 at 64x, 0.9994 against 0.9997 at 1x). A unit key's
+float16 rounding (at most 2^-11 of each component) is below the int8 rounding the checkpoint stores.
 """
 
 from __future__ import annotations
@@ -33,7 +38,8 @@ def inverted_file(keys: np.ndarray, cell_size: int = INDEX_CELL, probes: int = I
     cells = max(1, len(keys) // int(cell_size))
     faiss.omp_set_num_threads(max(1, int(threads)))
     centres = faiss.IndexHNSWFlat(dim, INDEX_CENTRE_LINKS, faiss.METRIC_INNER_PRODUCT)
-    index = faiss.IndexIVFFlat(centres, dim, cells, faiss.METRIC_INNER_PRODUCT)
+    index = faiss.IndexIVFScalarQuantizer(centres, dim, cells, faiss.ScalarQuantizer.QT_fp16,
+                                          faiss.METRIC_INNER_PRODUCT)
     # k-means on evenly spaced entries, at most INDEX_TRAIN_PER_CELL a cell
     index.train(keys[:: max(1, len(keys) // (cells * INDEX_TRAIN_PER_CELL))])
     index.add(keys)

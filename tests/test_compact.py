@@ -165,7 +165,8 @@ def test_the_inverted_file_finds_the_exact_neighbours_and_stays_exact_where_it_m
     assert recall > 0.97
     assert torch.all(s[:, :-1] >= s[:, 1:] - 1e-6)
     same = (i == ref_i).all(dim=1)
-    torch.testing.assert_close(s[same], ref_s[same], atol=1e-5, rtol=0)
+    # the cells hold float16 keys: a unit vector's inner product to within 2^-11
+    torch.testing.assert_close(s[same], ref_s[same], atol=5e-4, rtol=0)
     # the same index every time it is built
     again = FeatureDatabase(f, np.zeros((3000, 3)), ids).use_index(cell_size=100, probes=8)
     assert torch.equal(again.query(q, 24)[1], i)
