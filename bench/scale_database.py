@@ -15,7 +15,9 @@ hours more): these entries are real frames and their augmented encodings only.
 
 Resumable: a drive whose keys are stored is skipped, a bag that is complete is not simulated again,
 so the command may be stopped at any time and run again, in as many goes as it takes. A drive costs
-about 4 minutes of one core (AMD EPYC). ``--drives`` is the number of drives wanted in all.
+about 4 minutes of one core (AMD EPYC) and gives about 18,000 entries. ``--drives`` is the number of
+drives wanted in all; ``--first`` lets a second command start further on (each drive depends only on
+the town and the drives before it, never on which command makes it).
 
 ``scale_entries`` (used by ``bench_scale.py``) reads the stored drives in order, thins them again
 across drives (the first entry of a cell is kept, so drive order decides) and returns the entries a
@@ -131,6 +133,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, required=True, help="folder of the drives, their keys and caches")
     p.add_argument("--drives", type=int, required=True, help="drives wanted in all (resumes where it "
                    "stopped)")
+    p.add_argument("--first", type=int, default=0, help="the first drive this command makes (default 0): "
+                   "two commands with different --first share the work on two cores")
     p.add_argument("--town-size", type=float, default=2000.0, help="the town's side in metres (default 2000)")
     p.add_argument("--seed", type=int, default=7, help="the town's seed (default 7; the shipped town's is 0)")
     args = p.parse_args(argv)
@@ -144,9 +148,10 @@ def main(argv=None) -> int:
     model, _ = load_checkpoint(ckpt)
     model.eval()
     (args.out / "keys").mkdir(parents=True, exist_ok=True)
-    todo = [i for i in range(args.drives) if not (args.out / "keys" / f"{drive_name(i)}.npz").is_file()]
+    todo = [i for i in range(args.first, args.drives)
+            if not (args.out / "keys" / f"{drive_name(i)}.npz").is_file()]
     print(f"{args.drives} drives of a {args.town_size:.0f} m town (seed {args.seed}) in {args.out}: "
-          f"{args.drives - len(todo)} stored, {len(todo)} to go", flush=True)
+          f"{len(stored_drives(args.out))} stored, {len(todo)} to go from drive {args.first}", flush=True)
     t_start = time.perf_counter()
     for done, i in enumerate(todo, 1):
         name = drive_name(i)
