@@ -86,7 +86,7 @@ def encode_drive(model, bag: Path, seq: int, cache_dir: Path, seed: int = 0) -> 
 
 def stored_drives(out: Path) -> list[Path]:
     """The drives' key files in drive order."""
-    return sorted((out / "keys").glob("train_*.npz"))
+    return sorted(p for p in (out / "keys").glob("train_*.npz") if p.stem[len("train_"):].isdigit())
 
 
 def scale_entries(db, out: Path, factor: int):
@@ -165,8 +165,9 @@ def main(argv=None) -> int:
         t1 = time.perf_counter()
         got = encode_drive(model, args.out / "drives" / name, SEQ_BASE + i, args.out / "cache", seed=i)
         path = args.out / "keys" / f"{name}.npz"
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, **got)
+        tmp = path.with_name(f".{name}.partial")  # not a drive until it is whole
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **got)
         tmp.replace(path)
         spent = time.perf_counter() - t_start
         print(f"{name}: {got['frames']} frames, {got['encoded']:,} encodings -> {len(got['keys']):,} "
