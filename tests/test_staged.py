@@ -181,3 +181,41 @@ def test_numbers_written_as_yaml_strings_are_read_as_numbers_and_bad_ones_named(
     assert e2e.lr == 1e-4
     with pytest.raises(TrainError, match="lr must be a number"):
         load_config(repo / "config" / "train_e2e_small.yaml", ["lr=[1]"])
+
+
+def test_a_projected_feature_is_trained_fresh_on_an_encoder_without_one(tmp_path):
+    from bevdiffloc_core.bev import BEVConfig
+    from bevdiffloc_core.checkpoint import save_checkpoint
+    from bevdiffloc_core.model import ModelConfig, PoseCodec
+    from bevdiffloc_core.model.presets import ConfigError
+    from bevdiffloc_core.train.staged.encoder import _encoder_from_checkpoint
+
+    base = ModelConfig(bev=BEVConfig(half_size=12.8, resolution=0.8, leaf=0.8, saturation=5), num_rotations=1,
+                       cnn_stem=4, cnn_widths=(4, 8), cnn_blocks=(1, 1), pooling="mean", den_dim=16,
+                       den_layers=1, den_heads=2, den_ff=32, den_time_dim=8, name="tiny")
+    torch.manual_seed(0)
+    plain = BEVDiffLoc(base).eval()
+    proj_cfg = ModelConfig.from_dict({**base.to_dict(), "feature_proj": 5})
+    projected = BEVDiffLoc(proj_cfg).eval()
+    images = torch.rand(2, 1, base.bev.size, base.bev.size)
+    assert proj_cfg.feature_dim == 5 and projected.encode(images).shape == (2, 5)
+    assert plain.encode(images).shape == (2, 8) and base.to_dict()["feature_proj"] == 0
+    for bad in ({"feature_proj": 8}, {"feature_proj": 4, "pooling": "vit"}):
+        with pytest.raises(ConfigError, match="feature_proj"):
+            ModelConfig.from_dict({**base.to_dict(), **bad})
+    codec = PoseCodec([0.0, 0.0], [5.0, 5.0])
+    path = save_checkpoint(tmp_path / "plain.pt", plain, pose_stats=codec, map_info={}, train_info={})
+    fresh = projected.vit.proj.weight.detach().clone()
+    _encoder_from_checkpoint(projected, path)  # the CNN copied, the projection left as it started
+    assert all(torch.equal(a, b) for a, b in zip(projected.mfa.state_dict().values(),
+                                                 plain.mfa.state_dict().values(), strict=True))
+    assert torch.equal(projected.vit.proj.weight, fresh)
+    with torch.no_grad():
+        ref = projected.encode(images)
+    # a checkpoint with the projection reads back with it; an encoder without one cannot take it
+    path2 = save_checkpoint(tmp_path / "proj.pt", projected, pose_stats=codec, map_info={}, train_info={})
+    back, _ = load_checkpoint(path2)
+    with torch.no_grad():
+        torch.testing.assert_close(back.eval().encode(images), ref)
+    with pytest.raises(ValueError, match="feature_proj"):
+        _encoder_from_checkpoint(BEVDiffLoc(base), path2)

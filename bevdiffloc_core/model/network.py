@@ -60,7 +60,7 @@ class BEVDiffLoc(nn.Module):
         # the pooling stage MFA map -> F_P: the paper's ViT, or the plain mean (``config.pooling``)
         self.vit = (ViTEncoder(trunk.out_channels, fsize, config.vit_dim, config.vit_depth, config.vit_heads,
                                config.vit_mlp_ratio, config.vit_grid)
-                    if config.pooling == "vit" else MeanPool())
+                    if config.pooling == "vit" else MeanPool(trunk.out_channels, config.feature_proj))
         self.denoiser = Denoiser(config.feature_dim, config.pose_dim, config.tuple_size, config.den_dim,
                                  config.den_layers, config.den_heads, config.den_ff, config.den_harmonics,
                                  config.den_time_dim, guide_k=config.guide_k,

@@ -16,7 +16,7 @@ __all__ = ["ModelConfig", "get_preset", "PRESETS", "ConfigError", "GUIDANCE_FIEL
 
 GUIDANCE_FIELDS = frozenset({"guide_k", "guide_cells", "guide_headings"})
 #: fields added after the first checkpoints: a config without them takes their defaults
-OPTIONAL_FIELDS = GUIDANCE_FIELDS | {"pooling"}
+OPTIONAL_FIELDS = GUIDANCE_FIELDS | {"pooling", "feature_proj"}
 POOLINGS = ("vit", "mean")
 
 
@@ -35,6 +35,9 @@ class ModelConfig:
     pooling: how the MFA map becomes F_P: "vit" (the paper's ViT with gated pooling, D = vit_dim) or
     "mean" (the mean of the MFA map over locations, D = cnn_widths[-1]; the plain CNN of REFERENCE
     §12b, whose pooled feature measured the best lookup; the vit_* fields are then unused).
+    feature_proj: with ``pooling: mean``, > 0 projects the pooled feature onto this many dimensions
+    by a learned linear layer, trained with the encoder (D = feature_proj: a smaller database key
+    from a wide CNN); 0 = none.
     den_*: denoiser width, layers, heads, feed-forward width, harmonic frequencies, step-embedding width.
     num_train_timesteps, beta_start, beta_end: diffusion schedule (K, linear beta range, Eq. 4).
     tuple_size: frames per tuple T (past only, oldest -> newest); pose_dim: P = 4 (PoseCodec).
@@ -56,6 +59,7 @@ class ModelConfig:
     vit_mlp_ratio: float = 4.0
     vit_grid: int = 8
     pooling: str = "vit"
+    feature_proj: int = 0
     den_dim: int = 512
     den_layers: int = 8
     den_heads: int = 4
@@ -88,6 +92,10 @@ class ModelConfig:
                 raise ConfigError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.pooling not in POOLINGS:
             raise ConfigError(f"ModelConfig.pooling must be one of {POOLINGS}, got {self.pooling!r}")
+        if self.feature_proj and (self.pooling != "mean" or not 0 < self.feature_proj < self.cnn_widths[-1]):
+            raise ConfigError(f"ModelConfig.feature_proj {self.feature_proj}: a projection needs pooling "
+                              f"'mean' and fewer dimensions than the CNN's last width {self.cnn_widths[-1]} "
+                              "(the ViT's width is vit_dim); 0 = none")
         if self.vit_dim % self.vit_heads:
             raise ConfigError(f"vit_dim {self.vit_dim} must be divisible by vit_heads {self.vit_heads}")
         if self.den_dim % self.den_heads:
@@ -105,6 +113,8 @@ class ModelConfig:
     @property
     def feature_dim(self) -> int:
         """D, the width of the per-frame global feature F_P."""
+        if self.feature_proj:
+            return self.feature_proj
         return self.vit_dim if self.pooling == "vit" else self.cnn_widths[-1]
 
     def to_dict(self) -> dict:
@@ -121,7 +131,8 @@ class ModelConfig:
         if not isinstance(d, dict):
             raise ConfigError(f"model config must be a dict, got {type(d).__name__}")
         names = {f.name for f in fields(cls)}
-        # guidance fields and pooling came later: a config without them is an unguided ViT model
+        # guidance fields, pooling and feature_proj came later: a config without them is an unguided ViT
+        # model without a projection
         unknown, missing = sorted(set(d) - names), sorted(names - set(d) - OPTIONAL_FIELDS)
         if unknown or missing:
             raise ConfigError(f"model config keys do not match this version: unknown {unknown}, "

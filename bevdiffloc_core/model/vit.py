@@ -103,10 +103,16 @@ class ViTEncoder(nn.Module):
 
 
 class MeanPool(nn.Module):
-    """MFA map (B, C, h, w) -> F_P (B, C): the mean over locations (``pooling: mean``, no ViT)."""
+    """MFA map (B, C, h, w) -> F_P (B, C): the mean over locations (``pooling: mean``, no ViT); with
+    ``dims`` > 0, that mean projected by a learned linear layer onto ``dims`` (``feature_proj``)."""
+
+    def __init__(self, channels: int = 0, dims: int = 0) -> None:
+        super().__init__()
+        self.proj = nn.Linear(channels, dims) if dims else None
 
     def forward(self, fmap: torch.Tensor) -> torch.Tensor:
-        return fmap.mean(dim=(2, 3))
+        f = fmap.mean(dim=(2, 3))
+        return self.proj(f) if self.proj is not None else f
 
 
 class PackedLinear(nn.Module):

@@ -165,10 +165,15 @@ def _encoder_from_checkpoint(model: BEVDiffLoc, path: Path) -> None:
     src, _ = load_checkpoint(path)
     try:
         model.mfa.load_state_dict(src.mfa.state_dict())
-        model.vit.load_state_dict(src.vit.state_dict())
+        # a projection (model.feature_proj) that the source has not starts fresh; nothing else may be
+        # missing
+        missing, unexpected = model.vit.load_state_dict(src.vit.state_dict(), strict=False)
+        if unexpected or any(not k.startswith("proj.") for k in missing):
+            raise RuntimeError(f"missing keys {missing}, unexpected keys {unexpected}")
     except RuntimeError as exc:
         raise ValueError(f"encoder.init_state {path}: its encoder does not fit this run's model settings "
-                         f"(model.*: rotations, CNN widths and blocks, pooling must match): {exc}") from exc
+                         f"(model.*: rotations, CNN widths and blocks, pooling, feature_proj must match): "
+                         f"{exc}") from exc
 
 
 def train_encoder(model: BEVDiffLoc, codec: PoseCodec, centres: np.ndarray, real: ViewSet, bank: ViewSet,
