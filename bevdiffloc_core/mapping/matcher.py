@@ -18,8 +18,8 @@ Settings measured on the synthetic benchmark (docs/results/synth_small_map/repor
 * **inlier ratio**: the share of the fine-stage scan points within ``inlier_distance`` (1 m) of a
   map point (the map's own points, not the target's) after registration. Right poses score near 1,
   wrong ones far lower. Exact and cheap: a point in a cell of side ``inlier_distance / sqrt(3)``
-  that holds a map point is within the distance of it (a sorted array of the occupied cells, built on
-  a thread after the start-up, says so); only the others ask scipy's KdTree.
+  that holds a map point is within the distance of it (a bitmap of the occupied cells, built on a
+  thread after the start-up, says so); only the others ask scipy's KdTree.
 
 Poses are ``T_map_sensor`` (4 x 4). All iteration counts are fixed, so a result does not depend on
 the host's speed. The start-up builds on ``build_threads`` (default: every CPU this process may
@@ -218,7 +218,7 @@ class MapMatcher:
             pass
 
     def wait_cells(self, timeout: float | None = None) -> bool:
-        """Wait until the occupied cells are sorted (the inlier test's answers do not depend on them);
+        """Wait until the occupied cells are built (the inlier test's answers do not depend on them);
         True when they are in use."""
         self._cells_thread.join(timeout)
         return self._inlier_cells is not None
