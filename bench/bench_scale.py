@@ -59,8 +59,6 @@ def scaled(db, factor: int, extent: float, rng):
     import torch
     import torch.nn.functional as F
 
-    from bevdiffloc_core.database import FeatureDatabase
-
     if factor == 1:
         return db
     spread = torch.as_tensor(place_spread(db.keys, db.ids) / math.sqrt(db.key_dim), dtype=torch.float32)
@@ -75,21 +73,7 @@ def scaled(db, factor: int, extent: float, rng):
         i = db.ids.copy()
         i[:, 0] += c * seqs
         ids.append(i)
-    return FeatureDatabase(torch.cat(keys), np.concatenate(poses), np.concatenate(ids),
-                           np.tile(db.kinds, factor), standardise=db.standardise, mean=db.mean, std=db.std,
-                           centre=db.centre, basis=db.basis, unit_keys=True)
-
-
-def with_entries(db, extra):
-    """``db`` and the entries of ``extra`` (the same key transform) in one database."""
-    import torch
-
-    from bevdiffloc_core.database import FeatureDatabase
-
-    return FeatureDatabase(torch.cat([db.keys, extra.keys]), np.concatenate([db.poses, extra.poses]),
-                           np.concatenate([db.ids, extra.ids]), np.concatenate([db.kinds, extra.kinds]),
-                           standardise=db.standardise, mean=db.mean, std=db.std, centre=db.centre,
-                           basis=db.basis, unit_keys=True)
+    return db.like(torch.cat(keys), np.concatenate(poses), np.concatenate(ids), np.tile(db.kinds, factor))
 
 
 def grown(db, factor: int, extent: float, rng, real_dir: Path | None):
@@ -105,7 +89,11 @@ def grown(db, factor: int, extent: float, rng, real_dir: Path | None):
         except ValueError as exc:
             print(f"  {factor}x: {exc}; jittered copies instead", file=sys.stderr, flush=True)
         else:
-            return with_entries(db, extra), f"{factor}x (real encodings: + {drives} drives of a larger town)"
+            import torch
+
+            both = db.like(torch.cat([db.keys, extra.keys]), np.concatenate([db.poses, extra.poses]),
+                           np.concatenate([db.ids, extra.ids]), np.concatenate([db.kinds, extra.kinds]))
+            return both, f"{factor}x (real encodings: + {drives} drives of a larger town)"
     return scaled(db, factor, extent, rng), f"{factor}x (jittered copies)"
 
 

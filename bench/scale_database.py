@@ -45,17 +45,6 @@ def drive_name(i: int) -> str:
     return f"train_{i:02d}"
 
 
-def _thinned(db, keys, poses, ids, kinds):
-    """The checkpoint database ``db``'s kind of database of these keys, thinned to one entry a cell."""
-    import torch
-
-    from bevdiffloc_core.database import FeatureDatabase
-
-    big = FeatureDatabase(torch.as_tensor(keys), poses, ids, kinds, standardise=db.standardise, mean=db.mean,
-                          std=db.std, centre=db.centre, basis=db.basis, unit_keys=True)
-    return big.thinned(THIN_CELL, THIN_YAW)
-
-
 def encode_drive(model, bag: Path, seq: int, cache_dir: Path, seed: int = 0) -> dict:
     """One drive's thinned keys (float16), poses, ids and kinds, encoded as the shipped database was."""
     import torch
@@ -79,7 +68,8 @@ def encode_drive(model, bag: Path, seq: int, cache_dir: Path, seed: int = 0) -> 
         kinds.append(np.ones(len(lab), np.uint8))
     with torch.no_grad():
         keys = db.transform(torch.cat(feats))
-    thin = _thinned(db, keys, np.concatenate(poses), ids[np.concatenate(src)], np.concatenate(kinds))
+    thin = db.like(keys, np.concatenate(poses), ids[np.concatenate(src)],
+                   np.concatenate(kinds)).thinned(THIN_CELL, THIN_YAW)
     return {"keys": thin.keys.numpy().astype(np.float16), "poses": thin.poses, "ids": thin.ids,
             "kinds": thin.kinds, "encoded": np.int64(len(keys)), "frames": np.int64(len(real))}
 
@@ -94,33 +84,27 @@ def scale_entries(db, out: Path, factor: int):
     stored drives (their poses moved along x to start 100 m beyond the checkpoint's) ->
     (FeatureDatabase of the extra entries, number of drives read). Raises ValueError naming the
     command to run when too few drives are stored."""
+    import torch
+
     want = (int(factor) - 1) * len(db)
     keys, poses, ids, kinds = [], [], [], []
-    have = 0
-    files = stored_drives(out)
+    have, files = 0, stored_drives(out)
     for n, f in enumerate(files, 1):
         with np.load(f) as z:
-            keys.append(z["keys"].astype(np.float32))
+            keys.append(torch.from_numpy(z["keys"].astype(np.float32)))
             poses.append(z["poses"])
             ids.append(z["ids"])
             kinds.append(z["kinds"])
-        have += len(keys[-1])
-        if have < want:
+        have = sum(map(len, poses))
+        if have < want:  # thinning across drives only removes entries
             continue
-        extra = _thinned(db, np.concatenate(keys), np.concatenate(poses), np.concatenate(ids),
-                         np.concatenate(kinds))
+        extra = db.like(torch.cat(keys), np.concatenate(poses), np.concatenate(ids),
+                        np.concatenate(kinds)).thinned(THIN_CELL, THIN_YAW)
         have = len(extra)
         if have >= want:
-            keep = np.arange(want)
-            import torch
-
-            p = extra.poses[keep].copy()
+            p = extra.poses[:want].copy()
             p[:, 0] += db.poses[:, 0].max() + 100.0 - p[:, 0].min()
-            from bevdiffloc_core.database import FeatureDatabase
-
-            return FeatureDatabase(extra.keys[torch.as_tensor(keep)], p, extra.ids[keep], extra.kinds[keep],
-                                   standardise=db.standardise, mean=db.mean, std=db.std, centre=db.centre,
-                                   basis=db.basis, unit_keys=True), n
+            return db.like(extra.keys[:want], p, extra.ids[:want], extra.kinds[:want]), n
     raise ValueError(f"{out}: {len(files)} drives give {have:,} entries, a {factor}x database needs {want:,} "
                      f"beyond the checkpoint's; run bench/scale_database.py --out {out} --drives N with more "
                      "drives")
@@ -174,7 +158,10 @@ def main(argv=None) -> int:
               "entries; "
               f"simulated in {t1 - t0:.0f} s, encoded in {time.perf_counter() - t1:.0f} s; "
               f"{done}/{len(todo)}, about {spent / done * (len(todo) - done) / 60:.0f} min to go", flush=True)
-    total = sum(len(np.load(f)["poses"]) for f in stored_drives(args.out))
+    total = 0
+    for f in stored_drives(args.out):
+        with np.load(f) as z:
+            total += len(z["poses"])
     print(f"{len(stored_drives(args.out))} drives stored, {total:,} entries before thinning across drives; "
           f"the checkpoint holds {len(model.database):,}", flush=True)
     return 0

@@ -366,7 +366,7 @@ class FeatureDatabase:
         n = len(f)
         ids = np.full((n, 2), -1, np.int64) if ids is None else np.asarray(ids, np.int64).reshape(n, 2)
         kinds = np.zeros(n, np.uint8) if kinds is None else np.asarray(kinds, np.uint8).reshape(n)
-        return self._like(torch.cat([self.keys, self.transform(f)]), np.concatenate([self.poses, poses]),
+        return self.like(torch.cat([self.keys, self.transform(f)]), np.concatenate([self.poses, poses]),
                           np.concatenate([self.ids, ids]), np.concatenate([self.kinds, kinds]))
 
     def thinned(self, cell: float, yaw_deg: float = THIN_YAW_DEG) -> FeatureDatabase:
@@ -384,7 +384,7 @@ class FeatureDatabase:
                           np.floor((wrap_angle(self.poses[:, 2]) + math.pi) / math.radians(yaw_deg))], 1)
         _, first = np.unique(cells.astype(np.int64), axis=0, return_index=True)
         keep = np.sort(first)
-        return self._like(self.keys[torch.as_tensor(keep)], self.poses[keep], self.ids[keep],
+        return self.like(self.keys[torch.as_tensor(keep)], self.poses[keep], self.ids[keep],
                           self.kinds[keep])
 
     def projected(self, dims: int) -> FeatureDatabase:
@@ -403,7 +403,9 @@ class FeatureDatabase:
         """Bytes of the stored form (:meth:`state`): int8 keys, float32 poses, int32 ids, kinds."""
         return len(self) * (self.key_dim + 3 * 4 + 2 * 4 + 1)
 
-    def _like(self, keys, poses, ids, kinds) -> FeatureDatabase:
+    def like(self, keys, poses, ids, kinds) -> FeatureDatabase:
+        """A database of the unit ``keys`` (N, key_dim), already made this database's way
+        (:meth:`transform`), with their poses, ids and kinds, compared as this one is."""
         return FeatureDatabase(keys, poses, ids, kinds, standardise=self.standardise, mean=self.mean,
                                std=self.std, centre=self.centre, basis=self.basis, unit_keys=True)
 

@@ -263,9 +263,9 @@ def test_occupied_cells_settle_the_inlier_test_exactly():
     assert (d[near] <= 1.0).all()  # a point in an occupied cell is within the inlier distance
     same = {tuple(k) for k in np.floor(pts / cells.cell).astype(int)}
     assert near.tolist() == [tuple(k) in same for k in np.floor(q / cells.cell).astype(int)]
-    # a bounding box beyond the bitmap's cap keeps sorted keys: the same answers, the same count
+    # the sorted keys (a sparse map of a large box) give the same answers and the same count
     assert cells.bits is not None and len(cells) == len(same)
-    keyed = OccupiedCells(pts, cells.cell, max_bitmap_cells=1000)
+    keyed = OccupiedCells(pts, cells.cell, bitmap=False)
     assert keyed.bits is None and len(keyed) == len(same)
     np.testing.assert_array_equal(keyed.contains(q), near)
     with pytest.raises(MapError, match="cell > 0"):

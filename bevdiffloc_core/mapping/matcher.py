@@ -45,9 +45,9 @@ __all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration", "OccupiedCells
 #: a map above ``MatcherConfig.target_points`` registers to its points averaged into voxels this many
 #: times its own
 TARGET_SCALE = 2
-#: the most cells of a map's bounding box whose occupancy :class:`OccupiedCells` holds as bits (256
-#: MiB); a larger box keeps the occupied cells' sorted keys
-MAX_BITMAP_CELLS = 1 << 31
+#: :class:`OccupiedCells` holds a map's occupancy as bits when they take at most this many bytes, or no
+#: more than the occupied cells' sorted keys would
+BITMAP_BYTES = 64 << 20
 
 
 @dataclass(frozen=True)
@@ -104,14 +104,15 @@ class Registration:
 
 class OccupiedCells:
     """The cells of side ``cell`` (metres, a grid anchored at the origin) that hold at least one of
-    ``points`` (N, 3): one bit a cell of the points' bounding box, or, for a box of more than
-    ``max_bitmap_cells`` cells, a sorted array of the occupied cells' keys. :meth:`contains` says of
+    ``points`` (N, 3): one bit a cell of the points' bounding box, or a sorted array of the occupied
+    cells' keys (``bitmap`` None: the bits where they take at most :data:`BITMAP_BYTES` or no more
+    than the keys, so a sparse map of a large box keeps the keys). :meth:`contains` says of
     each query point whether its cell holds one, so whether a point lies within ``cell * sqrt(3)`` of
     one is settled without a search for most points of a registered scan. The shipped map: 21.4 M
     cells, a 2.6 MiB bitmap (its 896 k sorted keys: 6.8 MiB), and a scan's 2,600 points answered in
     0.35-0.42 ms against 0.71-0.81 ms by binary search (AMD EPYC), the same answers."""
 
-    def __init__(self, points: np.ndarray, cell: float, max_bitmap_cells: int = MAX_BITMAP_CELLS) -> None:
+    def __init__(self, points: np.ndarray, cell: float, bitmap: bool | None = None) -> None:
         if not (math.isfinite(cell) and cell > 0) or len(points) == 0:
             raise MapError(f"occupied cells need points and a cell > 0 (got {len(points)} points, "
                            f"cell {cell})")
@@ -128,7 +129,9 @@ class OccupiedCells:
         cells = int(np.prod(self.dims))
         self.bits: np.ndarray | None = None
         self.keys: np.ndarray | None = keys
-        if cells <= max_bitmap_cells:
+        if bitmap is None:
+            bitmap = cells // 8 <= max(BITMAP_BYTES, keys.nbytes)
+        if bitmap:
             self.bits = np.zeros(cells // 8 + 1, np.uint8)
             np.bitwise_or.at(self.bits, keys >> 3, (1 << (keys & 7)).astype(np.uint8))
             self.keys = None
