@@ -31,6 +31,7 @@ import time
 import numpy as np
 
 from bevdiffloc_core import scan_input
+from bevdiffloc_core.deferred import DeferredCheck
 from bevdiffloc_core.mapping.loader import load_verifier, map_file, start_map_process
 from bevdiffloc_core.mapping.remote import RemoteVerifier
 from bevdiffloc_core.mapping.stage import MapStage
@@ -211,6 +212,7 @@ class Localizer:
         self.output = PoseOutput(self.params)
         self.map = MapStage(verifier, model, self.params) if verifier is not None else None
         self.warmup_seconds = 0.0  # load_localizer(warmup=True): the warm-up run beside the map's build
+        self.checks = DeferredCheck()  # the model check answered later (model_check_delay)
         self._apply(self.params)
 
     @property
@@ -260,6 +262,7 @@ class Localizer:
 
     def reset(self) -> None:
         """Forget every cached scan and the track (a new recording starts)."""
+        self.checks.drop()
         self.tuples.reset()
         if self.map is not None:
             self.map.reset()
@@ -370,14 +373,24 @@ class Localizer:
 
         With a map and ``tracking``: the track's prediction is registered first (fine stage); the model
         runs only when there is no verified track, when the model check is due (``model_check_period``)
-        or when a global step was requested."""
+        or when a global step was requested. With ``model_check_delay`` the check runs beside the
+        tracking and a later scan takes its answer (``deferred``)."""
         if not isinstance(work, Pending):
             return work
         if work.model_estimate is not None:  # global mode: prepare() ran the model
             return self.complete(work, work.model_estimate)
+        answer = self._take_check(work.stamp_ns)
         tracked = self.map.track(work) if self.map is not None else None
+        switched = None
+        if answer is not None and (alt := self.map.retrack(work, *answer, tracked)) is not None:
+            tracked, switched = alt, answer[0]
         if tracked is not None and not self.map.needs_model(tracked, work.stamp_ns):
-            return self.complete(work, None, tracked)
+            return self.complete(work, None, tracked, switched)
+        if (tracked is not None and work.codes is not None and self.params.model_check_delay > 0
+                and self.map.defers_check(tracked)):
+            self._start_check(work, tracked)
+            return self.complete(work, None, tracked, switched)
+        self.checks.drop()  # the model runs on this scan: an earlier check's answer no longer matters
         if work.codes is None:  # tracking only (no tuple yet) and the track failed
             out = work.result
             out.kind, out.reason, out.detail = BUFFERING, NO_TUPLE_YET, "track lost and no full tuple yet"
@@ -388,10 +401,26 @@ class Localizer:
         work.timings["localize"] = time.perf_counter() - t0
         return self.complete(work, est, tracked)
 
-    def complete(self, work: Pending, est, tracked=None) -> Result:
+    def _start_check(self, work: Pending, tracked) -> None:
+        """The model check of a tracked scan, answered ``model_check_delay`` later (``deferred``)."""
+        self.map.tracker.checked(work.stamp_ns)
+        due = work.stamp_ns + int(round(self.params.model_check_delay * 1e9))
+        self.checks.start(work.stamp_ns, due, tracked,
+                          lambda: self.map.global_of(work, self._localize(work), tracked))
+
+    def _take_check(self, stamp_ns: int):
+        """Before a scan is tracked: ``(verdict, the checked scan's track verdict)`` of a check now due
+        that switches (:meth:`MapStage.retrack` then tries it on this scan), else None."""
+        answer = self.checks.due(stamp_ns) if self.map is not None else None
+        if answer is None or not self.map.switches(*answer):
+            return None
+        return answer
+
+    def complete(self, work: Pending, est, tracked=None, switched=None) -> Result:
         """A Pending scan with the model's ``PoseEstimate`` (or the ValueError it raised, or None when the
         model did not run) -> POSE or REJECTED (``estimator_error``, ``non_finite_pose``). With a map, the
-        pose is the map stage's decision; ``tracked``: the tracking step's verdict."""
+        pose is the map stage's decision; ``tracked``: the tracking step's verdict; ``switched``: the
+        verdict of a later-answered check that moved the track before it."""
         out = work.result
         if self.map is None:
             out = self.output.model(out, est)
@@ -399,7 +428,7 @@ class Localizer:
                 out.mode, out.model_pose = "model", out.pose.copy()
             return out
         t0 = time.perf_counter()
-        d = self.map.decide(work, est, tracked)
+        d = self.map.decide(work, est, tracked, switched)
         if d.hypotheses is not None:
             out.hypotheses = np.array([self.output.to_base(h) for h in d.hypotheses]).reshape(-1, 3)
         if d.chosen is None:  # the model's pose and covariance, marked unverified
@@ -418,6 +447,7 @@ class Localizer:
 
     def close(self) -> None:
         """Stop what runs beside this Localizer (the map's registration process); idempotent."""
+        self.checks.close()
         close = getattr(self.verifier, "close", None)
         if close is not None:
             close()

@@ -185,6 +185,9 @@ PARAMS: tuple[Param, ...] = (
           "its own", **_OFF),
     Param("model_check_period", float, 1.0, "s between the model's global checks while tracking (0 = "
           "every scan)", low=0, rule="(seconds; 0 = every scan)", **_OFF),
+    Param("model_check_delay", float, 0.3, "s after a model check's scan at which its answer is applied; "
+          "the check runs beside the tracking meanwhile (0 = on its own scan, which waits for it)", low=0,
+          rule="(seconds; 0 = on the checked scan)", **_OFF),
     Param("verify_ratio", float, 0.0, "least share of scan points within 1 m of the map for a verified "
           "pose; 0 = the map's calibrated one (0.9 without)", low=0, high=1,
           rule="(0 = the map's calibrated threshold)", **_OFF),
@@ -285,6 +288,9 @@ class LocalizerParams:
         need(fb == 0 or self.tuple_tolerance <= fb < self.tuple_spacing, "tuple_fallback_tolerance",
              f"must be 0 (off) or in [tuple_tolerance ({self.tuple_tolerance}), tuple_spacing "
              f"({self.tuple_spacing}))")
+        need(self.model_check_delay == 0 or self.model_check_delay < self.model_check_period,
+             "model_check_delay", f"must be 0 (on the checked scan) or < model_check_period "
+             f"({self.model_check_period}): one check is answered before the next starts")
 
 
 def checkpoint_path(checkpoint: str | Path | None) -> Path:

@@ -249,6 +249,73 @@ def test_a_wrong_track_one_lane_off_is_caught(shipped, frames):
     assert not any(r.ok and r.verified and _err(r)[0] > 2.0 for r in rows)
 
 
+class _GhostTrack:
+    """The shipped verifier, with a ghost of the map moved by ``shift`` (a map-frame translation) that
+    its tracking step also verifies, with a poor inlier ratio: a track on a wrong place, refined and
+    self-consistent, that the map does not refuse. The global step sees the real map only."""
+
+    def __init__(self, inner, shift) -> None:
+        self.inner, self.ghosted = inner, 0
+        self.shift = np.eye(4)
+        self.shift[:3, 3] = shift
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def track(self, scan, T_pred, *args, **kwargs):
+        from dataclasses import replace
+
+        out = self.inner.track(scan, T_pred, *args, **kwargs)
+        if out is not None and out.verified:
+            return out
+        ghost = self.inner.track(scan, np.linalg.inv(self.shift) @ T_pred, *args, **kwargs)
+        if ghost is None or not ghost.verified:
+            return out
+        self.ghosted += 1
+        return replace(ghost, T=self.shift @ ghost.T, inlier_ratio=0.5)
+
+
+def _ghost_run(shipped, frames, delay: float, thread: bool) -> list:
+    """The sample bag's scans 20-49 with the track moved one lane off onto a ghost of the map."""
+    from bevdiffloc_core.localizer import Localizer
+    from bevdiffloc_core.params import LocalizerParams
+
+    est, ver = shipped
+    loc = Localizer(est, LocalizerParams(threads=1, tracking=True, model_check_period=1.0,
+                                         model_check_delay=delay), ver)
+    loc.checks.thread = thread
+    for f in frames[:20]:
+        r = loc.feed(f)
+    assert r.verified and r.mode == "tracking"
+    T = loc.map.tracker.T
+    lane = 3.5 * (T[:3, :3] @ [0.0, 1.0, 0.0])  # one lane to the left
+    loc.map.verifier = ghosted = _GhostTrack(ver, lane)
+    T[:3, 3] += lane
+    rows = [loc.feed(f) for f in frames[20:50]]
+    loc.close()
+    assert ghosted.ghosted > 0 and rows[0].verified and _err(rows[0])[0] > 3.0  # the wrong track holds
+    return rows
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.3])
+def test_the_model_check_moves_a_wrong_verified_track(shipped, frames, delay):
+    """A track one lane off, held there by a ghost of the map that its tracking step verifies, is moved
+    back by the model check: on the checked scan (model_check_delay 0), or by the first scan 0.3 s after
+    it (3 scans at 10 Hz), which reports the global step while the scans before it keep tracking; then
+    the track stays right. The later-answered check gives the same poses on its thread or without it."""
+    rows = _ghost_run(shipped, frames, delay, thread=True)
+    caught = next(k for k, r in enumerate(rows) if r.ok and r.verified and _err(r)[0] < 0.3)
+    assert rows[caught].mode == "global"
+    # the check is due within the period (1 s = 10 scans) and answered 0.3 s later
+    assert caught <= 10 + round(delay * 10), f"the wrong track survived {caught} scans"
+    assert all(r.ok and r.verified and _err(r)[0] < 0.3 for r in rows[caught:])
+    if delay > 0:
+        assert all(r.mode == "tracking" for r in rows[:caught])  # the checked scan was not held up
+        inline = _ghost_run(shipped, frames, delay, thread=False)
+        np.testing.assert_array_equal(np.array([r.pose for r in rows]), np.array([r.pose for r in inline]))
+        assert [r.mode for r in rows] == [r.mode for r in inline]
+
+
 def test_poses_do_not_read_the_ground_truth(shipped, frames, tmp_path):
     """The same scans in a bag without the ground-truth topic give the same poses."""
     from bevdiffloc_core.bags import BagReader, BagWriter, Frame

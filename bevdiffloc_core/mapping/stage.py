@@ -12,6 +12,10 @@ scan's pose is:
 * a verified track stays unless the global step verifies a pose elsewhere with a clearly higher
   inlier ratio (``switch_margin``); else a verified global pose; else none (the model's pose is then
   published unverified and the track is lost).
+* with ``model_check_delay`` the model check of a verified track is answered a few scans later
+  (``deferred.DeferredCheck``, run by the Localizer): :meth:`MapStage.global_of` on the checked scan;
+  when it :meth:`MapStage.switches`, the scan that takes the answer also registers the track moved by
+  it (:meth:`MapStage.retrack`), which wins by the same margin.
 
 Poses here are the sensor's in the map frame; ``pose_output`` turns them into the published pose.
 """
@@ -105,30 +109,78 @@ class MapStage:
         """Whether the model must run on this scan: no verified track, or the model check is due."""
         return tracked is None or not tracked.verified or self.tracker.check_due(stamp_ns)
 
-    def decide(self, work: Pending, est, tracked: Verdict | None) -> Decision:
-        """The global step on the model's hypotheses (when the model ran: ``est`` a PoseEstimate), then
-        the choice between it and the track (module docstring)."""
+    def defers_check(self, tracked: Verdict | None) -> bool:
+        """Whether a scan that needs the model needs it only for the model check (a verified track, no
+        global step requested), so that the check may be answered later (``model_check_delay``)."""
+        return tracked is not None and tracked.verified and not self._force_global
+
+    def global_of(self, work: Pending, est, track: Verdict | None = None) -> Verdict | None:
+        """The global step on the model's hypotheses (``est`` a PoseEstimate; None or a ValueError: no
+        step). ``track``: the verified track's verdict when this is the model check: only the hypotheses
+        away from it, at most ``check_hypotheses``. Changes no state, so it may run on another thread."""
+        if est is None or isinstance(est, ValueError):
+            return None
         cfg = self.verifier.config
-        glob, hyps_out = None, None
+        self.prepare(work)
+        neighbours = work.neighbours if work.neighbours is not None else self.neighbours(work)
+        hyps = hypotheses_of(est, neighbours, cfg)
+        limit = None
+        if track is not None:
+            hyps = [(h, src) for h, src in hyps
+                    if np.hypot(*(h[:2] - track.T[:2, 3])) > cfg.dedup_distance]
+            limit = cfg.check_hypotheses
+        return self.verifier.global_step(work.scan, hyps, limit=limit)
+
+    def switches(self, glob: Verdict | None, tracked: Verdict) -> bool:
+        """Whether the global step's pose replaces a verified track's: verified, elsewhere, and with a
+        clearly higher inlier ratio (``switch_margin``)."""
+        cfg = self.verifier.config
+        return (glob is not None and glob.verified
+                and glob.inlier_ratio > tracked.inlier_ratio + cfg.switch_margin
+                and np.hypot(*(glob.T[:2, 3] - tracked.T[:2, 3])) > cfg.dedup_distance)
+
+    def correct(self, glob: Verdict, tracked: Verdict) -> None:
+        """Move the track by what a global step found: the pose ``tracked`` gave its scan becomes
+        ``glob``'s, and the track since then moves with it (its motion is the sensor's own)."""
+        if self.tracker.active:
+            self.tracker.T = glob.T @ np.linalg.inv(tracked.T) @ self.tracker.T
+
+    def retrack(self, work: Pending, glob: Verdict, then: Verdict, now: Verdict | None) -> Verdict | None:
+        """A later-answered check that switches (``glob`` elsewhere than ``then``, its scan's track
+        verdict), on this scan: the track's prediction moved by what the check found, registered. It
+        replaces the track's own verdict ``now`` (and the track moves, :meth:`correct`) when it
+        verifies with a clearly higher inlier ratio; else None (the track found its way meanwhile)."""
+        if now is None:
+            return None
+        moved = glob.T @ np.linalg.inv(then.T) @ self.tracker.predict(work.stamp_ns)
+        alt = self.verifier.track(work.scan, moved)
+        if alt is None or not alt.verified or (
+                now.verified and alt.inlier_ratio <= now.inlier_ratio + self.verifier.config.switch_margin):
+            return None
+        self.correct(glob, then)
+        return alt
+
+    def decide(self, work: Pending, est, tracked: Verdict | None,
+               switched: Verdict | None = None) -> Decision:
+        """The global step on the model's hypotheses (when the model ran: ``est`` a PoseEstimate), then
+        the choice between it and the track (module docstring). ``switched``: a later-answered check's
+        verdict that moved the track before this scan's tracking step (:meth:`correct`); the scan's
+        pose is then reported as the global step's."""
+        forced = self._force_global
+        check = tracked is not None and tracked.verified and not forced
+        glob = self.global_of(work, est, tracked if check else None)
         if est is not None and not isinstance(est, ValueError):
-            self.prepare(work)
-            neighbours = work.neighbours if work.neighbours is not None else self.neighbours(work)
-            hyps = hypotheses_of(est, neighbours, cfg)
-            limit = None
-            if tracked is not None and tracked.verified and not self._force_global:  # the model check
-                hyps = [(h, src) for h, src in hyps
-                        if np.hypot(*(h[:2] - tracked.T[:2, 3])) > cfg.dedup_distance]
-                limit = cfg.check_hypotheses
-            glob = self.verifier.global_step(work.scan, hyps, limit=limit)
             self.tracker.checked(work.stamp_ns)
-            if glob is not None:
-                hyps_out = glob.hypotheses
-        forced, self._force_global = self._force_global, False
-        if tracked is not None and tracked.verified and not forced:
-            switch = (glob is not None and glob.verified
-                      and glob.inlier_ratio > tracked.inlier_ratio + cfg.switch_margin
-                      and np.hypot(*(glob.T[:2, 3] - tracked.T[:2, 3])) > cfg.dedup_distance)
-            chosen, mode = (glob, "global") if switch else (tracked, "tracking")
+        self._force_global = False
+        hyps_out = glob.hypotheses if glob is not None else None
+        if hyps_out is None and switched is not None:
+            hyps_out = switched.hypotheses
+        if check:
+            switch = self.switches(glob, tracked)
+            if switch:  # the track moves to the new place and keeps its motion (not the jump to it)
+                self.correct(glob, tracked)
+            chosen = glob if switch else tracked
+            mode = "global" if switch or switched is not None else "tracking"
         elif glob is not None and glob.verified:
             chosen, mode = glob, "global"
         else:
