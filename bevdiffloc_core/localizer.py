@@ -379,11 +379,13 @@ class Localizer:
             return work
         if work.model_estimate is not None:  # global mode: prepare() ran the model
             return self.complete(work, work.model_estimate)
-        answer = self._take_check(work.stamp_ns)
+        answer = self.checks.due(work.stamp_ns) if self.map is not None else None
         tracked = self.map.track(work) if self.map is not None else None
         switched = None
-        if answer is not None and (alt := self.map.retrack(work, *answer, tracked)) is not None:
-            tracked, switched = alt, answer[0]
+        if answer is not None:  # a check that switches is tried here (MapStage.retrack)
+            work.checked = answer[0]
+            if self.map.switches(*answer) and (alt := self.map.retrack(work, *answer, tracked)) is not None:
+                tracked, switched = alt, answer[0]
         if tracked is not None and not self.map.needs_model(tracked, work.stamp_ns):
             return self.complete(work, None, tracked, switched)
         if (tracked is not None and work.codes is not None and self.params.model_check_delay > 0
@@ -408,14 +410,6 @@ class Localizer:
         self.checks.start(work.stamp_ns, due, tracked,
                           lambda: self.map.global_of(work, self._localize(work), tracked))
 
-    def _take_check(self, stamp_ns: int):
-        """Before a scan is tracked: ``(verdict, the checked scan's track verdict)`` of a check now due
-        that switches (:meth:`MapStage.retrack` then tries it on this scan), else None."""
-        answer = self.checks.due(stamp_ns) if self.map is not None else None
-        if answer is None or not self.map.switches(*answer):
-            return None
-        return answer
-
     def complete(self, work: Pending, est, tracked=None, switched=None) -> Result:
         """A Pending scan with the model's ``PoseEstimate`` (or the ValueError it raised, or None when the
         model did not run) -> POSE or REJECTED (``estimator_error``, ``non_finite_pose``). With a map, the
@@ -429,8 +423,9 @@ class Localizer:
             return out
         t0 = time.perf_counter()
         d = self.map.decide(work, est, tracked, switched)
-        if d.hypotheses is not None:
-            out.hypotheses = np.array([self.output.to_base(h) for h in d.hypotheses]).reshape(-1, 3)
+        hyps = d.hypotheses if d.hypotheses is not None or work.checked is None else work.checked.hypotheses
+        if hyps is not None:  # this scan's global step's, or those of the check it took
+            out.hypotheses = np.array([self.output.to_base(h) for h in hyps]).reshape(-1, 3)
         if d.chosen is None:  # the model's pose and covariance, marked unverified
             out = self.output.model(out, est)  # est is never None here: the model runs when a track fails
             if out.ok:

@@ -90,7 +90,8 @@ class Pending:
     """A scan between the two halves of the scan path (kind READY): its ``result`` so far, the tuple's
     frame ``codes`` (``estimator.FrameCode``, oldest -> newest; None when only a track can place it),
     the newest scan's ``cloud`` (N, 3) and ``scan`` (prepared for registration) when a map needs them,
-    and, in global mode, the model's estimate and the database's hypotheses found by the first half."""
+    and, in global mode, the model's estimate and the database's hypotheses found by the first half;
+    ``checked``: the verdict of a later-answered model check that this scan took (``deferred``)."""
 
     result: Result
     codes: tuple | None = None
@@ -99,6 +100,7 @@ class Pending:
     scan: Any = None
     model_estimate: Any = None
     neighbours: Any = None
+    checked: Any = None
 
     kind = READY
 

@@ -173,8 +173,6 @@ class MapStage:
             self.tracker.checked(work.stamp_ns)
         self._force_global = False
         hyps_out = glob.hypotheses if glob is not None else None
-        if hyps_out is None and switched is not None:
-            hyps_out = switched.hypotheses
         if check:
             switch = self.switches(glob, tracked)
             if switch:  # the track moves to the new place and keeps its motion (not the jump to it)
