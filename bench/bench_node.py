@@ -29,7 +29,8 @@ Replay of recorded clouds at the sensor rate (``--clouds-npz``): the clouds of a
 copied), are sent in order, looped, as PointCloud2 with fields x, y, z float32 only (frame
 ``velodyne``) at exactly ``--rate`` Hz (default 10) for ``--duration`` s (default 60), stamped
 t0 + k / rate (stamps keep increasing through the loop wraps; the tuple at a wrap mixes the end and
-the start of the loop, a jump in place that the tracking re-localises). For each checkpoint x map
+the start of the loop, a jump in place that the tracking re-localises; ``--ping-pong`` plays them
+forward, then back, so there is none). For each checkpoint x map
 (x threads x pipelined x tracking) it reports, from the node's ``/diagnostics``: scans in, skipped
 (dropped from its queue), rejected, poses out, the arrival -> publish latency p50/p95; measured here:
 scans lost in transport, poses received, publish -> pose received, the send rate and jitter. The
@@ -90,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clouds-npz", default=None, metavar="PATH",
                    help="replay mode: the clouds of this npz (xyz, offsets), in order, looped, at --rate for "
                         "--duration s, with the per-stage cost per scan (see the module docstring)")
+    p.add_argument("--ping-pong", action="store_true",
+                   help="replay mode: the clouds forward, then back, looped (a continuous path, no jump in "
+                        "place at the wraps; as bench/soak.py plays them)")
     p.add_argument("--duration", type=float, default=60.0, help="replay mode: seconds of input per case")
     p.add_argument("--stages", default="paced", choices=["paced", "fast", "none"],
                    help="replay mode: the in-process stage measurement: paced at --rate, back to back "

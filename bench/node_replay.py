@@ -136,7 +136,10 @@ def _run_replay(label: str, ckpt: Path, precision: str, threads: int, pipelined:
 
 def main_replay(args) -> int:
     clouds, summary = npz_clouds(Path(args.clouds_npz))
-    print(f"bench_node replay: {summary}, fields x y z float32, frame velodyne, looped")
+    how = "looped"
+    if args.ping_pong:  # forward, then back, again and again: a continuous path, as bench/soak.py plays it
+        clouds, how = clouds + clouds[-2:0:-1], "forward then back, looped (no jump at the wraps)"
+    print(f"bench_node replay: {summary}, fields x y z float32, frame velodyne, {how}")
     for line in machine():
         print(line)
     templates = [xyz_cdr(c) for c in clouds]
