@@ -100,10 +100,8 @@ def load_localizer(params: LocalizerParams, model: PoseModel | None = None,
     MapError naming the file and the fix.
 
     ``warmup``: run the model's warm-up (:meth:`Localizer.warmup`) on a thread of its own while the
-    map's structures are built, so the first scan is not slow and the start-up is not longer by it;
-    its seconds are in ``Localizer.warmup_seconds``. The warm-up draws no random numbers the scans use
-    (its seed is the parameters', or a generator of its own), so the poses are those of a warm-up
-    run before the first scan.
+    map's structures are built (seconds in ``Localizer.warmup_seconds``). It draws no random numbers
+    the scans use, so the poses are those of a warm-up run before the first scan.
 
     With ``map_process`` the map's registration process starts first, so that it loads and builds
     the map while the model loads (``process``: one :func:`~bevdiffloc_core.mapping.loader.start_map_process`
@@ -246,9 +244,11 @@ class Localizer:
                              f"checkpoint (train --config config/train_small_cnn.yaml)")
 
     def set_params(self, params: LocalizerParams) -> None:
-        """Apply new (validated) parameters; a new tuple spacing/tolerance empties the buffer."""
+        """Apply new (validated) parameters; a new tuple spacing/tolerance empties the buffer. A model
+        check in flight is waited for and dropped first (the model is reconfigured)."""
         params.validate()
         self._check_model_pose(params)
+        self.checks.drop()
         self.params = params
         self.tuples.configure(params)
         self.output.configure(params)
@@ -403,8 +403,7 @@ class Localizer:
         work.timings["localize"] = time.perf_counter() - t0
         return self.complete(work, est, tracked)
 
-    def _start_check(self, work: Pending, tracked) -> None:
-        """The model check of a tracked scan, answered ``model_check_delay`` later (``deferred``)."""
+    def _start_check(self, work: Pending, tracked) -> None:  # answered model_check_delay later
         self.map.tracker.checked(work.stamp_ns)
         due = work.stamp_ns + int(round(self.params.model_check_delay * 1e9))
         self.checks.start(work.stamp_ns, due, tracked,

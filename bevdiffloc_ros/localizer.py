@@ -21,8 +21,9 @@ and wakes a worker; when inference is slower than the input, the oldest unproces
 and codes (``Localizer.prepare``) and a second worker places the ready scan (``Localizer.finish``), so
 scan k + 1 is coded while scan k is denoised or registered; while a scan waits for the second worker
 the first takes no new one (back-pressure). While tracking, the model check runs on a third thread
-(the core's ``localizer-check``) and a scan ``model_check_delay`` later takes its answer. A later tuple that wants a skipped scan uses its nearest
-neighbour within ``tuple_fallback_tolerance`` (``substituted``). Bad input gets a rate-limited warning
+(the core's ``localizer-check``) and a scan ``model_check_delay`` later takes its answer. A later
+tuple that wants a skipped scan uses its nearest neighbour within ``tuple_fallback_tolerance``
+(``substituted``). Bad input gets a rate-limited warning
 naming the problem; the scan is skipped and the node goes on.
 
 Outputs (messages: ``messages``): ``pose`` (reliable, depth 10), ``verified_pose``, ``hypotheses``,

@@ -181,6 +181,9 @@ def main(argv=None) -> int:
             plot_bag(part, args.plot / f"trajectory_{args.mode}_{Path(bag).name}.png",
                      f"{Path(bag).name}, {args.mode}")
     print(table_row("all", summary(rows)))
+    if args.mode == "tracking" and loc.params.model_check_delay > 0:
+        print("model alone SR: over the scans the model placed itself (a global step; the model checks "
+              "answered later, model_check_delay, are not counted)")
     if args.fit:
         s_xy, s_yaw = fit_scales(rows)
         print(f"fitted registration_covariance_scale (with the current "
