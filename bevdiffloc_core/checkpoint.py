@@ -28,10 +28,13 @@ from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.posecode import PoseCodec
 from bevdiffloc_core.model.presets import ConfigError, ModelConfig
 
-__all__ = ["CheckpointError", "DEFAULT_CHECKPOINT", "FORMAT_VERSION", "save_checkpoint", "load_checkpoint",
-           "plain"]
+__all__ = ["CheckpointError", "DEFAULT_CHECKPOINT", "FORMAT_VERSION", "INT8_FORMAT_VERSION", "WEIGHT_FORMATS",
+           "save_checkpoint", "load_checkpoint", "plain"]
 
 FORMAT_VERSION = 2
+#: the version of a checkpoint with int8 weights (a reader of version 2 only refuses it, rather than
+#: loading int8 numbers as weights)
+INT8_FORMAT_VERSION = 3
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "models" / "bevdiffloc_small_synth.pt"
 
 
@@ -73,18 +76,65 @@ def _check_map_info(map_info: dict, where: str) -> dict:
     return info
 
 
+#: how a checkpoint may store its floating weights (``save_checkpoint(weights=...)``)
+WEIGHT_FORMATS = ("float32", "float16", "int8")
+#: int8 storage applies to weight tensors of at least this many elements (the rest: float16)
+INT8_MIN_ELEMENTS = 4096
+
+
+def _int8_rows(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Symmetric int8 of each output row (dim 0) of ``w`` -> (int8 tensor, float32 scale per row)."""
+    rows = w.detach().float().reshape(w.shape[0], -1)
+    scale = rows.abs().amax(dim=1).clamp_min(1e-12) / 127.0
+    q = torch.round(rows / scale[:, None]).clamp_(-127, 127).to(torch.int8)
+    return q.reshape(w.shape), scale
+
+
+def _stored_weights(model: BEVDiffLoc, weights: str) -> tuple[dict, dict]:
+    """The state dict as stored (``weights`` of :data:`WEIGHT_FORMATS`) and the int8 tensors' scales."""
+    if weights not in WEIGHT_FORMATS:
+        raise CheckpointError(f"weights {weights!r}: choose one of {', '.join(WEIGHT_FORMATS)}")
+    out, scales = {}, {}
+    for k, v in model.state_dict().items():
+        v = v.detach().cpu()
+        if not v.is_floating_point():
+            out[k] = v
+        elif weights == "int8" and v.dim() >= 2 and v.numel() >= INT8_MIN_ELEMENTS:
+            out[k], scales[k] = _int8_rows(v)
+        else:
+            out[k] = v.to(torch.float32 if weights == "float32" else torch.float16)
+    return out, scales
+
+
+def _read_weights(state: dict, scales: dict, where: str) -> dict:
+    """The stored state dict with its int8 tensors back in float32 (each row times its scale)."""
+    state = dict(state)
+    for k, scale in scales.items():
+        q = state.get(k)
+        if q is None or q.dtype != torch.int8 or scale.shape != (q.shape[0],):
+            raise CheckpointError(f"{where}: the int8 weight {k!r} does not match its scales; the file is "
+                                  f"damaged: write it again (compact_checkpoint)")
+        state[k] = (q.float().reshape(q.shape[0], -1) * scale.float()[:, None]).reshape(q.shape)
+    return state
+
+
 def save_checkpoint(path, model: BEVDiffLoc, *, pose_stats, map_info: dict,
-                    train_info: dict | None = None, half_weights: bool = False) -> Path:
+                    train_info: dict | None = None, half_weights: bool = False,
+                    weights: str | None = None) -> Path:
     """Write ``model`` with its config, ``pose_stats`` (PoseCodec or dict), ``map_info`` and ``train_info``.
 
-    half_weights: store the floating weights as float16 (half the file; :func:`load_checkpoint` reads
-    them into the model's float32 parameters: the shipped encoder's features then differ from the
-    float32 weights' by a cosine of 1 - 3e-6 at worst).
+    weights: how the floating weights are stored, one of :data:`WEIGHT_FORMATS` (default float32, or
+    float16 with ``half_weights``); :func:`load_checkpoint` reads them into the model's float32
+    parameters. float16 halves the file (the shipped encoder's features then differ from the float32
+    weights' by a cosine of 1 - 3e-6 at worst); int8 quarters it: each weight tensor of at least
+    :data:`INT8_MIN_ELEMENTS` elements as int8 rows with one float32 scale a row (symmetric, round to
+    nearest), the smaller ones (biases, norms) as float16.
 
     Written to a temporary file and renamed, so an interrupted save never leaves a truncated file.
     Returns the path.
     """
     path = Path(path)
+    state, scales = _stored_weights(model, weights or ("float16" if half_weights else "float32"))
     stats = pose_stats.to_dict() if isinstance(pose_stats, PoseCodec) else pose_stats
     try:
         stats = PoseCodec.from_dict(plain(stats, "pose_stats")).to_dict()
@@ -92,14 +142,13 @@ def save_checkpoint(path, model: BEVDiffLoc, *, pose_stats, map_info: dict,
         raise CheckpointError(f"{path}: {e}") from e
     payload = {
         "format": "bevdiffloc",
-        "format_version": FORMAT_VERSION,
+        "format_version": INT8_FORMAT_VERSION if scales else FORMAT_VERSION,
         "config": model.config.to_dict(),
         "pose_stats": stats,
         "map_info": _check_map_info(map_info, str(path)),
         "train_info": plain(train_info or {}, "train_info"),
-        "state_dict": {k: (v.detach().cpu().to(torch.float16 if half_weights else torch.float32)
-                           if v.is_floating_point() else v.detach().cpu())
-                       for k, v in model.state_dict().items()},
+        "state_dict": state,
+        "int8_scales": scales,
         "database": model.database.state() if model.database is not None else None,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -136,7 +185,7 @@ def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[BEVDiffLo
                               f"convert the file by loading it with a bevdiffloc release that reads "
                               f"version 1 and saving it again (save_checkpoint writes version "
                               f"{FORMAT_VERSION})")
-    if version != FORMAT_VERSION:
+    if version not in (FORMAT_VERSION, INT8_FORMAT_VERSION):
         raise CheckpointError(f"checkpoint {path} has format_version {version!r}; this code reads "
                               f"version {FORMAT_VERSION}: re-export or retrain it with this version")
     for key in ("config", "pose_stats", "map_info", "state_dict"):
@@ -156,8 +205,12 @@ def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[BEVDiffLo
                     else FeatureDatabase.from_state(obj["database"], "its 'database' entry"))
     except ValueError as e:
         raise CheckpointError(f"checkpoint {path}: {e}") from e
+    scales = obj.get("int8_scales") or {}
+    if not isinstance(scales, dict):
+        raise CheckpointError(f"checkpoint {path}: its 'int8_scales' entry is not a mapping; the file is "
+                              f"damaged: write it again")
     try:
-        model.load_state_dict(obj["state_dict"], strict=True)
+        model.load_state_dict(_read_weights(obj["state_dict"], scales, f"checkpoint {path}"), strict=True)
     except RuntimeError as e:
         raise CheckpointError(f"checkpoint {path}: weights do not match its config "
                               f"(preset {config.name!r}): {e}") from e

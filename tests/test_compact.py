@@ -103,6 +103,46 @@ def test_float16_weights_load_into_the_float32_model(tmp_path):
             torch.testing.assert_close(q, p.half().float(), atol=0, rtol=0)
 
 
+def test_int8_weights_load_within_half_a_step_of_each_row_and_refuse_damage(tmp_path):
+    from bevdiffloc_core.checkpoint import (
+        INT8_FORMAT_VERSION,
+        INT8_MIN_ELEMENTS,
+        CheckpointError,
+        load_checkpoint,
+        save_checkpoint,
+    )
+    from bevdiffloc_core.model import PoseCodec
+
+    model, _ = _checkpoint(tmp_path, with_map=False)
+    path = save_checkpoint(tmp_path / "int8.pt", model, pose_stats=PoseCodec([0.0, 0.0], [5.0, 5.0]),
+                           map_info={}, weights="int8")
+    obj = torch.load(path, weights_only=True)
+    assert obj["format_version"] == INT8_FORMAT_VERSION and obj["int8_scales"]
+    back, _ = load_checkpoint(path)
+    quantised = 0
+    for (name, p), q in zip(model.state_dict().items(), back.state_dict().values(), strict=True):
+        assert q.dtype == p.dtype, name
+        if not p.is_floating_point():
+            assert torch.equal(p, q), name
+        elif name in obj["int8_scales"]:
+            quantised += 1
+            assert obj["state_dict"][name].dtype == torch.int8 and p.numel() >= INT8_MIN_ELEMENTS
+            rows = p.reshape(p.shape[0], -1)
+            step = rows.abs().amax(dim=1, keepdim=True) / 127.0
+            assert bool(((q.reshape(rows.shape) - rows).abs() <= step / 2 + 1e-7).all()), name
+        else:
+            torch.testing.assert_close(q, p.half().float(), atol=0, rtol=0)  # biases, norms: float16
+    assert quantised > 0
+    name = next(iter(obj["int8_scales"]))
+    obj["int8_scales"][name] = obj["int8_scales"][name][:-1]
+    torch.save(obj, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="does not match its scales"):
+        load_checkpoint(tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="weights 'int4'"):
+        save_checkpoint(tmp_path / "x.pt", model, pose_stats=PoseCodec([0.0, 0.0], [5.0, 5.0]), map_info={},
+                        weights="int4")
+
+
 def test_compact_checkpoint_thins_projects_and_keeps_the_map(tmp_path, capsys):
     from bevdiffloc_core.checkpoint import load_checkpoint
     from bevdiffloc_core.cli import compact_checkpoint
@@ -119,7 +159,7 @@ def test_compact_checkpoint_thins_projects_and_keeps_the_map(tmp_path, capsys):
     assert len(db) == 24 and db.key_dim == 4 and db.dim == model.config.feature_dim
     assert meta["train_info"]["steps"] == 3
     assert meta["train_info"]["compact"] == {"cell_m": 1.0, "yaw_deg": 10.0, "dims": 4, "entries_before": 96,
-                                             "entries": 24, "half_weights": True}
+                                             "entries": 24, "half_weights": True, "weights": "float16"}
     assert out.stat().st_size < full.stat().st_size
     # the model still guides its denoiser with the smaller database
     feats = torch.randn(3, model.config.feature_dim)

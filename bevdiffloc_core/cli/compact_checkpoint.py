@@ -8,7 +8,8 @@ writes a checkpoint with
 * the database **thinned** to one entry per pose cell of ``--cell`` metres x ``--yaw`` degrees (the
   first in the database's order: a recorded frame where one falls in the cell);
 * its keys **projected** onto their ``--dims`` principal axes (queries are projected the same way);
-* the weights stored as **float16** (read back into float32 parameters).
+* the weights stored as **float16** (``--weights``: or int8 rows with a scale each; both are read
+  back into float32 parameters).
 
 The model, its pose statistics, its map frame and its map are the same. Measured on the town's
 drives (``docs/results/bench/compact.md``), the defaults take the town model's database from 219,585
@@ -42,6 +43,7 @@ CELL, DIMS = 1.75, 128
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from bevdiffloc_core.checkpoint import WEIGHT_FORMATS
     from bevdiffloc_core.database import THIN_YAW_DEG
 
     p = argparse.ArgumentParser(prog="compact_checkpoint", description="Thin a checkpoint's feature "
@@ -56,12 +58,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dims", type=int, default=DIMS,
                    help=f"principal axes the keys are projected onto (default {DIMS}; "
                         "0 = keep the full width)")
-    p.add_argument("--full-weights", action="store_true", help="keep the weights as float32")
+    p.add_argument("--weights", choices=WEIGHT_FORMATS, default="float16",
+                   help="how the weights are stored (default float16; int8: each weight matrix as int8 rows "
+                        "with a float32 scale a row, a quarter of float32)")
+    p.add_argument("--full-weights", action="store_true", help="keep the weights as float32 (= --weights "
+                   "float32)")
     return p
 
 
-def compact(src: Path, dst: Path, cell: float, yaw_deg: float, dims: int, half_weights: bool = True) -> dict:
-    """Write the compact checkpoint ``dst`` of ``src`` -> a summary (entries and bytes before and after)."""
+def compact(src: Path, dst: Path, cell: float, yaw_deg: float, dims: int, half_weights: bool = True,
+            weights: str | None = None) -> dict:
+    """Write the compact checkpoint ``dst`` of ``src`` -> a summary (entries and bytes before and after).
+    ``weights``: one of ``checkpoint.WEIGHT_FORMATS`` (default float16, float32 without ``half_weights``)."""
+    weights = weights or ("float16" if half_weights else "float32")
     from bevdiffloc_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from bevdiffloc_core.mapping.pointmap import map_path_for
 
@@ -76,10 +85,11 @@ def compact(src: Path, dst: Path, cell: float, yaw_deg: float, dims: int, half_w
     model.set_database(small, meta["codec"])
     info = dict(meta["train_info"])
     info["compact"] = {"cell_m": float(cell), "yaw_deg": float(yaw_deg), "dims": int(small.key_dim),
-                       "entries_before": len(db), "entries": len(small), "half_weights": bool(half_weights)}
+                       "entries_before": len(db), "entries": len(small), "half_weights": weights != "float32",
+                       "weights": weights}
     size_before = Path(src).stat().st_size
     save_checkpoint(dst, model, pose_stats=meta["pose_stats"], map_info=meta["map_info"], train_info=info,
-                    half_weights=half_weights)
+                    weights=weights)
     src_map, dst_map = map_path_for(src), map_path_for(dst)
     copied = src_map.is_file() and not dst_map.exists()
     if copied:
@@ -97,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         print("compact_checkpoint: --cell and --dims must be >= 0 and --yaw > 0", file=sys.stderr)
         return 2
     try:
-        s = compact(args.checkpoint, args.out, args.cell, args.yaw, args.dims, not args.full_weights)
+        s = compact(args.checkpoint, args.out, args.cell, args.yaw, args.dims,
+                    weights="float32" if args.full_weights else args.weights)
     except (CheckpointError, ValueError) as e:
         print(f"compact_checkpoint: {e}", file=sys.stderr)
         return 2
