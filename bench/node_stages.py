@@ -9,8 +9,10 @@ A helper of ``bench/bench_node.py`` (imported with bench/ on the path, as when t
 from __future__ import annotations
 
 import os
+import threading
 import time
 
+import numpy as np
 from node_feed import NS, stamped
 
 
@@ -23,7 +25,9 @@ class _Timed:
     def __init__(self) -> None:
         self.acc: dict[str, float] = {}
         self.thread = "1"
-        self._depth = 0
+        self.main = threading.get_ident()
+        self.side: dict[str, list[float]] = {}  # calls on other threads (the model check's), by stage
+        self._local = threading.local()
 
     def wrap(self, obj, method: str, stage: str) -> None:
         if obj is None or not callable(getattr(obj, method, None)):
@@ -31,17 +35,21 @@ class _Timed:
         fn = getattr(obj, method)
 
         def timed(*a, **kw):
-            if self._depth:
+            depth = getattr(self._local, "depth", 0)
+            if depth:
                 return fn(*a, **kw)
-            self._depth += 1
+            self._local.depth = 1
             t0 = time.perf_counter()
             try:
                 return fn(*a, **kw)
             finally:
                 dt = time.perf_counter() - t0
-                self._depth -= 1
-                for key in (stage, f"{self.thread}:{stage}"):
-                    self.acc[key] = self.acc.get(key, 0.0) + dt
+                self._local.depth = 0
+                if threading.get_ident() != self.main:  # not this scan's: the check's own thread
+                    self.side.setdefault(stage, []).append(dt)
+                else:
+                    for key in (stage, f"{self.thread}:{stage}"):
+                        self.acc[key] = self.acc.get(key, 0.0) + dt
 
         setattr(obj, method, timed)
 
@@ -159,5 +167,9 @@ def stage_costs(feeder, params, templates, n, rate, base, paced: bool) -> tuple[
         stage_module.hypotheses_of = hypotheses_of
         for pub in pubs.values():
             feeder.node.destroy_publisher(pub)
-    return rows, f"in-process torch threads {torch.get_num_threads()}, estimator threads {est.threads}"
+    note = f"in-process torch threads {torch.get_num_threads()}, estimator threads {est.threads}"
+    if timer.side:
+        note += ("; on the model check's own thread (model_check_delay, not in the rows), per call p50: "
+                 + ", ".join(f"{k} {1e3 * np.median(v):.1f} ms x {len(v)}" for k, v in timer.side.items()))
+    return rows, note
 
