@@ -161,6 +161,10 @@ def test_compact_checkpoint_thins_projects_and_keeps_the_map(tmp_path, capsys):
     assert meta["train_info"]["compact"] == {"cell_m": 1.0, "yaw_deg": 10.0, "dims": 4, "entries_before": 96,
                                              "entries": 24, "half_weights": True, "weights": "float16"}
     assert out.stat().st_size < full.stat().st_size
+    int8 = tmp_path / "int8.pt"
+    assert compact_checkpoint.main([str(full), str(int8), "--cell", "1.0", "--dims", "4", "--weights",
+                                    "int8"]) == 0
+    assert load_checkpoint(int8)[1]["train_info"]["compact"]["weights"] == "int8"
     # the model still guides its denoiser with the smaller database
     feats = torch.randn(3, model.config.feature_dim)
     sims, idx = model.retrieve(feats)
