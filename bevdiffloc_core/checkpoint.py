@@ -119,22 +119,20 @@ def _read_weights(state: dict, scales: dict, where: str) -> dict:
 
 
 def save_checkpoint(path, model: BEVDiffLoc, *, pose_stats, map_info: dict,
-                    train_info: dict | None = None, half_weights: bool = False,
-                    weights: str | None = None) -> Path:
+                    train_info: dict | None = None, weights: str = "float32") -> Path:
     """Write ``model`` with its config, ``pose_stats`` (PoseCodec or dict), ``map_info`` and ``train_info``.
 
-    weights: how the floating weights are stored, one of :data:`WEIGHT_FORMATS` (default float32, or
-    float16 with ``half_weights``); :func:`load_checkpoint` reads them into the model's float32
-    parameters. float16 halves the file (the shipped encoder's features then differ from the float32
-    weights' by a cosine of 1 - 3e-6 at worst); int8 quarters it: each weight tensor of at least
-    :data:`INT8_MIN_ELEMENTS` elements as int8 rows with one float32 scale a row (symmetric, round to
-    nearest), the smaller ones (biases, norms) as float16.
+    weights: how the floating weights are stored, one of :data:`WEIGHT_FORMATS`; :func:`load_checkpoint`
+    reads them into the model's float32 parameters. float16 halves the file (the shipped encoder's
+    features then differ from the float32 weights' by a cosine of 1 - 3e-6 at worst); int8 quarters
+    it: each weight tensor of at least :data:`INT8_MIN_ELEMENTS` elements as int8 rows with one float32
+    scale a row (symmetric, round to nearest), the smaller ones (biases, norms) as float16.
 
     Written to a temporary file and renamed, so an interrupted save never leaves a truncated file.
     Returns the path.
     """
     path = Path(path)
-    state, scales = _stored_weights(model, weights or ("float16" if half_weights else "float32"))
+    state, scales = _stored_weights(model, weights)
     stats = pose_stats.to_dict() if isinstance(pose_stats, PoseCodec) else pose_stats
     try:
         stats = PoseCodec.from_dict(plain(stats, "pose_stats")).to_dict()
@@ -187,7 +185,8 @@ def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[BEVDiffLo
                               f"{FORMAT_VERSION})")
     if version not in (FORMAT_VERSION, INT8_FORMAT_VERSION):
         raise CheckpointError(f"checkpoint {path} has format_version {version!r}; this code reads "
-                              f"version {FORMAT_VERSION}: re-export or retrain it with this version")
+                              f"versions {FORMAT_VERSION} and {INT8_FORMAT_VERSION} (int8 weights): "
+                              f"re-export or retrain it with this version")
     for key in ("config", "pose_stats", "map_info", "state_dict"):
         if key not in obj:
             raise CheckpointError(f"checkpoint {path} lacks the '{key}' entry")

@@ -18,6 +18,7 @@ caller waits for the dropped check first, so the model is never used by two thre
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
@@ -35,12 +36,15 @@ class DeferredCheck:
     """At most one model check in flight, and when its answer is due (module docstring).
 
     ``thread``: run each check on a thread of its own (``localizer-check``, started with the first
-    check); False runs it in :meth:`start`'s caller. The answers are the same either way."""
+    check); False runs it in :meth:`start`'s caller. The answers are the same either way. The slot is
+    guarded by a lock, so a parameter change (:meth:`drop` from the node's parameter callback) may
+    come while the scan path takes or starts a check; the waiting is done outside it."""
 
     def __init__(self, thread: bool = True) -> None:
         self.thread = bool(thread)
         self._pool: ThreadPoolExecutor | None = None
         self._check: _Check | None = None
+        self._lock = threading.Lock()
 
     @property
     def pending(self) -> bool:
@@ -50,44 +54,46 @@ class DeferredCheck:
     def start(self, stamp_ns: int, due_ns: int, tracked, job: Callable[[], object]) -> None:
         """Run ``job`` (the check of the scan stamped ``stamp_ns``, whose track verdict was
         ``tracked``); its answer is due at the first scan stamped ``due_ns`` or later."""
-        if self._check is not None:
-            raise RuntimeError("a model check is already in flight; take its answer or drop it first")
-        if self.thread:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="localizer-check")
-            future = self._pool.submit(job)
-        else:
-            future = Future()
-            try:
-                future.set_result(job())
-            except BaseException as exc:  # raised where the answer is taken, as the thread's would be
-                future.set_exception(exc)
-        self._check = _Check(int(stamp_ns), int(due_ns), tracked, future)
+        with self._lock:
+            if self._check is not None:
+                raise RuntimeError("a model check is already in flight; take its answer or drop it first")
+            if self.thread:
+                if self._pool is None:
+                    self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="localizer-check")
+                future = self._pool.submit(job)
+            else:
+                future = Future()
+                try:
+                    future.set_result(job())
+                except BaseException as exc:  # raised where the answer is taken, as the thread's would be
+                    future.set_exception(exc)
+            self._check = _Check(int(stamp_ns), int(due_ns), tracked, future)
 
     def due(self, stamp_ns: int):
         """``(answer, tracked)`` of the check in flight when a scan stamped ``stamp_ns`` is due to take
         it (waiting for it if it is still running; its error is raised here), else None. A stamp before
         the checked scan's (the stream went back) drops it."""
-        check = self._check
-        if check is None:
+        with self._lock:
+            check = self._check
+            if check is None or check.stamp_ns <= stamp_ns < check.due_ns:
+                return None
+            self._check = None
+        if stamp_ns < check.stamp_ns:  # the stream went back: dropped
+            check.future.exception()
             return None
-        if stamp_ns < check.stamp_ns:
-            self.drop()
-            return None
-        if stamp_ns < check.due_ns:
-            return None
-        self._check = None
         return check.future.result(), check.tracked
 
     def drop(self) -> None:
         """Forget the check in flight, once it has finished (its answer and any error are discarded)."""
-        check, self._check = self._check, None
+        with self._lock:
+            check, self._check = self._check, None
         if check is not None:
             check.future.exception()  # waits; the model is free afterwards
 
     def close(self) -> None:
         """Drop the check in flight and stop the thread (idempotent)."""
         self.drop()
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+        with self._lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)

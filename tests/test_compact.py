@@ -93,7 +93,7 @@ def test_float16_weights_load_into_the_float32_model(tmp_path):
 
     model, full = _checkpoint(tmp_path, with_map=False)
     half = save_checkpoint(tmp_path / "half.pt", model, pose_stats=PoseCodec([0.0, 0.0], [5.0, 5.0]),
-                           map_info={}, half_weights=True)
+                           map_info={}, weights="float16")
     stored = torch.load(half, weights_only=True)["state_dict"]
     assert all(v.dtype == torch.float16 for v in stored.values() if v.is_floating_point())
     back, _ = load_checkpoint(half)
@@ -159,7 +159,7 @@ def test_compact_checkpoint_thins_projects_and_keeps_the_map(tmp_path, capsys):
     assert len(db) == 24 and db.key_dim == 4 and db.dim == model.config.feature_dim
     assert meta["train_info"]["steps"] == 3
     assert meta["train_info"]["compact"] == {"cell_m": 1.0, "yaw_deg": 10.0, "dims": 4, "entries_before": 96,
-                                             "entries": 24, "half_weights": True, "weights": "float16"}
+                                             "entries": 24, "weights": "float16"}
     assert out.stat().st_size < full.stat().st_size
     int8 = tmp_path / "int8.pt"
     assert compact_checkpoint.main([str(full), str(int8), "--cell", "1.0", "--dims", "4", "--weights",

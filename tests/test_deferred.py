@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 
+import numpy as np
 import pytest
 
 from bevdiffloc_core.deferred import DeferredCheck
@@ -74,3 +75,50 @@ def test_the_delay_must_be_shorter_than_the_period():
         LocalizerParams(model_check_period=0.0, model_check_delay=0.3).validate()
     with pytest.raises(ParamError, match="model_check_delay"):
         LocalizerParams(model_check_delay=-0.1).validate()
+
+
+class _OneAnswer:
+    """A verifier whose tracking step answers ``verdict`` wherever it starts (records the start)."""
+
+    def __init__(self, verdict) -> None:
+        from types import SimpleNamespace
+
+        from bevdiffloc_core.mapping.verifier import VerifierConfig
+
+        self.config, self.matcher = VerifierConfig(), SimpleNamespace(map=None)
+        self.verdict, self.starts = verdict, []
+
+    def track(self, scan, T_pred, *args, **kwargs):
+        self.starts.append(np.array(T_pred))
+        return self.verdict
+
+
+def _verdict(x: float, ratio: float):
+    from bevdiffloc_core.mapping.verifier import Verdict
+
+    T = np.eye(4)
+    T[0, 3] = x
+    return Verdict(T=T, inlier_ratio=ratio, verified=True, source="test", cov3=np.eye(3))
+
+
+@pytest.mark.parametrize("now_ratio, alt_ratio, taken", [(0.5, 0.98, True), (0.98, 0.5, False),
+                                                          (0.98, 0.99, False)])
+def test_a_later_answer_replaces_the_track_only_where_it_fits_clearly_better(now_ratio, alt_ratio, taken):
+    """MapStage.retrack: the track's prediction moved by what the check found (4 m here) is registered,
+    and replaces the track's own verdict only by more than switch_margin; the track then moves too."""
+    from fakes import FakeModel
+
+    from bevdiffloc_core.mapping.stage import MapStage
+    from bevdiffloc_core.result import Pending, Result
+
+    verifier = _OneAnswer(_verdict(14.0, alt_ratio))
+    stage = MapStage(verifier, FakeModel(), LocalizerParams())
+    stage.tracker.update(_verdict(10.0, 0.5).T, 1_000_000_000)  # the track at x = 10 (one pose: no motion)
+    work = Pending(Result(index=3, stamp_ns=1_100_000_000, kind="buffering"), scan=object())
+    then, glob, now = _verdict(0.0, 0.5), _verdict(4.0, 0.98), _verdict(10.0, now_ratio)
+    assert stage.switches(glob, then)
+    out = stage.retrack(work, glob, then, now)
+    np.testing.assert_allclose(verifier.starts[0][0, 3], 14.0)  # started where the check moved it
+    assert (out is verifier.verdict) == taken
+    assert stage.tracker.T[0, 3] == pytest.approx(14.0 if taken else 10.0)
+    assert stage.retrack(work, glob, then, None) is None  # no track to move

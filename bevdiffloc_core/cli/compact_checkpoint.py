@@ -66,11 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def compact(src: Path, dst: Path, cell: float, yaw_deg: float, dims: int, half_weights: bool = True,
-            weights: str | None = None) -> dict:
+def compact(src: Path, dst: Path, cell: float, yaw_deg: float, dims: int, weights: str = "float16") -> dict:
     """Write the compact checkpoint ``dst`` of ``src`` -> a summary (entries and bytes before and after).
-    ``weights``: one of ``checkpoint.WEIGHT_FORMATS`` (default float16, float32 without ``half_weights``)."""
-    weights = weights or ("float16" if half_weights else "float32")
+    ``weights``: how its weights are stored, one of ``checkpoint.WEIGHT_FORMATS``."""
     from bevdiffloc_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from bevdiffloc_core.mapping.pointmap import map_path_for
 
@@ -85,8 +83,7 @@ def compact(src: Path, dst: Path, cell: float, yaw_deg: float, dims: int, half_w
     model.set_database(small, meta["codec"])
     info = dict(meta["train_info"])
     info["compact"] = {"cell_m": float(cell), "yaw_deg": float(yaw_deg), "dims": int(small.key_dim),
-                       "entries_before": len(db), "entries": len(small), "half_weights": weights != "float32",
-                       "weights": weights}
+                       "entries_before": len(db), "entries": len(small), "weights": weights}
     size_before = Path(src).stat().st_size
     save_checkpoint(dst, model, pose_stats=meta["pose_stats"], map_info=meta["map_info"], train_info=info,
                     weights=weights)
