@@ -188,6 +188,10 @@ PARAMS: tuple[Param, ...] = (
     Param("model_check_delay", float, 0.3, "s after a model check's scan at which its answer is applied; "
           "the check runs beside the tracking meanwhile (0 = on its own scan, which waits for it)", low=0,
           rule="(seconds; 0 = on the checked scan)", **_OFF),
+    Param("registration_threads", int, 1, "small_gicp threads of a tracking step (scan preparation and "
+          "registration) and of the model check's registration; 1 = the same poses bit for bit run to run; "
+          "2 = a third faster on scans back to back (bag_to_poses), not at 20 Hz; poses within about 1 cm",
+          low=1, **_OFF),
     Param("verify_ratio", float, 0.0, "least share of scan points within 1 m of the map for a verified "
           "pose; 0 = the map's calibrated one (0.9 without)", low=0, high=1,
           rule="(0 = the map's calibrated threshold)", **_OFF),

@@ -162,6 +162,46 @@ def test_the_maps_structures_do_not_depend_on_the_build_threads(shipped, frames)
     assert a.inlier_ratio == b.inlier_ratio
 
 
+def test_a_scan_prepared_and_registered_on_two_threads_differs_by_rounding_only(shipped, frames):
+    """On two threads small_gicp's voxel grid gives the same voxels in another order, and a
+    registration differs from one on one thread by rounding only (the threads' shares are summed in
+    the order they finish)."""
+    _, ver = shipped
+    m = ver.matcher
+
+    def rows(cloud):
+        p = np.asarray(cloud.points())
+        return p[np.lexsort(p.T[::-1])]
+
+    for f in frames[20:60:10]:
+        one, two = m.prepare(f.points, 1), m.prepare(f.points, 2)
+        np.testing.assert_allclose(rows(one.fine), rows(two.fine), atol=1e-9)
+        T = np.asarray(f.pose).copy()
+        T[:2, 3] += [0.4, -0.3]
+        a, b = m.register(one, T, coarse=False, threads=1), m.register(two, T, coarse=False, threads=2)
+        assert np.abs(a.T[:3, 3] - b.T[:3, 3]).max() < 5e-3  # measured: 1.3 mm at most
+        assert abs(a.inlier_ratio - b.inlier_ratio) < 0.01 and a.inlier_ratio > 0.9
+
+
+def test_tracking_on_two_registration_threads_poses_the_sample_as_on_one(shipped, frames):
+    """Two small_gicp threads for a tracking step (``registration_threads``) give the scans the modes
+    of one, and their poses to about a centimetre (rounding moves where a registration stops, and the
+    track carries it: 1.5 cm at most, 2 mm p95 over the sample bag)."""
+    runs = []
+    for threads in (1, 2):
+        loc = _localizer(shipped, tracking=True, registration_threads=threads)
+        assert loc.map.threads == threads
+        runs.append([loc.feed(f) for f in frames[:80]])
+        loc.close()
+    one, two = runs
+    assert [(r.mode, r.verified) for r in one] == [(r.mode, r.verified) for r in two]
+    posed = [(a, b) for a, b in zip(one, two, strict=True) if a.ok]
+    assert len(posed) > 70 and sum(a.mode == "tracking" for a, _ in posed) > 60
+    moved = np.array([np.abs(a.pose[:2] - b.pose[:2]).max() for a, b in posed])
+    assert moved.max() < 0.03 and np.median(moved) < 1e-3
+    assert max(abs(a.pose[2] - b.pose[2]) for a, b in posed) < 2e-3
+
+
 def test_inside_the_map_verified_outside_not(shipped, frames):
     from scenes import wall_scene
 
@@ -252,7 +292,10 @@ def test_a_wrong_track_one_lane_off_is_caught(shipped, frames):
 class _GhostTrack:
     """The shipped verifier, with a ghost of the map moved by ``shift`` (a map-frame translation) that
     its tracking step also verifies, with a poor inlier ratio: a track on a wrong place, refined and
-    self-consistent, that the map does not refuse. The global step sees the real map only."""
+    self-consistent, that the map does not refuse. A tracking step that the real map pulls more than
+    a metre is answered by the ghost, so the track stays wrong until the model check moves it (a
+    fine registration from one lane off may or may not find the real place on its own). The global
+    step sees the real map only."""
 
     def __init__(self, inner, shift) -> None:
         self.inner, self.ghosted = inner, 0
@@ -266,7 +309,7 @@ class _GhostTrack:
         from dataclasses import replace
 
         out = self.inner.track(scan, T_pred, *args, **kwargs)
-        if out is not None and out.verified:
+        if out is not None and out.verified and np.linalg.norm(out.T[:3, 3] - T_pred[:3, 3]) < 1.0:
             return out
         ghost = self.inner.track(scan, np.linalg.inv(self.shift) @ T_pred, *args, **kwargs)
         if ghost is None or not ghost.verified:

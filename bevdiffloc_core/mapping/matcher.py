@@ -25,6 +25,14 @@ Poses are ``T_map_sensor`` (4 x 4). All iteration counts are fixed, so a result 
 the host's speed. The start-up builds on ``build_threads`` (default: every CPU this process may
 use); the structures do not depend on it (the nearest neighbours are exact). Thread-safe: the map
 structures are read-only after construction, and every call takes its own ``threads``.
+
+Threads: on one (the default), a scan's preparation and registration are the same bit for bit from
+run to run. On more, small_gicp's voxel grid returns its voxels in a varying order and its
+registration sums the threads' shares in the order they finish, so where it stops moves by
+rounding: about a millimetre for one registration, and a track carries it (over the sample bag: 2 mm
+p95, 1.5 cm at most, the same verdicts). Two threads take about a third off a tracking step when
+scans come back to back (a replay); at 20 Hz on two cores they gain nothing measurable (the idle
+thread's wake-ups cost what it saves: bench/map_process.md).
 """
 
 from __future__ import annotations
@@ -40,7 +48,7 @@ from scipy.spatial import cKDTree
 
 from bevdiffloc_core.mapping.pointmap import MapError, PointMap
 
-__all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration", "OccupiedCells", "TARGET_SCALE"]
+__all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration", "OccupiedCells", "TARGET_SCALE", "cpus"]
 
 #: a map above ``MatcherConfig.target_points`` registers to its points averaged into voxels this many
 #: times its own
@@ -191,7 +199,7 @@ class MapMatcher:
         inlier = threading.Thread(target=build_inlier_tree, name="map-inlier-tree")
         inlier.start()
         try:
-            bt = build_threads if build_threads > 0 else _cpus()
+            bt = build_threads if build_threads > 0 else cpus()
             c = self.config
             self.target_voxel = point_map.voxel
             if 0 < c.target_points < len(pts):  # one thread: the target's order does not depend on the host
@@ -232,29 +240,31 @@ class MapMatcher:
         the map's own voxel when they are its points)."""
         return int(self.cloud.size())
 
-    def prepare(self, points: np.ndarray) -> Scan:
+    def prepare(self, points: np.ndarray, threads: int = 1) -> Scan:
         """Scan points (N, 3) in the sensor frame -> a :class:`Scan` for :meth:`register`: points beyond
         ``max_range`` dropped, each stage's voxel cloud with covariances, thinned evenly to at most
         ``coarse_points`` / ``fine_points`` points (a 32-beam scan has about 1,600 / 2,600; a denser
-        or noisier cloud is thinned, so its registration costs no more than a bounded one)."""
+        or noisier cloud is thinned, so its registration costs no more than a bounded one). ``threads``
+        > 1: small_gicp's threaded voxel grid, whose voxels come in an order that changes from run to
+        run (the same voxels)."""
         c = self.config
         pts = np.asarray(points)[:, :3]
         r2 = np.einsum("ij,ij->i", pts, pts)  # in the cloud's own precision, before the copy
         pts = np.asarray(pts[r2 <= c.max_range ** 2], dtype=np.float64)  # 120 k points: 6.6 -> 1.5 ms
-        fine = self._voxel_cloud(pts, c.fine_source, c.fine_points)
+        fine = self._voxel_cloud(pts, c.fine_source, c.fine_points, threads)
         return Scan(fine=fine, fine_points=np.asarray(fine.points())[:, :3].copy(),
-                    make_coarse=lambda: self._voxel_cloud(pts, c.coarse_source, c.coarse_points))
+                    make_coarse=lambda: self._voxel_cloud(pts, c.coarse_source, c.coarse_points, threads))
 
-    def _voxel_cloud(self, pts: np.ndarray, voxel: float, cap: int):
+    def _voxel_cloud(self, pts: np.ndarray, voxel: float, cap: int, threads: int = 1):
         """small_gicp cloud of ``pts`` at ``voxel`` with covariances, at most ``cap`` points."""
-        n = self.config.neighbours
-        cloud = self._sg.preprocess_points(pts, voxel, num_neighbors=n, num_threads=1)[0]
+        sg, n = self._sg, self.config.neighbours
+        cloud = sg.preprocess_points(pts, voxel, num_neighbors=n, num_threads=threads)[0]
         if cloud.size() <= cap:  # the usual case: one voxelisation (a 120 k-point sweep: 15 ms)
             return cloud
-        cloud = self._sg.voxelgrid_sampling(pts, voxel, num_threads=1)
+        cloud = sg.voxelgrid_sampling(pts, voxel, num_threads=1)
         kept = np.asarray(cloud.points())[:: -(-cloud.size() // cap), :3]
-        cloud = self._sg.PointCloud(np.ascontiguousarray(kept))
-        self._sg.estimate_covariances(cloud, num_neighbors=n, num_threads=1)
+        cloud = sg.PointCloud(np.ascontiguousarray(kept))
+        sg.estimate_covariances(cloud, num_neighbors=n, num_threads=threads)
         return cloud
 
     def inlier_ratio(self, scan: Scan, T: np.ndarray, threads: int = 1, max_points: int = 0) -> float:
@@ -296,7 +306,7 @@ class MapMatcher:
                             iterations=iterations + int(r.iterations), seconds=time.perf_counter() - t0)
 
 
-def _cpus() -> int:
+def cpus() -> int:
     """CPUs this process may use (its affinity), at most 8."""
     try:
         n = len(os.sched_getaffinity(0))

@@ -35,6 +35,7 @@ from bevdiffloc_core.result import Pending
 __all__ = ["MapStage", "Decision"]
 
 
+
 @dataclass
 class Decision:
     """The map's answer for one scan: the ``chosen`` verdict (None: nothing verified), the ``mode``
@@ -66,6 +67,7 @@ class MapStage:
         if not self.tracking:
             self.tracker.reset()
         self.model.keep_neighbours(self.hypothesis_k)
+        self.threads = int(params.registration_threads)  # a tracking step's small_gicp threads
 
     @property
     def hypothesis_k(self) -> int:
@@ -85,10 +87,10 @@ class MapStage:
         """Lose the track (a new recording starts)."""
         self.tracker.reset()
 
-    def prepare(self, work: Pending) -> None:
-        """The scan prepared for registration (once per scan)."""
+    def prepare(self, work: Pending, threads: int = 1) -> None:
+        """The scan prepared for registration (once per scan; the same on any ``threads``)."""
         if work.scan is None:
-            work.scan = self.verifier.matcher.prepare(work.cloud)
+            work.scan = self.verifier.matcher.prepare(work.cloud, threads)
 
     def neighbours(self, work: Pending) -> np.ndarray | None:
         """The database's hypotheses of the newest scan (sensor poses (K, 3)), or None."""
@@ -100,8 +102,8 @@ class MapStage:
         if not (self.tracking and self.tracker.active) or self._force_global:
             return None
         t0 = time.perf_counter()
-        self.prepare(work)
-        tracked = self.verifier.track(work.scan, self.tracker.predict(work.stamp_ns))
+        self.prepare(work, self.threads)
+        tracked = self.verifier.track(work.scan, self.tracker.predict(work.stamp_ns), threads=self.threads)
         work.timings["track"] = time.perf_counter() - t0
         return tracked
 
@@ -121,7 +123,8 @@ class MapStage:
         if est is None or isinstance(est, ValueError):
             return None
         cfg = self.verifier.config
-        self.prepare(work)
+        threads = 1 if track is None else self.threads  # a global step: the model runs beside it
+        self.prepare(work, threads)
         neighbours = work.neighbours if work.neighbours is not None else self.neighbours(work)
         hyps = hypotheses_of(est, neighbours, cfg)
         limit = None
@@ -129,7 +132,7 @@ class MapStage:
             hyps = [(h, src) for h, src in hyps
                     if np.hypot(*(h[:2] - track.T[:2, 3])) > cfg.dedup_distance]
             limit = cfg.check_hypotheses
-        return self.verifier.global_step(work.scan, hyps, limit=limit)
+        return self.verifier.global_step(work.scan, hyps, threads=threads, limit=limit)
 
     def switches(self, glob: Verdict | None, tracked: Verdict) -> bool:
         """Whether the global step's pose replaces a verified track's: verified, elsewhere, and with a
@@ -153,7 +156,7 @@ class MapStage:
         if now is None:
             return None
         moved = glob.T @ np.linalg.inv(then.T) @ self.tracker.predict(work.stamp_ns)
-        alt = self.verifier.track(work.scan, moved)
+        alt = self.verifier.track(work.scan, moved, threads=self.threads)
         if alt is None or not alt.verified or (
                 now.verified and alt.inlier_ratio <= now.inlier_ratio + self.verifier.config.switch_margin):
             return None
