@@ -190,8 +190,8 @@ PARAMS: tuple[Param, ...] = (
           rule="(seconds; 0 = on the checked scan)", **_OFF),
     Param("registration_threads", int, 1, "small_gicp threads of a tracking step (scan preparation and "
           "registration) and of the model check's registration; 1 = the same poses bit for bit run to run; "
-          "2 = a third faster on scans back to back (bag_to_poses), not at 20 Hz; poses within about 1 cm",
-          low=1, **_OFF),
+          "2 = faster on scans back to back (bag_to_poses, a 1,638-scan drive: 68.5 -> 57.0 s), not at "
+          "20 Hz; the poses within about 1 cm", low=1, **_OFF),
     Param("verify_ratio", float, 0.0, "least share of scan points within 1 m of the map for a verified "
           "pose; 0 = the map's calibrated one (0.9 without)", low=0, high=1,
           rule="(0 = the map's calibrated threshold)", **_OFF),

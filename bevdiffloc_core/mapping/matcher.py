@@ -30,8 +30,8 @@ Threads: on one (the default), a scan's preparation and registration are the sam
 run to run. On more, small_gicp's voxel grid returns its voxels in a varying order and its
 registration sums the threads' shares in the order they finish, so where it stops moves by
 rounding: about a millimetre for one registration, and a track carries it (over the sample bag: 2 mm
-p95, 1.5 cm at most, the same verdicts). Two threads take about a third off a tracking step when
-scans come back to back (a replay); at 20 Hz on two cores they gain nothing measurable (the idle
+p95, 1.5 cm at most, the same verdicts). Two threads pay when scans come back to back (bag_to_poses
+on a 1,638-scan drive: 68.5 -> 57.0 s); at 20 Hz on two cores they gain nothing measurable (the idle
 thread's wake-ups cost what it saves: bench/map_process.md).
 """
 
