@@ -48,7 +48,7 @@ from scipy.spatial import cKDTree
 
 from bevdiffloc_core.mapping.pointmap import MapError, PointMap
 
-__all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration", "OccupiedCells", "TARGET_SCALE", "cpus"]
+__all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration", "OccupiedCells", "TARGET_SCALE"]
 
 #: a map above ``MatcherConfig.target_points`` registers to its points averaged into voxels this many
 #: times its own
@@ -199,7 +199,7 @@ class MapMatcher:
         inlier = threading.Thread(target=build_inlier_tree, name="map-inlier-tree")
         inlier.start()
         try:
-            bt = build_threads if build_threads > 0 else cpus()
+            bt = build_threads if build_threads > 0 else _cpus()
             c = self.config
             self.target_voxel = point_map.voxel
             if 0 < c.target_points < len(pts):  # one thread: the target's order does not depend on the host
@@ -306,7 +306,7 @@ class MapMatcher:
                             iterations=iterations + int(r.iterations), seconds=time.perf_counter() - t0)
 
 
-def cpus() -> int:
+def _cpus() -> int:
     """CPUs this process may use (its affinity), at most 8."""
     try:
         n = len(os.sched_getaffinity(0))

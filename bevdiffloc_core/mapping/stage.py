@@ -35,7 +35,6 @@ from bevdiffloc_core.result import Pending
 __all__ = ["MapStage", "Decision"]
 
 
-
 @dataclass
 class Decision:
     """The map's answer for one scan: the ``chosen`` verdict (None: nothing verified), the ``mode``
@@ -88,7 +87,7 @@ class MapStage:
         self.tracker.reset()
 
     def prepare(self, work: Pending, threads: int = 1) -> None:
-        """The scan prepared for registration (once per scan; the same on any ``threads``)."""
+        """The scan prepared for registration (once per scan, on the first caller's ``threads``)."""
         if work.scan is None:
             work.scan = self.verifier.matcher.prepare(work.cloud, threads)
 
