@@ -88,7 +88,7 @@ def scale_entries(db, out: Path, factor: int):
 
     want = (int(factor) - 1) * len(db)
     keys, poses, ids, kinds = [], [], [], []
-    have, files = 0, stored_drives(out)
+    have, files, counted = 0, stored_drives(out), "before thinning across drives"
     for n, f in enumerate(files, 1):
         with np.load(f) as z:
             keys.append(torch.from_numpy(z["keys"].astype(np.float32)))
@@ -100,12 +100,13 @@ def scale_entries(db, out: Path, factor: int):
             continue
         extra = db.like(torch.cat(keys), np.concatenate(poses), np.concatenate(ids),
                         np.concatenate(kinds)).thinned(THIN_CELL, THIN_YAW)
-        have = len(extra)
+        have, counted = len(extra), "after thinning across drives"
         if have >= want:
             p = extra.poses[:want].copy()
             p[:, 0] += db.poses[:, 0].max() + 100.0 - p[:, 0].min()
             return db.like(extra.keys[:want], p, extra.ids[:want], extra.kinds[:want]), n
-    raise ValueError(f"{out}: {len(files)} drives give {have:,} entries, a {factor}x database needs {want:,} "
+    raise ValueError(f"{out}: {len(files)} drives give {have:,} entries ({counted}), a {factor}x database "
+                     f"needs {want:,} "
                      f"beyond the checkpoint's; run bench/scale_database.py --out {out} --drives N with more "
                      "drives")
 
