@@ -89,6 +89,23 @@ def test_every_answer_is_the_in_process_verifiers_and_settings_follow(scene):
         remote.track(remote.matcher.prepare(scans[0][1]), scans[0][0])
 
 
+def test_the_process_prepares_and_registers_on_the_calls_threads(scene):
+    """A scan first sent with a two-thread call (its threads go to the process's preparation and
+    registration) is answered within rounding of the in-process verifier's one-thread answer."""
+    path, pm, scans = scene
+    local = MapVerifier(MapMatcher(pm))
+    remote = RemoteVerifier(path, pm, MatcherConfig(), VerifierConfig())
+    try:
+        for T, pts in scans[:3]:
+            start = T @ _T(0.6, -0.4, math.radians(4))
+            one = local.track(local.matcher.prepare(pts, 1), start, threads=1)
+            two = remote.track(remote.matcher.prepare(pts, 2), start, threads=2)
+            assert two.verified == one.verified and abs(two.inlier_ratio - one.inlier_ratio) < 0.01
+            assert np.abs(two.T[:3, 3] - one.T[:3, 3]).max() < 5e-3
+    finally:
+        remote.close()
+
+
 def test_a_killed_process_is_started_again_and_the_call_still_answered(scene):
     path, pm, scans = scene
     told: list[str] = []
