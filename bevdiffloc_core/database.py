@@ -15,9 +15,10 @@ Nothing else enters it: no test drive and no drive generated for checking.
 One lookup serves everyone: the denoiser's retrieval guidance (training and inference), the
 model-alone pose (:meth:`lookup`: the consensus of the nearest entries of the scan's 4 exact turns),
 and the map verifier's hypotheses (:meth:`neighbours`). Features are compared by cosine, optionally
-after standardising each dimension over the database (``standardise``). Keys are stored unit-norm as
-int8 (x 127) next to the weights, in the checkpoint (``database`` entry), so adding a drive means
-adding entries (:meth:`extend`), never a new model configuration.
+after standardising each dimension over the database (``standardise``). Keys are stored as int8 rows
+scaled to their largest component (:meth:`state`; read back unit-norm) next to the weights, in the
+checkpoint (``database`` entry), so adding a drive means adding entries (:meth:`extend`), never a new
+model configuration.
 """
 
 from __future__ import annotations
@@ -409,9 +410,23 @@ class FeatureDatabase:
         return FeatureDatabase(keys, poses, ids, kinds, standardise=self.standardise, mean=self.mean,
                                std=self.std, centre=self.centre, basis=self.basis, unit_keys=True)
 
+    def _int8_keys(self) -> torch.Tensor:
+        """The keys as a checkpoint stores them: int8 rows, each scaled so that its largest component is
+        127 (the reader makes them unit-norm again, so a row's scale need not be stored). A unit key of
+        128 dimensions has components of about 0.09, which a fixed x 127 put on about 11 levels: its
+        rounding moved the near-tie ranking of a frame's augmented copies, and cost a 1 m x 10° database
+        of 128 axes 0.8 points of lookup SR on the validation drives, where its own largest component
+        loses 0.1 (docs/results/bench/compact.md). Keys read from a checkpoint are written back as
+        they were read."""
+        if self._q8 is not None:
+            return self._q8
+        k = self.keys
+        step = k.abs().amax(dim=1, keepdim=True).clamp_min(1e-12) / 127.0
+        return torch.round(k / step).clamp_(-127, 127).to(torch.int8)
+
     def state(self) -> dict:
         """Plain tensors for a checkpoint (``torch.load(weights_only=True)`` reads them back)."""
-        d = {"keys": torch.round(self.keys * 127).clamp(-127, 127).to(torch.int8),
+        d = {"keys": self._int8_keys(),
              "poses": torch.as_tensor(self.poses, dtype=torch.float32),  # 0.1 mm at 1 km
              "ids": torch.as_tensor(self.ids, dtype=torch.int32),
              "kinds": torch.as_tensor(self.kinds, dtype=torch.uint8),

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from bevdiffloc_core.database import FeatureDatabase, consensus
 
@@ -300,8 +301,6 @@ def test_coarse_search_finds_the_exact_neighbours_and_stays_exact_where_it_must(
 
 
 def test_a_checkpoints_database_holds_int8_keys_and_answers_as_with_float_ones():
-    import torch.nn.functional as F
-
     rng = np.random.default_rng(2)
     basis = rng.normal(size=(6, 48))
     f = torch.as_tensor(rng.normal(size=(3000, 6)) @ basis + 0.05 * rng.normal(size=(3000, 48)),
@@ -327,3 +326,19 @@ def test_a_checkpoints_database_holds_int8_keys_and_answers_as_with_float_ones()
     # a database built in memory has no int8 form: it keeps its keys
     mem = FeatureDatabase(f, np.zeros((3000, 3)))
     assert mem.quantised()._keys is not None
+
+
+def test_stored_keys_use_each_rows_range_and_a_checkpoints_keys_are_written_back_as_read():
+    rng = np.random.default_rng(4)
+    keys = F.normalize(torch.as_tensor(rng.normal(size=(500, 128)), dtype=torch.float32), dim=1)
+    db = FeatureDatabase(keys, rng.normal(size=(500, 3)), unit_keys=True)
+    q8 = db.state()["keys"]
+    assert q8.dtype == torch.int8 and bool((q8.abs().amax(dim=1) == 127).all())
+    back = FeatureDatabase.from_state(db.state())
+    fixed = F.normalize(torch.round(keys * 127), dim=1)  # the former fixed scale: about 11 levels a sigma
+    err, err_fixed = (back.keys - keys).abs().max(), (fixed - keys).abs().max()
+    assert err < err_fixed / 2
+    # a checkpoint's keys, whatever their scale (here the former fixed one), are stored again unchanged
+    old = dict(db.state(), keys=torch.round(keys * 127).to(torch.int8))
+    assert torch.equal(FeatureDatabase.from_state(old).state()["keys"], old["keys"])
+    assert torch.equal(FeatureDatabase.from_state(old).keys, fixed)
