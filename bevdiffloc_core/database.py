@@ -15,10 +15,10 @@ Nothing else enters it: no test drive and no drive generated for checking.
 One lookup serves everyone: the denoiser's retrieval guidance (training and inference), the
 model-alone pose (:meth:`lookup`: the consensus of the nearest entries of the scan's 4 exact turns),
 and the map verifier's hypotheses (:meth:`neighbours`). Features are compared by cosine, optionally
-after standardising each dimension over the database (``standardise``). Keys are stored as int8 rows
-scaled to their largest component (:meth:`state`; read back unit-norm) next to the weights, in the
-checkpoint (``database`` entry), so adding a drive means adding entries (:meth:`extend`), never a new
-model configuration.
+after standardising each dimension over the database (``standardise``). Keys are stored unit-norm as
+int8 (x 127), or packed in fewer bits (:meth:`with_key_bits`), next to the weights, in the checkpoint
+(``database`` entry), so adding a drive means adding entries (:meth:`extend`), never a new model
+configuration.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ import torch.nn.functional as F
 
 from bevdiffloc_core.geometry import wrap_angle
 from bevdiffloc_core.ivf import INDEX_CELL, INDEX_PROBES, inverted_file
+from bevdiffloc_core.keycodec import KEY_BITS, pack_keys, unpack_levels
 
 __all__ = ["FeatureDatabase", "KINDS", "consensus", "principal_axes", "LOOKUP_K", "LOOKUP_RADIUS",
            "THIN_YAW_DEG"]
@@ -114,16 +115,19 @@ class FeatureDatabase:
         self._keys = f if unit_keys else self.transform(f)
         self._q8: torch.Tensor | None = None  # the stored int8 keys and each row's norm: from_state
         self._norms: torch.Tensor | None = None
+        self._scale: torch.Tensor | None = None  # packed keys: each dimension's scale (keycodec)
         self._codes: tuple | None = None
         self._coarse: tuple | None = None  # (centre, basis, coarse keys, candidates): use_coarse
         self._index = None  # a faiss inverted file of the keys: use_index
+        self.key_bits = 8  # how state() stores the keys: with_key_bits
+        self._packed: dict | None = None  # the packed keys as read (from_state), written back as read
 
     @property
     def keys(self) -> torch.Tensor:
         """The unit keys (N, key_dim) float32; made again from the int8 ones (the same values) when
         :meth:`quantised` let them go."""
         if self._keys is None:
-            self._keys = self._q8.float() / self._norms
+            self._keys = self._dequantised(self._q8)
         return self._keys
 
     @property
@@ -138,7 +142,7 @@ class FeatureDatabase:
         keep the float keys only (for a search that reads them all) and let the int8 ones go."""
         if not on:
             self.keys  # noqa: B018 - made float first, when they were let go
-            self._q8 = self._norms = None
+            self._q8 = self._norms = self._scale = None
         elif self._q8 is not None:
             self._keys = None
         return self
@@ -147,7 +151,12 @@ class FeatureDatabase:
         """Keys of the entries ``idx`` (any shape) -> (..., key_dim) float32."""
         if self._keys is not None:
             return self._keys[idx]
-        return self._q8[idx].float() / self._norms[idx]
+        return self._dequantised(self._q8[idx], self._norms[idx])
+
+    def _dequantised(self, q8: torch.Tensor, norms: torch.Tensor | None = None) -> torch.Tensor:
+        """Stored int8 rows (or packed keys' levels) -> their unit keys, the same values whatever rows."""
+        x = q8.float() if self._scale is None else q8.float() * self._scale
+        return x / (self._norms if norms is None else norms)
 
     def use_coarse(self, dims: int = 64, candidates: int = 512) -> FeatureDatabase:
         """Search in two passes from now on: rank every entry by its key's ``dims`` principal
@@ -401,8 +410,23 @@ class FeatureDatabase:
                                mean=self.mean, std=self.std, centre=centre, basis=basis, unit_keys=True)
 
     def nbytes(self) -> int:
-        """Bytes of the stored form (:meth:`state`): int8 keys, float32 poses, int32 ids, kinds."""
-        return len(self) * (self.key_dim + 3 * 4 + 2 * 4 + 1)
+        """Bytes of the stored form (:meth:`state`): the keys (int8, or ``key_bits`` a component),
+        float32 poses, int32 ids, kinds."""
+        key = self.key_dim if self.key_bits == 8 else -(-self.key_dim // 8) * self.key_bits
+        return len(self) * (key + 3 * 4 + 2 * 4 + 1)
+
+    def with_key_bits(self, bits: int) -> FeatureDatabase:
+        """This database, stored by :meth:`state` with ``bits`` a key component (8: int8 rows; fewer:
+        :func:`bevdiffloc_core.keycodec.pack_keys`). Its answers stay those of its float keys until it
+        is stored and read back."""
+        if bits == self.key_bits:
+            return self
+        if bits not in KEY_BITS:  # refused here, not at the save
+            raise ValueError(f"keys can be stored in {', '.join(map(str, KEY_BITS))} bits a component, "
+                             f"not {bits}")
+        db = self.like(self.keys, self.poses, self.ids, self.kinds)
+        db.key_bits = int(bits)
+        return db
 
     def like(self, keys, poses, ids, kinds) -> FeatureDatabase:
         """A database of the unit ``keys`` (N, key_dim), already made this database's way
@@ -411,22 +435,22 @@ class FeatureDatabase:
                                std=self.std, centre=self.centre, basis=self.basis, unit_keys=True)
 
     def _int8_keys(self) -> torch.Tensor:
-        """The keys as a checkpoint stores them: int8 rows, each scaled so that its largest component is
-        127 (the reader makes them unit-norm again, so a row's scale need not be stored). A unit key of
-        128 dimensions has components of about 0.09, which a fixed x 127 put on about 11 levels: its
-        rounding moved the near-tie ranking of a frame's augmented copies, and cost a 1 m x 10° database
-        of 128 axes 0.8 points of lookup SR on the validation drives, where its own largest component
-        loses 0.1 (docs/results/bench/compact.md). Keys read from a checkpoint are written back as
-        they were read."""
-        if self._q8 is not None:
+        """The unit keys as int8 (x 127); int8 keys read from a checkpoint are written back as read.
+        (Each row scaled to its own largest component was measured, docs/results/bench/compact.md: it
+        gives a 128-axis database's lookup 0.7 points and its fused pose nothing, so the keys of every
+        model trained keep this form.)"""
+        if self._q8 is not None and self._scale is None:
             return self._q8
-        k = self.keys
-        step = k.abs().amax(dim=1, keepdim=True).clamp_min(1e-12) / 127.0
-        return torch.round(k / step).clamp_(-127, 127).to(torch.int8)
+        return torch.round(self.keys * 127).clamp(-127, 127).to(torch.int8)
 
     def state(self) -> dict:
         """Plain tensors for a checkpoint (``torch.load(weights_only=True)`` reads them back)."""
-        d = {"keys": self._int8_keys(),
+        if self.key_bits != 8:
+            packed = self._packed or pack_keys(self.keys, self.key_bits)
+            keys = {"keys": packed["packed"], "key_bits": packed["bits"], "key_scale": packed["scale"]}
+        else:
+            keys = {"keys": self._int8_keys()}
+        d = {**keys,
              "poses": torch.as_tensor(self.poses, dtype=torch.float32),  # 0.1 mm at 1 km
              "ids": torch.as_tensor(self.ids, dtype=torch.int32),
              "kinds": torch.as_tensor(self.kinds, dtype=torch.uint8),
@@ -440,8 +464,11 @@ class FeatureDatabase:
     def from_state(cls, d: dict, where: str = "database") -> FeatureDatabase:
         """Inverse of :meth:`state`; a malformed entry raises ValueError naming ``where``."""
         try:
-            q8 = d["keys"]
-            x = q8.float()
+            q8, bits, packed, scale = d["keys"], int(d.get("key_bits", 8)), None, None
+            if bits != 8:  # packed keys: held as int8 levels and each dimension's scale
+                packed = {"packed": q8, "bits": bits, "dim": len(d["key_scale"]), "scale": d["key_scale"]}
+                q8, scale = unpack_levels(packed)
+            x = q8.float() if scale is None else q8.float() * scale
             norms = x.norm(2, 1, keepdim=True).clamp_min(1e-12)  # F.normalize's own steps, kept for _rows
             keys = x / norms
             n = len(keys)
@@ -451,6 +478,8 @@ class FeatureDatabase:
             db = cls(keys, poses, ids, kinds, standardise=bool(d.get("standardise", False)),
                      mean=d.get("mean"), std=d.get("std"), centre=d.get("centre"), basis=d.get("basis"),
                      unit_keys=True)
+            if packed is not None:
+                db.key_bits, db._packed, db._scale = bits, packed, scale
             if q8.dtype == torch.int8 and q8.shape == keys.shape:
                 db._q8, db._norms = q8, norms
             return db

@@ -159,12 +159,16 @@ def test_compact_checkpoint_thins_projects_and_keeps_the_map(tmp_path, capsys):
     assert len(db) == 24 and db.key_dim == 4 and db.dim == model.config.feature_dim
     assert meta["train_info"]["steps"] == 3
     assert meta["train_info"]["compact"] == {"cell_m": 1.0, "yaw_deg": 10.0, "dims": 4, "entries_before": 96,
-                                             "entries": 24, "weights": "float16"}
+                                             "entries": 24, "weights": "int8", "key_bits": 5}
     assert out.stat().st_size < full.stat().st_size
-    int8 = tmp_path / "int8.pt"
-    assert compact_checkpoint.main([str(full), str(int8), "--cell", "1.0", "--dims", "4", "--weights",
-                                    "int8"]) == 0
-    assert load_checkpoint(int8)[1]["train_info"]["compact"]["weights"] == "int8"
+    assert db.key_bits == 5  # the defaults: int8 weights, keys packed in 5 bits
+    f16 = tmp_path / "f16.pt"
+    assert compact_checkpoint.main([str(full), str(f16), "--cell", "1.0", "--dims", "4", "--weights",
+                                    "float16", "--key-bits", "8"]) == 0
+    assert "in 8 bits" in capsys.readouterr().out
+    small16, meta16 = load_checkpoint(f16)
+    assert meta16["train_info"]["compact"]["weights"] == "float16" and small16.database.key_bits == 8
+    assert small16.database.state()["keys"].dtype == torch.int8
     # the model still guides its denoiser with the smaller database
     feats = torch.randn(3, model.config.feature_dim)
     sims, idx = model.retrieve(feats)
@@ -260,14 +264,65 @@ def test_compact_sweep_scores_each_variant(tmp_path, capsys):
     model.set_database(db, codec)
     ckpt = save_checkpoint(tmp_path / "m.pt", model, pose_stats=codec, map_info={})
     assert compact_sweep.main([bags[0], "--checkpoint", str(ckpt), "--every", "1",
-                               "--variant", "0:10:0", "--variant", "1000:10:4"]) == 0
+                               "--variant", "0:10:0", "--variant", "1000:10:4", "--variant", "0:10:0:4"]) == 0
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| ") and "cell" not in r]
-    assert len(rows) == 2
-    # each row is the variant's own lookup, scored: the full database first, then 1 km cells on 4 axes
+    assert len(rows) == 3
+    # each row is the variant's own lookup, scored: the full database first, then 1 km cells on 4 axes,
+    # then the full database with its keys in 4 bits
     saved = load_checkpoint(ckpt)[0].database  # int8 keys, as the tool reads them
     stored = FeatureDatabase.from_state(saved.thinned(1000, 10).projected(4).state())
-    for row, small in zip(rows, (saved, stored), strict=True):
+    packed = FeatureDatabase.from_state(saved.with_key_bits(4).state())
+    assert packed.key_bits == 4 and not torch.equal(packed.keys, saved.keys)
+    for row, small, bits in zip(rows, (saved, stored, packed), (8, 8, 4), strict=True):
         sr = score(small.lookup(feats)[0], gts)["sr"]
-        assert row.split(" | ")[1:3] == [str(small.key_dim), f"{len(small):,}"] and f"| {sr:.1f} % |" in row
-    assert rows[0].startswith(f"| none | {model.config.feature_dim} | 48 |")
-    assert rows[1].startswith("| 1000 m x 10° | 4 |")
+        assert row.split(" | ")[1:4] == [str(small.key_dim), str(bits), f"{len(small):,}"]
+        assert f"| {sr:.1f} % |" in row
+    assert rows[0].startswith(f"| none | {model.config.feature_dim} | 8 | 48 |")
+    assert rows[1].startswith("| 1000 m x 10° | 4 | 8 |")
+
+
+@pytest.mark.parametrize("dim", [13, 64])
+def test_keys_packed_in_fewer_bits_read_back_within_their_step_and_are_written_back_as_read(dim):
+    import torch.nn.functional as F
+
+    from bevdiffloc_core.keycodec import pack_keys, unpack_keys
+
+    rng = np.random.default_rng(5)
+    spread = np.geomspace(1.0, 0.1, dim)  # principal axes: the spread falls tenfold
+    keys = F.normalize(torch.as_tensor(rng.normal(size=(300, dim)) * spread, dtype=torch.float32), dim=1)
+    errs = []
+    for bits in (4, 5, 6, 7, 8):
+        st = pack_keys(keys, bits)
+        assert st["packed"].dtype == torch.uint8 and st["packed"].shape == (300, -(-dim // 8) * bits)
+        back = unpack_keys(st)
+        assert back.shape == keys.shape and torch.allclose(back.norm(dim=1), torch.ones(300))
+        errs.append(float((back - keys).abs().max()))
+        # each component within half a step of its row's own scale (x the dimension's scale), after the norm
+        x = keys / st["scale"]
+        step = x.abs().amax(1, keepdim=True) / (2 ** (bits - 1) - 1)
+        raw = torch.round(x / step) * step * st["scale"]
+        torch.testing.assert_close(back, F.normalize(raw, dim=1))
+    assert all(a > b for a, b in zip(errs, errs[1:], strict=False))  # more bits, smaller error
+    db = FeatureDatabase(keys, rng.normal(size=(300, 3)), unit_keys=True).with_key_bits(5)
+    state = db.state()
+    assert state["key_bits"] == 5 and state["keys"].dtype == torch.uint8
+    assert db.nbytes() == 300 * (-(-dim // 8) * 5 + 21)
+    read = FeatureDatabase.from_state(state)
+    assert read.key_bits == 5 and read.key_dim == dim
+    torch.testing.assert_close(read.keys, unpack_keys(pack_keys(keys, 5)))
+    assert torch.equal(read.state()["keys"], state["keys"])  # written back byte for byte
+    assert torch.equal(read.query(read.keys * 2.0, 1)[1][:, 0], torch.arange(300))
+    # held as int8 levels (a byte a component) for the two-pass search: the same rows, the same answers
+    floats = read.keys.clone()
+    read.use_coarse(dims=4, candidates=100)
+    exact = read.query(floats[:20] + 0.01, 5)
+    assert read.quantised() is read and read._keys is None and read._q8.dtype == torch.int8
+    assert torch.equal(read._rows(torch.arange(300)), floats)
+    assert all(torch.equal(a, b) for a, b in zip(read.query(floats[:20] + 0.01, 5), exact, strict=True))
+    assert read.thinned(0.5).key_bits == 8  # a new database is stored as int8 unless told
+    with pytest.raises(ValueError, match="bits"):
+        db.with_key_bits(3)
+    bad = dict(state, keys=state["keys"][:, :-1])
+    with pytest.raises(ValueError, match="not a feature database"):
+        FeatureDatabase.from_state(bad)
+

@@ -328,17 +328,16 @@ def test_a_checkpoints_database_holds_int8_keys_and_answers_as_with_float_ones()
     assert mem.quantised()._keys is not None
 
 
-def test_stored_keys_use_each_rows_range_and_a_checkpoints_keys_are_written_back_as_read():
+def test_a_checkpoints_int8_keys_are_written_back_as_read():
     rng = np.random.default_rng(4)
     keys = F.normalize(torch.as_tensor(rng.normal(size=(500, 128)), dtype=torch.float32), dim=1)
     db = FeatureDatabase(keys, rng.normal(size=(500, 3)), unit_keys=True)
     q8 = db.state()["keys"]
-    assert q8.dtype == torch.int8 and bool((q8.abs().amax(dim=1) == 127).all())
-    back = FeatureDatabase.from_state(db.state())
-    fixed = F.normalize(torch.round(keys * 127), dim=1)  # the former fixed scale: about 11 levels a sigma
-    err, err_fixed = (back.keys - keys).abs().max(), (fixed - keys).abs().max()
-    assert err < err_fixed / 2
-    # a checkpoint's keys, whatever their scale (here the former fixed one), are stored again unchanged
-    old = dict(db.state(), keys=torch.round(keys * 127).to(torch.int8))
-    assert torch.equal(FeatureDatabase.from_state(old).state()["keys"], old["keys"])
-    assert torch.equal(FeatureDatabase.from_state(old).keys, fixed)
+    assert q8.dtype == torch.int8 and torch.equal(q8, torch.round(keys * 127).to(torch.int8))
+    # keys stored at another scale (each row to its largest component) are read unit-norm and kept so
+    rows = torch.round(keys / keys.abs().amax(1, keepdim=True) * 127).to(torch.int8)
+    read = FeatureDatabase.from_state(dict(db.state(), keys=rows))
+    torch.testing.assert_close(read.keys, F.normalize(rows.float(), dim=1))
+    assert torch.equal(read.state()["keys"], rows)
+    again = read.like(read.keys, read.poses, read.ids, read.kinds).state()["keys"]  # a new database
+    assert torch.equal(again, torch.round(read.keys * 127).to(torch.int8))
