@@ -430,9 +430,11 @@ class FeatureDatabase:
 
     def like(self, keys, poses, ids, kinds) -> FeatureDatabase:
         """A database of the unit ``keys`` (N, key_dim), already made this database's way
-        (:meth:`transform`), with their poses, ids and kinds, compared as this one is."""
-        return FeatureDatabase(keys, poses, ids, kinds, standardise=self.standardise, mean=self.mean,
-                               std=self.std, centre=self.centre, basis=self.basis, unit_keys=True)
+        (:meth:`transform`), with their poses, ids and kinds, compared and stored as this one is."""
+        db = FeatureDatabase(keys, poses, ids, kinds, standardise=self.standardise, mean=self.mean,
+                             std=self.std, centre=self.centre, basis=self.basis, unit_keys=True)
+        db.key_bits = self.key_bits
+        return db
 
     def _int8_keys(self) -> torch.Tensor:
         """The unit keys as int8 (x 127); int8 keys read from a checkpoint are written back as read.

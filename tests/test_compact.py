@@ -319,7 +319,9 @@ def test_keys_packed_in_fewer_bits_read_back_within_their_step_and_are_written_b
     assert read.quantised() is read and read._keys is None and read._q8.dtype == torch.int8
     assert torch.equal(read._rows(torch.arange(300)), floats)
     assert all(torch.equal(a, b) for a, b in zip(read.query(floats[:20] + 0.01, 5), exact, strict=True))
-    assert read.thinned(0.5).key_bits == 8  # a new database is stored as int8 unless told
+    # a database made from it (thinned, extended by a drive) is stored as it is; a projected one as int8
+    assert read.thinned(0.5).key_bits == 5 and read.extend(keys[:3], np.zeros((3, 3))).key_bits == 5
+    assert read.with_key_bits(8).state()["keys"].dtype == torch.int8
     with pytest.raises(ValueError, match="bits"):
         db.with_key_bits(3)
     bad = dict(state, keys=state["keys"][:, :-1])
