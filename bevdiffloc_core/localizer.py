@@ -389,7 +389,7 @@ class Localizer:
         if tracked is not None and not self.map.needs_model(tracked, work.stamp_ns):
             return self.complete(work, None, tracked, switched)
         if (tracked is not None and work.codes is not None and self.params.model_check_delay > 0
-                and self.map.defers_check(tracked)):
+                and self.map.defers_check(work, tracked)):
             self._start_check(work, tracked)
             return self.complete(work, None, tracked, switched)
         self.checks.drop()  # the model runs on this scan: an earlier check's answer no longer matters

@@ -91,7 +91,9 @@ class Pending:
     frame ``codes`` (``estimator.FrameCode``, oldest -> newest; None when only a track can place it),
     the newest scan's ``cloud`` (N, 3) and ``scan`` (prepared for registration) when a map needs them,
     and, in global mode, the model's estimate and the database's hypotheses found by the first half;
-    ``checked``: the verdict of a later-answered model check that this scan took (``deferred``)."""
+    ``checked``: the verdict of a later-answered model check that this scan took (``deferred``);
+    ``forced``: whether a global step had been asked for when the map stage first looked (None: not
+    yet; ``MapStage.forced``), so a request that arrives meanwhile waits for the next scan."""
 
     result: Result
     codes: tuple | None = None
@@ -101,6 +103,7 @@ class Pending:
     model_estimate: Any = None
     neighbours: Any = None
     checked: Any = None
+    forced: bool | None = None
 
     kind = READY
 

@@ -122,3 +122,31 @@ def test_a_later_answer_replaces_the_track_only_where_it_fits_clearly_better(now
     assert (out is verifier.verdict) == taken
     assert stage.tracker.T[0, 3] == pytest.approx(14.0 if taken else 10.0)
     assert stage.retrack(work, glob, then, None) is None  # no track to move
+
+
+def test_a_global_step_asked_for_during_a_tracked_scan_waits_for_the_next_scan():
+    """``relocalize`` arrives from the service's thread while a scan is between its tracking step and
+    its decision: that scan keeps its verified track (its model did not run, so it cannot take the
+    global step), and the next scan takes the request."""
+    from fakes import FakeModel
+
+    from bevdiffloc_core.mapping.stage import MapStage
+    from bevdiffloc_core.result import Pending, Result
+
+    tracked = _verdict(10.0, 0.95)
+    stage = MapStage(_OneAnswer(tracked), FakeModel(), LocalizerParams())
+    stage.tracker.update(tracked.T, 1_000_000_000)
+    stage.tracker.checked(1_000_000_000)  # the model check is not due for a second
+    work = Pending(Result(index=3, stamp_ns=1_100_000_000, kind="buffering"), scan=object())
+    verdict = stage.track(work)
+    assert verdict is tracked and not stage.needs_model(verdict, work.stamp_ns)
+    stage.request_global()  # the service thread, now
+    assert stage.defers_check(work, verdict)  # this scan was read before the request: a plain check
+    d = stage.decide(work, None, verdict)
+    assert d.chosen is tracked and d.mode == "tracking"  # not "unverified": the track is kept
+    assert stage.tracker.active
+    nxt = Pending(Result(index=4, stamp_ns=1_200_000_000, kind="buffering"), scan=object())
+    assert stage.track(nxt) is None and nxt.forced  # the next scan gets the global step
+    stage.decide(nxt, None, None)
+    later = Pending(Result(index=5, stamp_ns=1_300_000_000, kind="buffering"), scan=object())
+    assert stage.forced(later) is False  # taken once

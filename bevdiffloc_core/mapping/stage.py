@@ -79,8 +79,17 @@ class MapStage:
         return has_tuple or (self.tracking and self.tracker.active)
 
     def request_global(self) -> None:
-        """The next scan with a tuple gets a global step, whatever the track says (``relocalize``)."""
+        """The next scan with a tuple gets a global step, whatever the track says (``relocalize``; from
+        any thread: a scan takes the request once, when the stage first looks at it, :meth:`forced`)."""
         self._force_global = True
+
+    def forced(self, work: Pending) -> bool:
+        """Whether ``work`` gets the requested global step: read once a scan, so that a request arriving
+        between its tracking step and its decision waits for the next scan rather than meeting a scan
+        whose model did not run (which lost the track)."""
+        if work.forced is None:
+            work.forced = self._force_global
+        return work.forced
 
     def reset(self) -> None:
         """Lose the track (a new recording starts)."""
@@ -98,7 +107,7 @@ class MapStage:
 
     def track(self, work: Pending) -> Verdict | None:
         """The tracking step's verdict (None: no track to follow, or a global step was asked for)."""
-        if not (self.tracking and self.tracker.active) or self._force_global:
+        if not (self.tracking and self.tracker.active) or self.forced(work):
             return None
         t0 = time.perf_counter()
         self.prepare(work, self.threads)
@@ -110,10 +119,10 @@ class MapStage:
         """Whether the model must run on this scan: no verified track, or the model check is due."""
         return tracked is None or not tracked.verified or self.tracker.check_due(stamp_ns)
 
-    def defers_check(self, tracked: Verdict | None) -> bool:
+    def defers_check(self, work: Pending, tracked: Verdict | None) -> bool:
         """Whether a scan that needs the model needs it only for the model check (a verified track, no
         global step requested), so that the check may be answered later (``model_check_delay``)."""
-        return tracked is not None and tracked.verified and not self._force_global
+        return tracked is not None and tracked.verified and not self.forced(work)
 
     def global_of(self, work: Pending, est, track: Verdict | None = None) -> Verdict | None:
         """The global step on the model's hypotheses (``est`` a PoseEstimate; None or a ValueError: no
@@ -168,12 +177,13 @@ class MapStage:
         the choice between it and the track (module docstring). ``switched``: a later-answered check's
         verdict that moved the track before this scan's tracking step (:meth:`correct`); the scan's
         pose is then reported as the global step's."""
-        forced = self._force_global
+        forced = self.forced(work)
         check = tracked is not None and tracked.verified and not forced
         glob = self.global_of(work, est, tracked if check else None)
         if est is not None and not isinstance(est, ValueError):
             self.tracker.checked(work.stamp_ns)
-        self._force_global = False
+        if forced:
+            self._force_global = False
         hyps_out = glob.hypotheses if glob is not None else None
         if check:
             switch = self.switches(glob, tracked)
