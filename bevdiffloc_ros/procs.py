@@ -13,6 +13,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -98,10 +99,26 @@ def executable(name: str, *, prefer_install: bool = True) -> tuple[list[str], st
     return [sys.executable, "-m", f"{PACKAGE}.{name}"], f"python -m {PACKAGE}.{name}"
 
 
+def _exit_on_sigterm() -> None:
+    """SIGTERM to this process raises SystemExit (where it is still the default), so the ``finally`` that
+    stops its children runs: they live in sessions of their own, which a SIGTERM to the parent does
+    not reach, and would otherwise go on running (a node, and its map's process, holding a GiB)."""
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, _raise_exit)
+
+
+def _raise_exit(signum, _frame) -> None:
+    raise SystemExit(128 + signum)
+
+
 def start_process(cmd: Sequence[str], *, env: Mapping[str, str] | None = None,
                   log_path: str | os.PathLike | None = None, cwd: str | os.PathLike | None = None,
                   ) -> subprocess.Popen:
-    """Start ``cmd`` in a new session (its own process group), output to ``log_path`` (or inherited)."""
+    """Start ``cmd`` in a new session (its own process group), output to ``log_path`` (or inherited).
+    From then on a SIGTERM to this process raises SystemExit, so a ``try: ... finally: stop_process``
+    around the child stops it."""
+    _exit_on_sigterm()
     out = open(log_path, "wb") if log_path is not None else None  # noqa: SIM115 - owned by the child
     try:
         return subprocess.Popen(list(cmd), env=dict(env) if env is not None else None, cwd=cwd,
