@@ -31,7 +31,7 @@ import torch.nn.functional as F
 
 from bevdiffloc_core.geometry import wrap_angle
 from bevdiffloc_core.ivf import INDEX_CELL, INDEX_PROBES, inverted_file
-from bevdiffloc_core.keycodec import KEY_BITS, pack_keys, unpack_levels
+from bevdiffloc_core.keycodec import check_bits, read_keys, stored_keys
 
 __all__ = ["FeatureDatabase", "KINDS", "consensus", "principal_axes", "LOOKUP_K", "LOOKUP_RADIUS",
            "THIN_YAW_DEG"]
@@ -419,11 +419,8 @@ class FeatureDatabase:
         """This database, stored by :meth:`state` with ``bits`` a key component (8: int8 rows; fewer:
         :func:`bevdiffloc_core.keycodec.pack_keys`). Its answers stay those of its float keys until it
         is stored and read back."""
-        if bits == self.key_bits:
+        if check_bits(bits) == self.key_bits:  # refused here, not at the save
             return self
-        if bits not in KEY_BITS:  # refused here, not at the save
-            raise ValueError(f"keys can be stored in {', '.join(map(str, KEY_BITS))} bits a component, "
-                             f"not {bits}")
         db = self.like(self.keys, self.poses, self.ids, self.kinds)
         db.key_bits = int(bits)
         return db
@@ -436,23 +433,12 @@ class FeatureDatabase:
         db.key_bits = self.key_bits
         return db
 
-    def _int8_keys(self) -> torch.Tensor:
-        """The unit keys as int8 (x 127); int8 keys read from a checkpoint are written back as read.
-        (Each row scaled to its own largest component was measured, docs/results/bench/compact.md: it
-        gives a 128-axis database's lookup 0.7 points and its fused pose nothing, so the keys of every
-        model trained keep this form.)"""
-        if self._q8 is not None and self._scale is None:
-            return self._q8
-        return torch.round(self.keys * 127).clamp(-127, 127).to(torch.int8)
-
     def state(self) -> dict:
-        """Plain tensors for a checkpoint (``torch.load(weights_only=True)`` reads them back)."""
-        if self.key_bits != 8:
-            packed = self._packed or pack_keys(self.keys, self.key_bits)
-            keys = {"keys": packed["packed"], "key_bits": packed["bits"], "key_scale": packed["scale"]}
-        else:
-            keys = {"keys": self._int8_keys()}
-        d = {**keys,
+        """Plain tensors for a checkpoint (``torch.load(weights_only=True)`` reads them back); keys read
+        from one are written back as read."""
+        as_read = self._q8 if self._q8 is not None and self._scale is None else None
+        keys = None if (as_read if self.key_bits == 8 else self._packed) is not None else self.keys
+        d = {**stored_keys(keys, self.key_bits, self._packed, as_read),
              "poses": torch.as_tensor(self.poses, dtype=torch.float32),  # 0.1 mm at 1 km
              "ids": torch.as_tensor(self.ids, dtype=torch.int32),
              "kinds": torch.as_tensor(self.kinds, dtype=torch.uint8),
@@ -466,24 +452,16 @@ class FeatureDatabase:
     def from_state(cls, d: dict, where: str = "database") -> FeatureDatabase:
         """Inverse of :meth:`state`; a malformed entry raises ValueError naming ``where``."""
         try:
-            q8, bits, packed, scale = d["keys"], int(d.get("key_bits", 8)), None, None
-            if bits != 8:  # packed keys: held as int8 levels and each dimension's scale
-                packed = {"packed": q8, "bits": bits, "dim": len(d["key_scale"]), "scale": d["key_scale"]}
-                q8, scale = unpack_levels(packed)
-            x = q8.float() if scale is None else q8.float() * scale
-            norms = x.norm(2, 1, keepdim=True).clamp_min(1e-12)  # F.normalize's own steps, kept for _rows
-            keys = x / norms
-            n = len(keys)
+            k = read_keys(d)
+            n = len(k["keys"])
             poses = d["poses"].double().numpy().reshape(n, 3)
             ids = d["ids"].long().numpy().reshape(n, 2)
             kinds = d["kinds"].numpy().reshape(n)
-            db = cls(keys, poses, ids, kinds, standardise=bool(d.get("standardise", False)),
+            db = cls(k["keys"], poses, ids, kinds, standardise=bool(d.get("standardise", False)),
                      mean=d.get("mean"), std=d.get("std"), centre=d.get("centre"), basis=d.get("basis"),
                      unit_keys=True)
-            if packed is not None:
-                db.key_bits, db._packed, db._scale = bits, packed, scale
-            if q8.dtype == torch.int8 and q8.shape == keys.shape:
-                db._q8, db._norms = q8, norms
+            db.key_bits, db._packed, db._scale = k["bits"], k["packed"], k["scale"]
+            db._q8, db._norms = k["q8"], k["norms"]
             return db
         except (KeyError, AttributeError, RuntimeError, ValueError, TypeError) as e:
             raise ValueError(f"{where} is not a feature database ({type(e).__name__}: {e}); "

@@ -17,17 +17,22 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["KEY_BITS", "pack_keys", "unpack_keys", "unpack_levels"]
+__all__ = ["KEY_BITS", "check_bits", "pack_keys", "read_keys", "stored_keys", "unpack_keys", "unpack_levels"]
 
 #: the widths a key's component may be stored in (8 is the plain int8 form of ``FeatureDatabase.state``)
 KEY_BITS = (4, 5, 6, 7, 8)
 
 
-def _levels(bits: int) -> int:
+def check_bits(bits: int) -> int:
+    """``bits`` if keys can be stored in it, else ValueError naming the widths that can."""
     if bits not in KEY_BITS:
         raise ValueError(f"keys can be stored in {', '.join(map(str, KEY_BITS))} bits a component, "
                          f"not {bits}")
-    return 2 ** (bits - 1) - 1
+    return int(bits)
+
+
+def _levels(bits: int) -> int:
+    return 2 ** (check_bits(bits) - 1) - 1
 
 
 def pack_keys(keys: torch.Tensor, bits: int, scale: torch.Tensor | None = None) -> dict:
@@ -76,3 +81,34 @@ def unpack_keys(stored: dict) -> torch.Tensor:
     """Inverse of :func:`pack_keys` -> unit keys (N, D) float32."""
     q, scale = unpack_levels(stored)
     return F.normalize(q.float() * scale, dim=1)
+
+
+def stored_keys(keys: torch.Tensor | None, bits: int, packed: dict | None = None,
+                q8: torch.Tensor | None = None) -> dict:
+    """A database's unit ``keys`` as checkpoint entries: ``{"keys": int8 (N, D)}`` (x 127) at 8 bits, else
+    the packed form ``{"keys", "key_bits", "key_scale"}``. ``packed`` / ``q8``: the form as read, written
+    back as read (``keys`` may then be None). (Int8 keys of a per-row scale were measured,
+    docs/results/bench/compact.md: they gave a 128-axis database's fused pose nothing, so every model
+    keeps the fixed x 127.)"""
+    if bits != 8:
+        p = packed or pack_keys(keys, bits)
+        return {"keys": p["packed"], "key_bits": p["bits"], "key_scale": p["scale"]}
+    if q8 is None:
+        q8 = torch.round(keys * 127).clamp(-127, 127).to(torch.int8)
+    return {"keys": q8}
+
+
+def read_keys(d: dict) -> dict:
+    """Inverse of :func:`stored_keys` -> {"keys": unit float32 (N, D), "q8": the int8 rows held in memory
+    (packed keys: their levels) or None, "norms" (N, 1), "bits", "packed" (as read, or None), "scale"
+    (each dimension's, packed keys only)}. ``keys`` is exactly ``q8 * scale / norms``."""
+    q8, bits, packed, scale = d["keys"], int(d.get("key_bits", 8)), None, None
+    if bits != 8:  # held as int8 levels and each dimension's scale
+        packed = {"packed": q8, "bits": bits, "dim": len(d["key_scale"]), "scale": d["key_scale"]}
+        q8, scale = unpack_levels(packed)
+    x = q8.float() if scale is None else q8.float() * scale
+    norms = x.norm(2, 1, keepdim=True).clamp_min(1e-12)  # F.normalize's own steps, kept for the rows
+    keys = x / norms
+    held = q8.dtype == torch.int8 and q8.shape == keys.shape
+    return {"keys": keys, "q8": q8 if held else None, "norms": norms if held else None, "bits": bits,
+            "packed": packed, "scale": scale}
