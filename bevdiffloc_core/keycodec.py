@@ -17,7 +17,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["KEY_BITS", "check_bits", "pack_keys", "read_keys", "stored_keys", "unpack_keys", "unpack_levels"]
+__all__ = ["KEY_BITS", "check_bits", "pack_keys", "pack_levels", "read_keys", "stored_keys", "unpack_keys",
+           "unpack_levels"]
 
 #: the widths a key's component may be stored in (8 is the plain int8 form of ``FeatureDatabase.state``)
 KEY_BITS = (4, 5, 6, 7, 8)
@@ -44,13 +45,21 @@ def pack_keys(keys: torch.Tensor, bits: int, scale: torch.Tensor | None = None) 
     scale = (k.std(0) if scale is None else torch.as_tensor(scale).float()).clamp_min(1e-12)
     x = k / scale
     step = x.abs().amax(dim=1, keepdim=True).clamp_min(1e-12) / levels
-    u = (torch.round(x / step).clamp_(-levels, levels) + levels).long()  # 0 .. 2 * levels
+    return pack_levels(torch.round(x / step).clamp_(-levels, levels), bits, scale)
+
+
+def pack_levels(q: torch.Tensor, bits: int, scale: torch.Tensor) -> dict:
+    """Levels (N, D) in [-L, L] (:func:`unpack_levels`'s) and each dimension's scale -> the packed form
+    of :func:`pack_keys`, byte for byte the one they were unpacked from."""
+    levels = _levels(bits)
+    n, d = q.shape
+    u = q.long() + levels  # 0 .. 2 * levels
     groups = -(-d // 8)
     u = F.pad(u, (0, groups * 8 - d)).reshape(n, groups, 8)
     word = (u << (bits * torch.arange(8))).sum(-1)  # at most 56 bits
     packed = ((word[..., None] >> (8 * torch.arange(bits))) & 255).to(torch.uint8)
     return {"packed": packed.reshape(n, groups * bits), "bits": int(bits), "dim": int(d),
-            "scale": scale.clone()}
+            "scale": torch.as_tensor(scale).float().clone()}
 
 
 def unpack_levels(stored: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -83,15 +92,15 @@ def unpack_keys(stored: dict) -> torch.Tensor:
     return F.normalize(q.float() * scale, dim=1)
 
 
-def stored_keys(keys: torch.Tensor | None, bits: int, packed: dict | None = None,
-                q8: torch.Tensor | None = None) -> dict:
+def stored_keys(keys: torch.Tensor | None, bits: int, q8: torch.Tensor | None = None,
+                scale: torch.Tensor | None = None) -> dict:
     """A database's unit ``keys`` as checkpoint entries: ``{"keys": int8 (N, D)}`` (x 127) at 8 bits, else
-    the packed form ``{"keys", "key_bits", "key_scale"}``. ``packed`` / ``q8``: the form as read, written
-    back as read (``keys`` may then be None). (Int8 keys of a per-row scale were measured,
-    docs/results/bench/compact.md: they gave a 128-axis database's fused pose nothing, so every model
-    keeps the fixed x 127.)"""
+    the packed form ``{"keys", "key_bits", "key_scale"}``. ``q8`` (and ``scale`` for packed keys): the
+    form as read (:func:`read_keys`), written back byte for byte (``keys`` may then be None). (Int8 keys
+    of a per-row scale were measured, docs/results/bench/compact.md: they gave a 128-axis database's
+    fused pose nothing, so every model keeps the fixed x 127.)"""
     if bits != 8:
-        p = packed or pack_keys(keys, bits)
+        p = pack_levels(q8, bits, scale) if q8 is not None and scale is not None else pack_keys(keys, bits)
         return {"keys": p["packed"], "key_bits": p["bits"], "key_scale": p["scale"]}
     if q8 is None:
         q8 = torch.round(keys * 127).clamp(-127, 127).to(torch.int8)
@@ -100,15 +109,15 @@ def stored_keys(keys: torch.Tensor | None, bits: int, packed: dict | None = None
 
 def read_keys(d: dict) -> dict:
     """Inverse of :func:`stored_keys` -> {"keys": unit float32 (N, D), "q8": the int8 rows held in memory
-    (packed keys: their levels) or None, "norms" (N, 1), "bits", "packed" (as read, or None), "scale"
-    (each dimension's, packed keys only)}. ``keys`` is exactly ``q8 * scale / norms``."""
-    q8, bits, packed, scale = d["keys"], int(d.get("key_bits", 8)), None, None
+    (packed keys: their levels, which pack back to the bytes read) or None, "norms" (N, 1), "bits",
+    "scale" (each dimension's, packed keys only)}. ``keys`` is exactly ``q8 * scale / norms``."""
+    q8, bits, scale = d["keys"], int(d.get("key_bits", 8)), None
     if bits != 8:  # held as int8 levels and each dimension's scale
-        packed = {"packed": q8, "bits": bits, "dim": len(d["key_scale"]), "scale": d["key_scale"]}
-        q8, scale = unpack_levels(packed)
+        q8, scale = unpack_levels({"packed": q8, "bits": bits, "dim": len(d["key_scale"]),
+                                   "scale": d["key_scale"]})
     x = q8.float() if scale is None else q8.float() * scale
     norms = x.norm(2, 1, keepdim=True).clamp_min(1e-12)  # F.normalize's own steps, kept for the rows
     keys = x / norms
     held = q8.dtype == torch.int8 and q8.shape == keys.shape
     return {"keys": keys, "q8": q8 if held else None, "norms": norms if held else None, "bits": bits,
-            "packed": packed, "scale": scale}
+            "scale": scale}
