@@ -97,6 +97,11 @@ def grown(db, factor: int, extent: float, rng, real_dir: Path | None):
     return scaled(db, factor, extent, rng), f"{factor}x (jittered copies)"
 
 
+def stored_as(bits: int) -> str:
+    """How the checkpoint stores the keys, for the table's header."""
+    return "int8" if bits == 8 else f"keys packed in {bits} bits"
+
+
 def exact_topk(keys, q, k=K, chunk=256):
     import torch
 
@@ -244,7 +249,7 @@ def main(argv=None) -> int:
     base = next((r["p50_ms"] for r in rows if r["factor"] == 1), rows[0]["p50_ms"])
     print("| database | entries | index build | query p50 / p95 (a scan, 4 turns) | vs 1x | "
           "recall@24 entries / "
-          "places | keys + index in memory | stored (int8) | exact search, a scan |")
+          f"places | keys + index in memory | stored ({stored_as(db.key_bits)}) | exact search, a scan |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in sorted(rows, key=lambda r: r["factor"]):
         print(f"| {r['what']} | {r['entries']:,} | {r['build_s']:.1f} s | "
