@@ -120,7 +120,6 @@ class FeatureDatabase:
         self._coarse: tuple | None = None  # (centre, basis, coarse keys, candidates): use_coarse
         self._index = None  # a faiss inverted file of the keys: use_index
         self.key_bits = 8  # how state() stores the keys: with_key_bits
-        self._read_bits = 0  # the width the held rows (_q8) were read in (from_state), written back so
 
     @property
     def keys(self) -> torch.Tensor:
@@ -436,11 +435,10 @@ class FeatureDatabase:
     def state(self) -> dict:
         """Plain tensors for a checkpoint (``torch.load(weights_only=True)`` reads them back); keys read
         from one are written back as read."""
-        # keys read from a checkpoint in this form are written back as read, from the rows held
-        bits, q8, scale = self.key_bits, self._q8, self._scale
-        as_read = q8 is not None and (scale is None if bits == 8 else scale is not None and
-                                      self._read_bits == bits)
-        d = {**stored_keys(None if as_read else self.keys, bits, *((q8, scale) if as_read else ())),
+        # rows held as read from a checkpoint (int8, or packed keys' levels) are written back as read; a
+        # database made from another (like, with_key_bits) holds none and is stored from its float keys
+        held = self._q8 is not None
+        d = {**stored_keys(None if held else self.keys, self.key_bits, self._q8, self._scale),
              "poses": torch.as_tensor(self.poses, dtype=torch.float32),  # 0.1 mm at 1 km
              "ids": torch.as_tensor(self.ids, dtype=torch.int32),
              "kinds": torch.as_tensor(self.kinds, dtype=torch.uint8),
@@ -462,9 +460,7 @@ class FeatureDatabase:
             db = cls(k["keys"], poses, ids, kinds, standardise=bool(d.get("standardise", False)),
                      mean=d.get("mean"), std=d.get("std"), centre=d.get("centre"), basis=d.get("basis"),
                      unit_keys=True)
-            db.key_bits = db._read_bits = k["bits"]
-            db._scale = k["scale"]
-            db._q8, db._norms = k["q8"], k["norms"]
+            db.key_bits, db._scale, db._q8, db._norms = k["bits"], k["scale"], k["q8"], k["norms"]
             return db
         except (KeyError, AttributeError, RuntimeError, ValueError, TypeError) as e:
             raise ValueError(f"{where} is not a feature database ({type(e).__name__}: {e}); "

@@ -100,7 +100,7 @@ def stored_keys(keys: torch.Tensor | None, bits: int, q8: torch.Tensor | None = 
     of a per-row scale were measured, docs/results/bench/compact.md: they gave a 128-axis database's
     fused pose nothing, so every model keeps the fixed x 127.)"""
     if bits != 8:
-        p = pack_levels(q8, bits, scale) if q8 is not None and scale is not None else pack_keys(keys, bits)
+        p = pack_levels(q8, bits, scale) if q8 is not None else pack_keys(keys, bits)
         return {"keys": p["packed"], "key_bits": p["bits"], "key_scale": p["scale"]}
     if q8 is None:
         q8 = torch.round(keys * 127).clamp(-127, 127).to(torch.int8)
