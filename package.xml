@@ -30,6 +30,7 @@
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>
   <exec_depend>python3-small-gicp-pip</exec_depend>
+  <exec_depend>python3-pykdtree</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

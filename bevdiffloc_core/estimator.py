@@ -75,7 +75,7 @@ class Estimator:
             :meth:`BEVDiffLoc.inference_copy`; the DDIM arithmetic and the returned features stay
             float32). denoiser_precision: override for the denoiser alone (None = ``precision``).
         Inference runs on ``self.net``, an inference copy of ``model`` (BatchNorm folded,
-        channels-last); ``self.model`` stays the loaded model.
+        channels-last); ``self.model`` stays the loaded model until :meth:`drop_loaded_model`.
         r_xy, r_yaw: cluster radii (metres, radians). The covariance of a pose is the spread of the
             samples (or entries) it stands for, times cov_scale_xy / cov_scale_yaw (the x-y block /
             the yaw variance, cross terms by the geometric mean), plus cov_floor_xy / cov_floor_yaw
@@ -111,7 +111,8 @@ class Estimator:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.net = self.model.inference_copy(precision, denoiser_precision)
-        self._unit_macs = self.stage_unit_macs(self.model.config)  # per call: one multiply each
+        self._config = self.model.config
+        self._unit_macs = self.stage_unit_macs(self._config)  # per call: one multiply each
         self.meta = meta
         self.codec: PoseCodec = meta["codec"] if "codec" in meta else PoseCodec.from_dict(meta["pose_stats"])
         self.precision = precision
@@ -164,10 +165,16 @@ class Estimator:
         model, meta = load_checkpoint(path, device=device)
         return cls(model, meta, device=device, threads=threads, **kwargs)
 
+    def drop_loaded_model(self) -> None:
+        """Let the loaded model's weights go (``self.model`` becomes None; 19 MiB with the shipped model):
+        inference reads only the copy. For a process that only localizes (the node, the tools):
+        an Estimator of another precision or search is then built from the checkpoint again."""
+        self.model = None
+
     @property
     def config(self):
         """The model's :class:`ModelConfig` (``.bev`` is the BEV config to project scans with)."""
-        return self.model.config
+        return self._config
 
     @property
     def map_info(self) -> dict:

@@ -80,6 +80,8 @@ def load_estimator(params: LocalizerParams):
     changes the process-wide count while the other computes. Without ``pipelined`` the "auto" policy
     gives heavy stages up to ``threads``.
 
+    Only the inference copy of the network is kept (``Estimator.drop_loaded_model``: ``model`` is None).
+
     Raises CheckpointError (missing or unreadable checkpoint), ValueError/RuntimeError (bad device).
     """
     from bevdiffloc_core.estimator import Estimator
@@ -88,6 +90,7 @@ def load_estimator(params: LocalizerParams):
                                     threads=params.threads or None, precision=params.precision,
                                     query_turns=params.query_turns,
                                     database_search=params.database_search)
+    est.drop_loaded_model()  # inference runs on its copy; the precision and search are fixed at start
     if params.pipelined:
         est.share()
     return est
@@ -358,8 +361,13 @@ class Localizer:
         model's ``estimate`` gives it. Deferred codes are coded here, each scan once."""
         for w in works:
             w.codes = tuple(c.resolve(self.model) if isinstance(c, _Deferred) else c for c in w.codes)
-        return self.model.estimate([w.codes for w in works], works[0].num_samples, self.steps, self.seed,
-                                   self.params.model_pose)
+        try:
+            return self.model.estimate([w.codes for w in works], works[0].num_samples, self.steps, self.seed,
+                                       self.params.model_pose)
+        finally:
+            # the model's activations, freed, stay in the arena of the thread that ran it unless given
+            # back: a soak's node held 47 MiB less with this (bench/map_process.md)
+            release_free_heap()
 
     def _localize(self, work: Pending):
         """The model's PoseEstimate of one Pending tuple, or the ValueError it raised."""

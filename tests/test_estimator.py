@@ -2,7 +2,6 @@
 
 import subprocess
 import sys
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -244,7 +243,7 @@ def test_thread_policy_auto_picks_one_thread_for_light_stages_and_all_for_heavy_
 
     def policy(preset: str, threads: int = 2, policy: str = "auto") -> Estimator:
         e = Estimator.__new__(Estimator)  # stage_threads only needs the stage MACs, the policy and the device
-        e.model, e.threads, e.thread_policy = SimpleNamespace(config=get_preset(preset)), threads, policy
+        e._config, e.threads, e.thread_policy = get_preset(preset), threads, policy
         e.device = torch.device("cpu")
         e._unit_macs = Estimator.stage_unit_macs(get_preset(preset))
         return e
@@ -356,3 +355,16 @@ def test_covariance_fit_recovers_a_known_model_and_covers_its_levels():
     assert fit[2] == pytest.approx(1.5, rel=0.3)  # here the yaw floor is hidden by the spread
     # the unfitted default (spread + a 5 cm floor) is far too confident for such errors
     assert coverage(spread, err, (1.0, 1.0, 0.05, 0.0087), 0.95)[0] < 0.2
+
+
+def test_the_localizer_s_estimator_keeps_only_the_inference_copy_and_still_localizes():
+    from bevdiffloc_core.localizer import load_estimator
+    from bevdiffloc_core.params import LocalizerParams
+
+    est = load_estimator(LocalizerParams(threads=1))
+    assert est.model is None and est.net is not None  # the loaded model's weights are let go
+    assert est.config.bev.size > 0
+    rng = np.random.default_rng(0)
+    code = est.code(rng.uniform(-30, 30, (5000, 3)).astype(np.float32))
+    out = est.estimate([(code,) * est.tuple_size], 8, 2, 0, "denoiser")[0]
+    assert np.all(np.isfinite(out.pose))

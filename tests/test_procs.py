@@ -12,8 +12,8 @@ PARENT = """
 import sys, time
 from bevdiffloc_ros.procs import start_process, stop_process
 child = start_process([sys.executable, "-c", "import time; time.sleep(120)"])
-print(child.pid, flush=True)
-try:
+try:  # the pid is told from inside the try: a SIGTERM right after it must find the finally armed
+    print(child.pid, flush=True)
     time.sleep(120)
 finally:
     stop_process(child)

@@ -19,7 +19,9 @@ Settings measured on the synthetic benchmark (docs/results/synth_small_map/repor
   map point (the map's own points, not the target's) after registration. Right poses score near 1,
   wrong ones far lower. Exact and cheap: a point in a cell of side ``inlier_distance / sqrt(3)``
   that holds a map point is within the distance of it (a bitmap of the occupied cells, built on a
-  thread after the start-up, says so); only the others ask scipy's KdTree.
+  thread after the start-up, says so); only the others ask a KdTree of the map's points (pykdtree,
+  on the map's own float32 array: 23 MiB for the shipped map's 2.0 M points, where scipy's cKDTree
+  held 124 MiB with the float64 copy it needs, and its queries are no slower).
 
 Poses are ``T_map_sensor`` (4 x 4). All iteration counts are fixed, so a result does not depend on
 the host's speed. The start-up builds on ``build_threads`` (default: every CPU this process may
@@ -44,7 +46,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from bevdiffloc_core.mapping.pointmap import MapError, PointMap
 
@@ -183,16 +184,20 @@ class MapMatcher:
         self.threads = max(1, int(threads))
         t0 = time.perf_counter()
         pts = point_map.points.astype(np.float64)
-        # the inlier test's nearest neighbours: scipy's KdTree releases the GIL while it searches, so the
-        # other pipeline thread (the model) runs meanwhile; small_gicp's search holds it (measured). Its
-        # build runs beside small_gicp's. The occupied cells only save searches (every answer is the
-        # same without them): they are sorted on a thread of their own after the start-up, and the
-        # inlier test uses them once they are there (the shipped map: 0.3 s of the start-up saved)
+        # the inlier test's nearest neighbours: pykdtree releases the GIL while it searches, so the
+        # other pipeline thread (the model) runs meanwhile; small_gicp's search holds it (measured). It
+        # indexes the map's float32 points in place (no copy), and its build runs beside small_gicp's.
+        # The occupied cells only save searches (every answer is the same without them): they are
+        # sorted on a thread of their own after the start-up, and the inlier test uses them once they
+        # are there (the shipped map: 0.3 s of the start-up saved)
+        map_points = np.ascontiguousarray(point_map.points, dtype=np.float32)
         trees: list = []
 
         def build_inlier_tree() -> None:
             try:
-                trees.append(cKDTree(pts, leafsize=16, balanced_tree=False, compact_nodes=False))
+                from pykdtree.kdtree import KDTree  # here: a process without a map never loads its OpenMP
+
+                trees.append(KDTree(map_points, leafsize=16))
             except BaseException as exc:  # re-raised in the caller's thread below
                 trees.append(exc)
 
@@ -269,7 +274,9 @@ class MapMatcher:
 
     def inlier_ratio(self, scan: Scan, T: np.ndarray, threads: int = 1, max_points: int = 0) -> float:
         """Share of the scan's fine points within ``inlier_distance`` of a map point at pose ``T``
-        (``max_points`` > 0: of an evenly spaced subset of about that many points, a cheap score)."""
+        (``max_points`` > 0: of an evenly spaced subset of about that many points, a cheap score).
+        ``threads`` is not used: the few points the occupied cells leave are searched on pykdtree's
+        OpenMP threads (``OMP_NUM_THREADS``; one in the map's process)."""
         if len(scan) == 0:
             return 0.0
         pts = scan.fine_points
@@ -280,9 +287,9 @@ class MapMatcher:
         # points certainly within the distance: no search
         near = cells.contains(p) if cells is not None else np.zeros(len(p), bool)
         n = int(np.count_nonzero(near))
-        if n < len(p):
-            d, _ = self._inlier_tree.query(p[~near], workers=threads,
-                                           distance_upper_bound=self.config.inlier_distance * (1 + 1e-9))
+        if n < len(p):  # pykdtree: float32, as the map's points are; a miss has an infinite distance
+            d, _ = self._inlier_tree.query(p[~near].astype(np.float32), k=1,
+                                           distance_upper_bound=self.config.inlier_distance * (1 + 1e-6))
             n += int(np.count_nonzero(np.isfinite(d)))
         return n / len(p)
 

@@ -16,8 +16,8 @@ built again, about a second with the shipped map) and says so through ``log``; t
 on the new one, so no scan is lost to it.
 
 The child: ``python -m bevdiffloc_core.mapping.remote FD`` (FD: its end of a socket pair). It
-imports numpy, scipy and small_gicp, never torch, so it starts in a few tenths of a second, while the
-parent loads the model.
+imports numpy, scipy, pykdtree and small_gicp, never torch, so it starts in a few tenths of a
+second, while the parent loads the model.
 """
 
 from __future__ import annotations
@@ -327,9 +327,6 @@ def _serve(conn: Connection) -> None:
                 point_map = PointMap.load(Path(path))
                 matcher = MapMatcher(point_map, matcher_config, build_threads=build_threads)
                 verifier = MapVerifier(matcher)  # its settings follow ("config")
-                # the map's own points are in the structures now (the inlier kd-tree holds a float64
-                # copy); the float32 array is not read after the build: let it go (22 MiB, shipped map)
-                point_map.points = np.zeros((0, 3), np.float32)
                 out = _Info(time.perf_counter() - t0, matcher.target_points, float(matcher.target_voxel))
                 release_free_heap()  # the build's arrays; again once the occupied cells are sorted
                 threading.Thread(target=_trim_after_cells, args=(matcher,), daemon=True).start()
@@ -359,6 +356,8 @@ def _serve(conn: Connection) -> None:
             conn.send(("error", err))
             continue
         conn.send(("ok", out))
+        if kind == "global":  # after the answer: the arrays of its registrations, freed, given back
+            release_free_heap()
 
 
 def main(argv: list[str] | None = None) -> int:
