@@ -7,7 +7,7 @@ sizes of the big arrays it holds. A benchmark: it prints a table and asserts not
 The parts, in the node's order: Python with torch and rclpy imported; the checkpoint (the network and
 its feature database); the Estimator (the inference copy of the network, the database's coarse keys);
 the point map file; the map's search structures (small_gicp's cloud with covariances, its KdTree and
-Gaussian voxel map, scipy's KdTree for the inlier test); one warm-up pass of the model. With
+Gaussian voxel map, pykdtree's KdTree for the inlier test); one warm-up pass of the model. With
 ``map_process`` (the node's default) the search structures live in the map's registration process,
 whose resident memory is a row of its own and part of the total. RSS is read from /proc/PID/status
 (Linux); the array sizes are counted from the objects themselves.
@@ -83,9 +83,11 @@ def main(argv=None) -> int:
 
     est = Estimator(model, meta, threads=1, query_turns=params.query_turns,
                     database_search=params.database_search)
+    est.drop_loaded_model()  # as load_estimator does: inference reads the copy
+    del model
     coarse = est.database._coarse if est.database is not None else None
     held = ("" if est.database is None or est.database._keys is not None
-            else "; float32 keys let go (int8 held)")
+            else "; float32 keys let go (int8 held)") + "; the loaded weights let go"
     step("Estimator (inference copy, coarse search keys)",
          (f"coarse keys {tensor_mb(coarse[2]):.1f} MiB" if coarse else "") + held)
     from bevdiffloc_core.mapping.loader import map_file
@@ -97,7 +99,7 @@ def main(argv=None) -> int:
         point_map = PointMap.load(mpath)
         step(f"point map {mpath.name} ({mpath.stat().st_size / MB:.1f} MiB on disk)",
              f"{len(point_map):,} points, {point_map.points.nbytes / MB:.1f} MiB")
-        what = ("small_gicp target + covariances, KdTree, voxel map; scipy KdTree and occupied cells")
+        what = ("small_gicp target + covariances, KdTree, voxel map; pykdtree KdTree and occupied cells")
         if params.map_process:
             from bevdiffloc_core.mapping.matcher import MatcherConfig
             from bevdiffloc_core.mapping.remote import RemoteVerifier
@@ -134,8 +136,8 @@ def main(argv=None) -> int:
         child = rss_mb(remote.pid)
         total += child
         print(f"| the node's process | {last:.0f} | |")
-        print(f"| the map's registration process (Python, numpy, scipy, small_gicp, the map and its "
-              f"search structures) | {child:.0f} | process {remote.pid} |")
+        print(f"| the map's registration process (Python, numpy, scipy, pykdtree, small_gicp, the map and "
+              f"its search structures) | {child:.0f} | process {remote.pid} |")
         remote.close()
     print(f"| **total resident** | **{total:.0f}** | |")
     return 0
