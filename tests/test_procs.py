@@ -11,7 +11,12 @@ import time
 PARENT = """
 import sys, time
 from bevdiffloc_ros.procs import start_process, stop_process
-child = start_process([sys.executable, "-c", "import time; time.sleep(120)"])
+# the child takes SIGINT whatever it inherited (a job started with & in a shell without job control
+# ignores it, and stop_process would then wait 10 s before its SIGTERM), then says so on the stdout it
+# shares with this parent
+child = start_process([sys.executable, "-c", "import signal, time; "
+                       "signal.signal(signal.SIGINT, signal.default_int_handler); "
+                       "print('ready', flush=True); time.sleep(120)"])
 try:  # the pid is told from inside the try: a SIGTERM right after it must find the finally armed
     print(child.pid, flush=True)
     time.sleep(120)
@@ -32,11 +37,13 @@ def _alive(pid: int) -> bool:
 
 def test_a_sigterm_to_the_parent_stops_the_child_it_started():
     parent = subprocess.Popen([sys.executable, "-c", PARENT], stdout=subprocess.PIPE, text=True)
-    child = int(parent.stdout.readline())
+    lines = {parent.stdout.readline().strip() for _ in range(2)}  # the child's pid and its "ready"
+    assert "ready" in lines
+    child = int((lines - {"ready"}).pop())
     assert _alive(child)
     parent.send_signal(signal.SIGTERM)
-    assert parent.wait(timeout=30) == 128 + signal.SIGTERM  # SystemExit, after its finally ran
-    deadline = time.monotonic() + 10.0
+    assert parent.wait(timeout=60) == 128 + signal.SIGTERM  # SystemExit, after its finally ran
+    deadline = time.monotonic() + 30.0
     while _alive(child) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not _alive(child), "the child outlived its parent's SIGTERM"
