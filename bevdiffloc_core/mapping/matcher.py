@@ -195,8 +195,11 @@ class MapMatcher:
 
         def build_inlier_tree() -> None:
             try:
-                from pykdtree.kdtree import KDTree  # here: a process without a map never loads its OpenMP
-
+                try:  # here: a process without a map never loads pykdtree's OpenMP
+                    from pykdtree.kdtree import KDTree
+                except ImportError as exc:  # pragma: no cover - a dependency of the package
+                    raise MapError("the map's inlier test needs the pykdtree package: pip install -r "
+                                   "requirements.txt (make setup does)") from exc
                 trees.append(KDTree(map_points, leafsize=16))
             except BaseException as exc:  # re-raised in the caller's thread below
                 trees.append(exc)
@@ -272,11 +275,11 @@ class MapMatcher:
         sg.estimate_covariances(cloud, num_neighbors=n, num_threads=threads)
         return cloud
 
-    def inlier_ratio(self, scan: Scan, T: np.ndarray, threads: int = 1, max_points: int = 0) -> float:
+    def inlier_ratio(self, scan: Scan, T: np.ndarray, max_points: int = 0) -> float:
         """Share of the scan's fine points within ``inlier_distance`` of a map point at pose ``T``
         (``max_points`` > 0: of an evenly spaced subset of about that many points, a cheap score).
-        ``threads`` is not used: the few points the occupied cells leave are searched on pykdtree's
-        OpenMP threads (``OMP_NUM_THREADS``; one in the map's process)."""
+        The few points the occupied cells leave are searched on pykdtree's OpenMP threads
+        (``OMP_NUM_THREADS``; one in the map's process); the answer does not depend on their number."""
         if len(scan) == 0:
             return 0.0
         pts = scan.fine_points
@@ -308,7 +311,7 @@ class MapMatcher:
                            max_correspondence_distance=c.fine_distance, num_threads=threads,
                            max_iterations=c.fine_iterations)
         T = np.asarray(r.T_target_source)
-        ratio = self.inlier_ratio(scan, T, threads)
+        ratio = self.inlier_ratio(scan, T)
         return Registration(T=T, inlier_ratio=ratio, hessian=np.asarray(r.H),
                             iterations=iterations + int(r.iterations), seconds=time.perf_counter() - t0)
 
