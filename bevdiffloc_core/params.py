@@ -3,7 +3,7 @@
 Each :class:`Param` is a ROS parameter of the ``localizer`` node: name, type, default, doc, choices,
 rule, read-only (fixed once the node runs) and offline (changes a scan's pose, so the offline tools take
 it as a flag). :class:`LocalizerParams`, the derived tables and ``config/localizer.yaml`` (``python -m
-bevdiffloc_core.params --write-yaml config/localizer.yaml``) come from it; the tools read the same file
+bevdiffloc_core.param_files --write-yaml config/localizer.yaml``) come from it; the tools read the same file
 (:func:`load_params_file`) and flags (:func:`add_param_flags`). ``validate()`` raises :class:`ParamError`
 naming the parameter and what is allowed, at start and for every ``ros2 param set``. No rclpy here.
 """
@@ -192,6 +192,9 @@ PARAMS: tuple[Param, ...] = (
           "registration) and of the model check's registration; 1 = the same poses bit for bit run to run; "
           "2 = faster on scans back to back (bag_to_poses, a 1,638-scan drive: 68.5 -> 57.0 s), not at "
           "20 Hz; the poses within about 1 cm", low=1, **_OFF),
+    Param("tracking_points", int, 1500, "scan voxels a tracking step registers (the inlier test counts "
+          "them all); 0 = every one (the town's test drives: median error 0.057 -> 0.053 m, a tracking step "
+          "twice the time)", low=0, **_ROFF),
     Param("verify_ratio", float, 0.0, "least share of scan points within 1 m of the map for a verified "
           "pose; 0 = the map's calibrated one (0.9 without)", low=0, high=1,
           rule="(0 = the map's calibrated threshold)", **_OFF),

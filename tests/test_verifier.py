@@ -8,6 +8,7 @@ Thresholds: the figures measured on the sample bag when the map was committed, m
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -117,6 +118,69 @@ def test_the_inlier_ratio_is_the_share_within_the_distance_of_a_map_point(shippe
                 assert m.inlier_ratio(scan, T) == want
     finally:
         m._inlier_cells = cells
+
+
+def test_a_tracking_step_registers_a_thinned_cloud_and_counts_every_voxel(shipped, frames):
+    """The tracking step registers the scan's fine voxels thinned to ``track_points`` (its covariances
+    estimated on those alone), counts the inlier test over all of them, scales its Hessian to them,
+    and builds neither of the global step's clouds."""
+    import small_gicp
+
+    from bevdiffloc_core.mapping.matcher import MapMatcher
+
+    m = shipped[1].matcher
+    cfg = m.config
+    full = MapMatcher(m.map, dataclasses.replace(cfg, track_points=0), build_threads=1)
+    for frame in frames[10:150:35]:
+        scan = m.prepare(frame.points, tracking=True)
+        voxels = small_gicp.voxelgrid_sampling(frame.points.astype(np.float64), cfg.fine_source)
+        n = voxels.size()
+        assert cfg.fine_points > n > cfg.track_points  # a 32-beam scan: about 2,700 voxels
+        np.testing.assert_array_equal(scan.track_points_all, np.asarray(voxels.points())[:, :3])
+        kept = np.asarray(scan.track.points())[:, :3]
+        assert len(kept) == cfg.track_points and len(np.unique(kept, axis=0)) == len(kept)
+        assert {tuple(q) for q in kept} <= {tuple(q) for q in scan.track_points_all}
+        assert scan.track_scale == n / scan.track.size()
+        T = np.asarray(frame.pose).copy()
+        T[:2, 3] += [0.3, -0.2]
+        thin = m.register(scan, T, coarse=False)
+        assert set(scan._built) == {"track"}  # no fine or coarse cloud for a tracking step
+        p = scan.track_points_all @ thin.T[:3, :3].T + thin.T[:3, 3]
+        d, _ = m._inlier_tree.query(p.astype(np.float32),
+                                    distance_upper_bound=cfg.inlier_distance * (1 + 1e-6))
+        assert thin.inlier_ratio == np.count_nonzero(np.isfinite(d)) / n
+        # against the registration of every voxel: centimetres apart, and the same information
+        whole = full.register(full.prepare(frame.points), T, coarse=False)
+        assert np.linalg.norm(thin.T[:2, 3] - whole.T[:2, 3]) < 0.1
+        assert np.linalg.norm(thin.T[:2, 3] - frame.pose[:2, 3]) < 0.15
+        assert abs(thin.inlier_ratio - whole.inlier_ratio) < 0.02
+        ratio = np.diag(thin.hessian)[3:5] / np.diag(whole.hessian)[3:5]
+        assert np.all((ratio > 0.5) & (ratio < 1.5)), ratio  # unscaled: about half
+
+
+def test_tracking_points_reaches_the_matcher_and_0_registers_every_voxel(shipped, frames):
+    from bevdiffloc_core.mapping.loader import matcher_config
+    from bevdiffloc_core.mapping.matcher import MapMatcher
+    from bevdiffloc_core.params import LocalizerParams, ParamError
+
+    assert matcher_config(LocalizerParams()).track_points == 1500
+    assert matcher_config(LocalizerParams(tracking_points=0)).track_points == 0
+    with pytest.raises(ParamError, match="tracking_points"):
+        LocalizerParams(tracking_points=-1).validate()
+    m = shipped[1].matcher
+    every = MapMatcher(m.map, matcher_config(LocalizerParams(tracking_points=0)), build_threads=1)
+    scan = every.prepare(frames[30].points, tracking=True)
+    assert scan.track is scan.fine and scan.track_scale == 1.0
+    np.testing.assert_array_equal(scan.track_points_all, scan.fine_points)
+
+
+def test_a_tracking_cloud_does_not_depend_on_the_threads(shipped, frames):
+    m = shipped[1].matcher
+    for frame in frames[20:60:20]:
+        one, two = m.prepare(frame.points, 1), m.prepare(frame.points, 2)
+        np.testing.assert_array_equal(one.track_points_all, two.track_points_all)
+        np.testing.assert_array_equal(np.asarray(one.track.points()), np.asarray(two.track.points()))
+        np.testing.assert_allclose(np.asarray(one.track.covs()), np.asarray(two.track.covs()), atol=1e-12)
 
 
 def _local_map(shipped, frame, half: float = 80.0):

@@ -22,7 +22,8 @@ from bevdiffloc_core.mapping.verifier import (
 )
 from bevdiffloc_core.params import LocalizerParams, checkpoint_path
 
-__all__ = ["map_file", "load_verifier", "start_map_process", "verifier_config", "calibrated"]
+__all__ = ["map_file", "load_verifier", "start_map_process", "verifier_config", "matcher_config",
+           "calibrated"]
 
 
 def calibrated(params: LocalizerParams, point_map: PointMap | None) -> tuple[float, list[float]]:
@@ -35,6 +36,11 @@ def calibrated(params: LocalizerParams, point_map: PointMap | None) -> tuple[flo
     scale = [float(v) if v > 0 else float(f) for v, f in zip(params.registration_covariance_scale, fitted,
                                                             strict=True)]
     return ratio, scale
+
+
+def matcher_config(params: LocalizerParams) -> MatcherConfig:
+    """The registration's settings from the localizer parameters (fixed once the map is built)."""
+    return MatcherConfig(track_points=int(params.tracking_points))
 
 
 def verifier_config(params: LocalizerParams, base: VerifierConfig | None = None,
@@ -76,10 +82,10 @@ def load_verifier(params: LocalizerParams, estimator, checkpoint_name: str = "th
             process.stop()
         raise
     if params.map_process:
-        return RemoteVerifier(path, point_map, MatcherConfig(), config, process=process)
+        return RemoteVerifier(path, point_map, matcher_config(params), config, process=process)
     if process is not None:
         process.stop()
-    return MapVerifier(MapMatcher(point_map), config)
+    return MapVerifier(MapMatcher(point_map, matcher_config(params)), config)
 
 
 def start_map_process(params: LocalizerParams) -> MapProcess | None:
@@ -88,7 +94,7 @@ def start_map_process(params: LocalizerParams) -> MapProcess | None:
     path = map_file(params)
     if not params.map_process or path is None or not path.is_file():
         return None
-    return MapProcess(path, MatcherConfig())
+    return MapProcess(path, matcher_config(params))
 
 
 def map_file(params: LocalizerParams) -> Path | None:

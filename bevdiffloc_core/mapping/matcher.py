@@ -14,7 +14,11 @@ Settings measured on the synthetic benchmark (docs/results/synth_small_map/repor
 * **coarse** stage: GICP against the target's KdTree, the scan at ``coarse_source`` (1.2 m) voxels,
   correspondences up to ``coarse_distance`` (4 m): the wide basin that repairs a model pose metres off;
 * **fine** stage: VGICP on a Gaussian voxel map of the target at ``fine_voxel`` (1 m), the scan at
-  ``fine_source`` (0.8 m), correspondences up to ``fine_distance`` (1 m); tracking uses it alone;
+  ``fine_source`` (0.8 m), correspondences up to ``fine_distance`` (1 m);
+* **tracking** step: the fine stage alone, on the scan's fine voxels thinned evenly to ``track_points``
+  (1,500 of a 32-beam scan's 2,700), whose covariances alone are estimated: the step's
+  nearest-neighbour searches and iterations are halved (a tracking step 9.5 -> 4.2 ms in process,
+  AMD EPYC). The inlier test still counts all the voxels, so the verdict rests on as many points;
 * **inlier ratio**: the share of the fine-stage scan points within ``inlier_distance`` (1 m) of a
   map point (the map's own points, not the target's) after registration. Right poses score near 1,
   wrong ones far lower. Exact and cheap: a point in a cell of side ``inlier_distance / sqrt(3)``
@@ -77,22 +81,62 @@ class MatcherConfig:
     max_range: float = 100.0
     coarse_points: int = 2500
     fine_points: int = 4000
+    track_points: int = 1500
 
 
 class Scan:
-    """A scan prepared once for any number of registrations: small_gicp clouds at the two source voxels
-    (with covariances) and the fine cloud's points (n, 3) float64 in the sensor frame. The coarse
-    cloud is built on first use (a tracking step never needs it: 15 ms saved on a 120 k-point sweep)."""
+    """A scan prepared once for any number of registrations (:meth:`MapMatcher.prepare`). Every cloud is
+    built on first use, so a step pays only for what it registers with:
 
-    def __init__(self, fine, fine_points: np.ndarray, coarse=None, make_coarse=None) -> None:
-        self.fine, self.fine_points = fine, fine_points
-        self._coarse, self._make_coarse = coarse, make_coarse
+    * ``track``: the tracking step's cloud, the scan at the fine voxel (one-thread voxel grid), thinned
+      evenly to at most ``track_points`` points with their covariances; ``track_points_all``: its
+      voxels before the thinning (n, 3) float64, sensor frame, which the tracking step's inlier test
+      counts;
+    * ``fine``: the global step's fine cloud, with covariances; ``fine_points``: its points, which its
+      inlier test and the hypotheses' ranking count;
+    * ``coarse``: the global step's coarse cloud (a tracking step never needs it or ``fine``).
+    """
+
+    def __init__(self, make_fine, make_coarse=None, make_track=None) -> None:
+        self._make = {"fine": make_fine, "coarse": make_coarse, "track": make_track}
+        self._built: dict = {}
+        self._lock = threading.Lock()  # a model check may ask on its own thread
+
+    def _get(self, what: str):
+        built = self._built.get(what)
+        if built is None:
+            with self._lock:
+                if what not in self._built:
+                    self._built[what] = self._make[what]()
+                built = self._built[what]
+        return built
+
+    @property
+    def fine(self):
+        return self._get("fine")[0]
+
+    @property
+    def fine_points(self) -> np.ndarray:
+        return self._get("fine")[1]
 
     @property
     def coarse(self):
-        if self._coarse is None and self._make_coarse is not None:
-            self._coarse, self._make_coarse = self._make_coarse(), None
-        return self._coarse
+        return self._get("coarse") if self._make["coarse"] is not None else None
+
+    @property
+    def track(self):
+        return self._get("track")[0] if self._make["track"] is not None else self.fine
+
+    @property
+    def track_points_all(self) -> np.ndarray:
+        return self._get("track")[1] if self._make["track"] is not None else self.fine_points
+
+    @property
+    def track_scale(self) -> float:
+        """Voxels of the tracking cloud before its thinning per point kept (>= 1)."""
+        if self._make["track"] is None:
+            return 1.0
+        return len(self.track_points_all) / max(1, self.track.size())
 
     def __len__(self) -> int:
         return len(self.fine_points)
@@ -248,20 +292,30 @@ class MapMatcher:
         the map's own voxel when they are its points)."""
         return int(self.cloud.size())
 
-    def prepare(self, points: np.ndarray, threads: int = 1) -> Scan:
+    def prepare(self, points: np.ndarray, threads: int = 1, tracking: bool = False) -> Scan:
         """Scan points (N, 3) in the sensor frame -> a :class:`Scan` for :meth:`register`: points beyond
         ``max_range`` dropped, each stage's voxel cloud with covariances, thinned evenly to at most
-        ``coarse_points`` / ``fine_points`` points (a 32-beam scan has about 1,600 / 2,600; a denser
-        or noisier cloud is thinned, so its registration costs no more than a bounded one). ``threads``
-        > 1: small_gicp's threaded voxel grid, whose voxels come in an order that changes from run to
-        run (the same voxels)."""
+        ``coarse_points`` / ``fine_points`` / ``track_points`` points (a 32-beam scan has about
+        1,600 / 2,600 / 1,500; a denser or noisier cloud is thinned, so its registration costs no more
+        than a bounded one). Each cloud is built when a step first needs it (``tracking``: the tracking
+        cloud at once, for a scan that a tracking step registers first). ``threads`` > 1:
+        small_gicp's threaded voxel grid, whose voxels come in an order that changes from run to run
+        (the same voxels)."""
         c = self.config
         pts = np.asarray(points)[:, :3]
         r2 = np.einsum("ij,ij->i", pts, pts)  # in the cloud's own precision, before the copy
         pts = np.asarray(pts[r2 <= c.max_range ** 2], dtype=np.float64)  # 120 k points: 6.6 -> 1.5 ms
-        fine = self._voxel_cloud(pts, c.fine_source, c.fine_points, threads)
-        return Scan(fine=fine, fine_points=np.asarray(fine.points())[:, :3].copy(),
-                    make_coarse=lambda: self._voxel_cloud(pts, c.coarse_source, c.coarse_points, threads))
+
+        def fine():
+            cloud = self._voxel_cloud(pts, c.fine_source, c.fine_points, threads)
+            return cloud, np.asarray(cloud.points())[:, :3].copy()
+
+        scan = Scan(make_fine=fine,
+                    make_coarse=lambda: self._voxel_cloud(pts, c.coarse_source, c.coarse_points, threads),
+                    make_track=(lambda: self._track_cloud(pts, threads)) if c.track_points > 0 else None)
+        if tracking:
+            scan.track  # noqa: B018 - built now
+        return scan
 
     def _voxel_cloud(self, pts: np.ndarray, voxel: float, cap: int, threads: int = 1):
         """small_gicp cloud of ``pts`` at ``voxel`` with covariances, at most ``cap`` points."""
@@ -275,14 +329,33 @@ class MapMatcher:
         sg.estimate_covariances(cloud, num_neighbors=n, num_threads=threads)
         return cloud
 
-    def inlier_ratio(self, scan: Scan, T: np.ndarray, max_points: int = 0) -> float:
-        """Share of the scan's fine points within ``inlier_distance`` of a map point at pose ``T``
+    def _track_cloud(self, pts: np.ndarray, threads: int = 1):
+        """The tracking step's cloud and the voxels it was thinned from (:class:`Scan`): one voxel grid
+        at ``fine_source`` (on one thread whatever ``threads``: the kept voxels do not depend on them),
+        at most ``fine_points`` voxels kept for the inlier test, of them at most ``track_points``
+        evenly (every n/track_points-th), whose covariances alone are estimated. A 32-beam scan:
+        2,700 voxels -> 1,500 registered, half the nearest-neighbour searches and half of each
+        iteration, with the inlier test on all 2,700."""
+        sg, c = self._sg, self.config  # one thread: its voxels' order, so the thinning, is fixed
+        vox = sg.voxelgrid_sampling(pts, c.fine_source, num_threads=1)
+        every = np.asarray(vox.points())[:, :3]
+        if len(every) > c.fine_points:
+            every = every[:: -(-len(every) // c.fine_points)]
+        n = len(every)  # evenly: track_points of them, whatever their number
+        kept = every[np.arange(c.track_points) * n // c.track_points] if n > c.track_points else every
+        cloud = sg.PointCloud(np.ascontiguousarray(kept))
+        sg.estimate_covariances(cloud, num_neighbors=c.neighbours, num_threads=threads)
+        return cloud, np.ascontiguousarray(every)
+
+    def inlier_ratio(self, scan: Scan, T: np.ndarray, max_points: int = 0, tracking: bool = False) -> float:
+        """Share of the scan's fine points (``tracking``: the tracking cloud's voxels before their
+        thinning, :class:`Scan`) within ``inlier_distance`` of a map point at pose ``T``
         (``max_points`` > 0: of an evenly spaced subset of about that many points, a cheap score).
         The few points the occupied cells leave are searched on pykdtree's OpenMP threads
         (``OMP_NUM_THREADS``; one in the map's process); the answer does not depend on their number."""
-        if len(scan) == 0:
+        pts = scan.track_points_all if tracking else scan.fine_points
+        if len(pts) == 0:
             return 0.0
-        pts = scan.fine_points
         if max_points and len(pts) > max_points:
             pts = pts[:: -(-len(pts) // max_points)]
         p = pts @ T[:3, :3].T + T[:3, 3]
@@ -297,7 +370,11 @@ class MapMatcher:
         return n / len(p)
 
     def register(self, scan: Scan, T_init: np.ndarray, coarse: bool = True, threads: int = 1) -> Registration:
-        """Refine ``T_init`` (T_map_sensor): the coarse stage (when ``coarse``), then the fine stage."""
+        """Refine ``T_init`` (T_map_sensor). ``coarse``: the global step's registration, the coarse stage
+        then the fine stage on the scan's fine cloud; else the tracking step's, the fine stage alone on
+        its tracking cloud, whose Hessian is scaled to the voxels it was thinned from (a subset's
+        information is about that share of the whole's), so that both steps' covariances hold the
+        same scales. The inlier ratio is of the points each step's cloud came from."""
         c = self.config
         t0 = time.perf_counter()
         T = np.asarray(T_init, dtype=np.float64)
@@ -307,12 +384,13 @@ class MapMatcher:
                                registration_type="GICP", max_correspondence_distance=c.coarse_distance,
                                num_threads=threads, max_iterations=c.coarse_iterations)
             T, iterations = np.asarray(r.T_target_source), iterations + int(r.iterations)
-        r = self._sg.align(self.voxels, scan.fine, init_T_target_source=T,
+        r = self._sg.align(self.voxels, scan.fine if coarse else scan.track, init_T_target_source=T,
                            max_correspondence_distance=c.fine_distance, num_threads=threads,
                            max_iterations=c.fine_iterations)
         T = np.asarray(r.T_target_source)
-        ratio = self.inlier_ratio(scan, T)
-        return Registration(T=T, inlier_ratio=ratio, hessian=np.asarray(r.H),
+        ratio = self.inlier_ratio(scan, T, tracking=not coarse)
+        H = np.asarray(r.H) if coarse else np.asarray(r.H) * scan.track_scale
+        return Registration(T=T, inlier_ratio=ratio, hessian=H,
                             iterations=iterations + int(r.iterations), seconds=time.perf_counter() - t0)
 
 

@@ -172,8 +172,9 @@ class _RemoteMatcher:
     def target_voxel(self) -> float:
         return self._owner._info().target_voxel
 
-    def prepare(self, points: np.ndarray, threads: int = 1) -> RemoteScan:
-        # prepared in the child, on the threads of the first call that sends its points
+    def prepare(self, points: np.ndarray, threads: int = 1, tracking: bool = False) -> RemoteScan:
+        # prepared in the child, on the threads of the first call that sends its points (a track: with
+        # the tracking cloud at once)
         return RemoteScan(next(self._owner._ids), np.ascontiguousarray(np.asarray(points)[:, :3]))
 
     def wait_cells(self, timeout: float | None = None) -> bool:
@@ -338,7 +339,7 @@ def _serve(conn: Connection) -> None:
             elif kind in ("track", "global"):
                 _, sid, points, *args = request
                 if points is not None:  # args[1]: the call's threads (track and global alike)
-                    scans[sid] = verifier.matcher.prepare(points, args[1])
+                    scans[sid] = verifier.matcher.prepare(points, args[1], tracking=kind == "track")
                     while len(scans) > KEEP_SCANS:
                         scans.popitem(last=False)
                 scan = scans.get(sid)

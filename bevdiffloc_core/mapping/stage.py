@@ -95,10 +95,11 @@ class MapStage:
         """Lose the track (a new recording starts)."""
         self.tracker.reset()
 
-    def prepare(self, work: Pending, threads: int = 1) -> None:
-        """The scan prepared for registration (once per scan, on the first caller's ``threads``)."""
+    def prepare(self, work: Pending, threads: int = 1, tracking: bool = False) -> None:
+        """The scan prepared for registration (once per scan, on the first caller's ``threads``;
+        ``tracking``: with the tracking step's cloud built at once)."""
         if work.scan is None:
-            work.scan = self.verifier.matcher.prepare(work.cloud, threads)
+            work.scan = self.verifier.matcher.prepare(work.cloud, threads, tracking)
 
     def neighbours(self, work: Pending) -> np.ndarray | None:
         """The database's hypotheses of the newest scan (sensor poses (K, 3)), or None."""
@@ -110,7 +111,7 @@ class MapStage:
         if not (self.tracking and self.tracker.active) or self.forced(work):
             return None
         t0 = time.perf_counter()
-        self.prepare(work, self.threads)
+        self.prepare(work, self.threads, tracking=True)
         tracked = self.verifier.track(work.scan, self.tracker.predict(work.stamp_ns), threads=self.threads)
         work.timings["track"] = time.perf_counter() - t0
         return tracked

@@ -242,7 +242,8 @@ class MapVerifier:
                 R = np.eye(4)
                 R[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
                 turned.append(starts[0] @ R)
-            scores = [self.matcher.inlier_ratio(scan, T, max_points=c.score_points) for T in turned]
+            scores = [self.matcher.inlier_ratio(scan, T, max_points=c.score_points, tracking=True)
+                      for T in turned]
             fine_ratio = reg.inlier_ratio
             for k in sorted(range(len(turned)), key=lambda i: -scores[i])[:c.track_search]:
                 if scores[k] <= fine_ratio:  # no turn fits better than where the fine stage ended
