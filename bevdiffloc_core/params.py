@@ -192,9 +192,10 @@ PARAMS: tuple[Param, ...] = (
           "registration) and of the model check's registration; 1 = the same poses bit for bit run to run; "
           "2 = faster on scans back to back (bag_to_poses, a 1,638-scan drive: 68.5 -> 57.0 s), not at "
           "20 Hz; the poses within about 1 cm", low=1, **_OFF),
-    Param("tracking_points", int, 1500, "scan voxels a tracking step registers (the inlier test counts "
-          "them all); 0 = every one (the town's test drives: median error 0.057 -> 0.053 m, a tracking step "
-          "twice the time)", low=0, **_ROFF),
+    Param("tracking_points", int, -1, "scan voxels a tracking step registers (the inlier test counts "
+          "them all): -1 = the map's choice (build_map --calibrate tries 1500 against every voxel; 1500 "
+          "for a map without calibration), 0 = every one (the town's test drives: median error 0.057 -> "
+          "0.053 m, a tracking step about twice the time)", low=-1, **_ROFF),
     Param("verify_ratio", float, 0.0, "least share of scan points within 1 m of the map for a verified "
           "pose; 0 = the map's calibrated one (0.9 without)", low=0, high=1,
           rule="(0 = the map's calibrated threshold)", **_OFF),

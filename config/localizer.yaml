@@ -55,7 +55,7 @@
     model_check_period: 1.0         # s between the model's global checks while tracking (0 = every scan)
     model_check_delay: 0.3          # s after a model check's scan at which its answer is applied; the check runs beside the tracking meanwhile (0 = on its own scan, which waits for it)
     registration_threads: 1         # small_gicp threads of a tracking step (scan preparation and registration) and of the model check's registration; 1 = the same poses bit for bit run to run; 2 = faster on scans back to back (bag_to_poses, a 1,638-scan drive: 68.5 -> 57.0 s), not at 20 Hz; the poses within about 1 cm
-    tracking_points: 1500           # scan voxels a tracking step registers (the inlier test counts them all); 0 = every one (the town's test drives: median error 0.057 -> 0.053 m, a tracking step twice the time)
+    tracking_points: -1             # scan voxels a tracking step registers (the inlier test counts them all): -1 = the map's choice (build_map --calibrate tries 1500 against every voxel; 1500 for a map without calibration), 0 = every one (the town's test drives: median error 0.057 -> 0.053 m, a tracking step about twice the time)
     verify_ratio: 0.0               # least share of scan points within 1 m of the map for a verified pose; 0 = the map's calibrated one (0.9 without)
     early_accept_ratio: 0.95        # the global step stops at the first hypothesis with this inlier ratio
     max_hypotheses: 8               # most hypotheses registered per global step

@@ -179,6 +179,26 @@ def test_build_map_calibrates_the_map_on_its_training_scans(sim_map):
     assert cal["errors"]["n"] >= 10 and cal["errors"]["median_m"] < 0.05
 
 
+def test_calibration_chooses_the_tracking_cloud_by_the_tracking_covariance_it_gives(sim_map):
+    from bevdiffloc_core.mapping.calibrate import THINNING_TOLERANCE
+    from bevdiffloc_core.mapping.matcher import TRACKING_POINTS, tracking_points_of
+
+    cal = sim_map.info["calibration"]
+    semi = cal["tracking_semi_major_m"]
+    assert set(semi) == {str(TRACKING_POINTS), "0"} and all(v > 0 for v in semi.values())
+    thin = semi[str(TRACKING_POINTS)] <= THINNING_TOLERANCE * semi["0"]
+    assert cal["tracking_points"] == (TRACKING_POINTS if thin else 0)
+    assert tracking_points_of(sim_map) == cal["tracking_points"]
+
+
+def test_a_maps_tracking_points_without_a_choice():
+    from bevdiffloc_core.mapping.matcher import TRACKING_POINTS, tracking_points_of
+
+    assert tracking_points_of(_map(None)) == TRACKING_POINTS  # no calibration: the town's choice
+    assert tracking_points_of(_map({"verify_ratio": 0.8})) == 0  # calibrated on every voxel before
+    assert tracking_points_of(_map({"verify_ratio": 0.8, "tracking_points": 1500})) == 1500
+
+
 def test_calibration_is_deterministic_for_a_seed(sim_bags, sim_map):
     again = build_map(sim_bags, voxel=0.4, calibrate=8, seed=0, progress=False)
     assert _without_seconds(again.info["calibration"]) == _without_seconds(sim_map.info["calibration"])

@@ -163,11 +163,12 @@ def test_tracking_points_reaches_the_matcher_and_0_registers_every_voxel(shipped
     from bevdiffloc_core.mapping.matcher import MapMatcher
     from bevdiffloc_core.params import LocalizerParams, ParamError
 
-    assert matcher_config(LocalizerParams()).track_points == 1500
+    assert matcher_config(LocalizerParams()).track_points == -1  # the map's choice
     assert matcher_config(LocalizerParams(tracking_points=0)).track_points == 0
     with pytest.raises(ParamError, match="tracking_points"):
-        LocalizerParams(tracking_points=-1).validate()
+        LocalizerParams(tracking_points=-2).validate()
     m = shipped[1].matcher
+    assert "calibration" not in m.map.info and m.config.track_points == 1500  # the shipped map's
     every = MapMatcher(m.map, matcher_config(LocalizerParams(tracking_points=0)), build_threads=1)
     scan = every.prepare(frames[30].points, tracking=True)
     assert scan.track is scan.fine and scan.track_scale == 1.0

@@ -81,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{', '.join(info['sources'])} ({info['voxels_seen']:,} voxels seen, those hit by fewer than "
           f"{info['min_hits']} scans left out); {path.stat().st_size / 1e6:.1f} MB; "
           f"built in {info['seconds']:.1f} s")
+    from bevdiffloc_core.mapping.matcher import TRACKING_POINTS
+
     cal = info.get("calibration")
     if cal:
         r, w, nan = cal["right"], cal["wrong"], float("nan")
@@ -90,6 +92,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{w.get('max', nan):.3f} (n = {w['n']}) -> verify_ratio {cal['verify_ratio']:.3f} "
               f"({100 * cal['right_verified']:.1f} % of the right ones pass); registration covariance "
               f"scale {cal.get('registration_covariance_scale', 'not fitted (too few right registrations)')}")
+        semi = cal.get("tracking_semi_major_m", {})
+        tp = cal.get("tracking_points", 0)
+        print(f"tracking registers {f'{tp} of the scan voxels' if tp else 'every scan voxel'} (tracking "
+              f"covariance's median 95 % semi-major: {semi.get(str(TRACKING_POINTS))} m on "
+              f"{TRACKING_POINTS} voxels, {semi.get('0')} m on every one)")
         if r["n"] and cal["right_verified"] < 0.8:
             print(f"build_map: warning: only {100 * cal['right_verified']:.0f} % of the right registrations "
                   "reach the calibrated threshold: the map separates right from wrong poses poorly here "

@@ -22,7 +22,13 @@ map of key frames 3.5 m apart with INS poses scores about 0.95, and a wrong one 
   figure can show 99.5 % precision, so a margin above the worst wrong case is what protects the
   verified poses;
 * the registration covariance's scales are fitted on the right registrations so that 95 % of their
-  errors lie inside the 95 % region (x-y ellipse, yaw interval), with the given floor.
+  errors lie inside the 95 % region (x-y ellipse, yaw interval), with the given floor;
+* the **tracking cloud**: the tracking trial runs twice, on the scan's fine voxels thinned to
+  ``TRACKING_POINTS`` (1,500) and on every one; the thinned cloud is chosen (``tracking_points``) when
+  the tracking covariance it gives, with the scales fitted for it, has a median 95 % semi-major axis
+  at most ``THINNING_TOLERANCE`` (1.05) times every voxel's, and the threshold and scales come from
+  the chosen one's trials. On KITTI's HDL-64E training scans the thinned cloud widened it from 0.29
+  to 0.36 m (every voxel is chosen); on the simulated town it cost 3 mm of median error.
 
 The result goes into the map's ``info["calibration"]``; the localizer uses it when its
 ``verify_ratio`` / ``registration_covariance_scale`` parameters are 0 (the shipped defaults).
@@ -40,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bevdiffloc_core.geometry import pose2d_of, wrap_angle
+from bevdiffloc_core.mapping.matcher import TRACKING_POINTS
 
 __all__ = ["HeldScan", "calibrate", "fit_scale", "threshold_of", "CHI2_2D_95", "CHI2_1D_95"]
 
@@ -48,6 +55,9 @@ CHI2_1D_95 = 3.841458820694124
 #: a registration this close to the truth is right; farther than the SR bounds it is wrong
 RIGHT_M, RIGHT_DEG = 0.5, 1.0
 WRONG_M, WRONG_DEG = 2.0, 5.0
+#: the thinned tracking cloud is chosen when its tracking covariance's median 95 % semi-major axis is at
+#: most this many times every voxel's
+THINNING_TOLERANCE = 1.05
 
 
 @dataclass
@@ -138,6 +148,10 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
     rng = np.random.default_rng(seed)
     raw = VerifierConfig(cov_scale_xy=1.0, cov_scale_yaw=1.0, cov_floor_xy=0.0, cov_floor_yaw=0.0)  # unscaled
     right, wrong, errors, covs, lost = [], [], [], [], 0
+    # the tracking trial on each candidate tracking cloud (TRACKING_POINTS voxels, every voxel): its
+    # right ratio, error and covariance apart; the global and wrong trials are the same for both
+    tracked: dict[int, dict[str, list]] = {k: {"right": [], "errors": [], "covs": [], "lost": []}
+                                           for k in (TRACKING_POINTS, 0)}
     xy_all = np.asarray(poses, np.float64)[:, :2]
     for h in progress_bar(held, desc="calibrate", unit="scan", disable=not progress):
         T = np.asarray(h.T, np.float64)
@@ -148,6 +162,7 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
         pm = PointMap(points=local, voxel=voxel, poses=np.asarray(poses)[others])
         verifier = MapVerifier(MapMatcher(pm, matcher_config), raw)
         scan = verifier.matcher.prepare(h.points)
+        track_scans = {k: verifier.matcher.prepare(h.points, track_points=k) for k in tracked}
         side = rng.choice([-1.0, 1.0])
         jitter = rng.normal(0, 0.3 / math.sqrt(2), 2)
         trials = [("track", _start(T, *jitter, math.radians(rng.uniform(-1, 1)))),
@@ -167,7 +182,17 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
             T0 = verifier.initial_T(start)
             if kind == "track":  # the tracking step: the fine stage alone, from the true height
                 T0[2, 3] = T[2, 3]
-            reg = verifier.matcher.register(scan, T0, coarse=kind != "track")
+                for k, out in tracked.items():
+                    reg = verifier.matcher.register(track_scans[k], T0, coarse=False)
+                    e = _error(reg.T, T)
+                    if math.hypot(e[0], e[1]) < RIGHT_M and math.degrees(abs(e[2])) < RIGHT_DEG:
+                        out["right"].append(reg.inlier_ratio)
+                        out["errors"].append(e)
+                        out["covs"].append(verifier.covariance(reg))
+                    elif math.hypot(e[0], e[1]) > WRONG_M or math.degrees(abs(e[2])) > WRONG_DEG:
+                        out["lost"].append(reg.inlier_ratio)
+                continue
+            reg = verifier.matcher.register(scan, T0, coarse=True)
             e = _error(reg.T, T)
             e_t, e_y = math.hypot(e[0], e[1]), math.degrees(abs(e[2]))
             if e_t < RIGHT_M and e_y < RIGHT_DEG:
@@ -178,29 +203,52 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
             elif e_t > WRONG_M or e_y > WRONG_DEG:  # a near start that stopped short is wrong too
                 wrong.append(reg.inlier_ratio)
                 lost += kind != "wrong"
-    right_a, wrong_a = np.asarray(right), np.asarray(wrong)
+    # which tracking cloud: the thinned one when the tracking covariance it gives (each with its own
+    # fitted scales) is no wider than every voxel's, within THINNING_TOLERANCE
+    fits = {k: _fit(errors + t["errors"], covs + t["covs"], cov_floor, len(t["errors"]))
+            for k, t in tracked.items()}
+    semi = {k: f["tracking_semi_major_m"] if f else math.nan for k, f in fits.items()}
+    thin = math.isfinite(semi[TRACKING_POINTS]) and semi[TRACKING_POINTS] <= THINNING_TOLERANCE * semi[0]
+    chosen = TRACKING_POINTS if thin else 0
+    t = tracked[chosen]
+    right_a, wrong_a = np.asarray(right + t["right"]), np.asarray(wrong + t["lost"])
     thr = threshold_of(right_a, wrong_a, margin)
     out = {"verify_ratio": round(thr, 4), "margin": margin, "scans": len(held), "seed": seed,
-           "right": _stats(right_a), "wrong": _stats(wrong_a), "right_lost": lost,
+           "right": _stats(right_a), "wrong": _stats(wrong_a), "right_lost": lost + len(t["lost"]),
            "right_verified": float(np.mean(right_a >= thr)) if len(right_a) else float("nan"),
-           "registration_covariance_floor": list(cov_floor)}
-    if len(errors) >= 10:
-        err, cov = np.asarray(errors), np.asarray(covs)
-        fx, fy = cov_floor
-
-        def d2_xy(s: float) -> np.ndarray:
-            C = cov[:, :2, :2] * s + np.eye(2) * fx ** 2
-            return np.einsum("ni,nij,nj->n", err[:, :2], np.linalg.inv(C), err[:, :2])
-
-        def d2_yaw(s: float) -> np.ndarray:
-            return err[:, 2] ** 2 / (cov[:, 2, 2] * s + fy ** 2)
-
-        sxy, syaw = fit_scale(d2_xy, CHI2_2D_95), fit_scale(d2_yaw, CHI2_1D_95)
-        out["registration_covariance_scale"] = [round(sxy, 4), round(syaw, 4)]
-        out["errors"] = {"n": len(err), "median_m": float(np.median(np.hypot(err[:, 0], err[:, 1]))),
-                         "median_deg": float(np.degrees(np.median(np.abs(err[:, 2]))))}
+           "registration_covariance_floor": list(cov_floor),
+           "tracking_points": chosen,
+           "tracking_semi_major_m": {str(k): (round(v, 4) if math.isfinite(v) else None)
+                                     for k, v in semi.items()}}
+    if fits[chosen]:
+        out["registration_covariance_scale"] = fits[chosen]["scale"]
+        out["errors"] = fits[chosen]["errors"]
     out["seconds"] = round(time.perf_counter() - t0, 1)
     return out
+
+
+def _fit(errors: list, covs: list, cov_floor: tuple[float, float], tracking: int) -> dict | None:
+    """Covariance scales fitted on the right registrations (``errors`` (n, 3), unscaled ``covs``
+    (n, 3, 3); the last ``tracking`` of them the tracking trials), the errors' medians, and the median
+    95 % semi-major axis of the tracking trials' published x-y covariance; None with fewer than 10."""
+    if len(errors) < 10:
+        return None
+    err, cov = np.asarray(errors), np.asarray(covs)
+    fx, fy = cov_floor
+
+    def d2_xy(s: float) -> np.ndarray:
+        C = cov[:, :2, :2] * s + np.eye(2) * fx ** 2
+        return np.einsum("ni,nij,nj->n", err[:, :2], np.linalg.inv(C), err[:, :2])
+
+    def d2_yaw(s: float) -> np.ndarray:
+        return err[:, 2] ** 2 / (cov[:, 2, 2] * s + fy ** 2)
+
+    sxy, syaw = fit_scale(d2_xy, CHI2_2D_95), fit_scale(d2_yaw, CHI2_1D_95)
+    C = cov[len(cov) - tracking:, :2, :2] * round(sxy, 4) + np.eye(2) * fx ** 2
+    semi = float(np.median(np.sqrt(CHI2_2D_95 * np.linalg.eigvalsh(C)[:, -1]))) if tracking else math.nan
+    return {"scale": [round(sxy, 4), round(syaw, 4)], "tracking_semi_major_m": semi,
+            "errors": {"n": len(err), "median_m": float(np.median(np.hypot(err[:, 0], err[:, 1]))),
+                       "median_deg": float(np.degrees(np.median(np.abs(err[:, 2]))))}}
 
 
 def _stats(a: np.ndarray) -> dict:

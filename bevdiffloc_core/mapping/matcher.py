@@ -17,8 +17,12 @@ Settings measured on the synthetic benchmark (docs/results/synth_small_map/repor
   ``fine_source`` (0.8 m), correspondences up to ``fine_distance`` (1 m);
 * **tracking** step: the fine stage alone, on the scan's fine voxels thinned evenly to ``track_points``
   (1,500 of a 32-beam scan's 2,700), whose covariances alone are estimated: the step's
-  nearest-neighbour searches and iterations are halved (a tracking step 9.5 -> 4.2 ms in process,
-  AMD EPYC). The inlier test still counts all the voxels, so the verdict rests on as many points;
+  nearest-neighbour searches and iterations are about halved (a tracking step 9.5 -> 4.2 ms in
+  process, AMD EPYC). The inlier test still counts all the voxels, so the verdict rests on as many
+  points. Whether a map's scans may be thinned is the map's: on the town's validation drives it
+  cost 3 mm of median error and no verdict, but on KITTI's HDL-64E training scans it widened the
+  tracking covariance (median 95 % semi-major 0.29 -> 0.36 m), so ``build_map --calibrate`` tries
+  both on the map's own scans and stores its choice (:func:`tracking_points_of`);
 * **inlier ratio**: the share of the fine-stage scan points within ``inlier_distance`` (1 m) of a
   map point (the map's own points, not the target's) after registration. Right poses score near 1,
   wrong ones far lower. Exact and cheap: a point in a cell of side ``inlier_distance / sqrt(3)``
@@ -47,17 +51,21 @@ import math
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from bevdiffloc_core.mapping.pointmap import MapError, PointMap
 
-__all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration", "OccupiedCells", "TARGET_SCALE"]
+__all__ = ["MapMatcher", "MatcherConfig", "Scan", "Registration", "OccupiedCells", "TARGET_SCALE",
+           "TRACKING_POINTS", "tracking_points_of"]
 
 #: a map above ``MatcherConfig.target_points`` registers to its points averaged into voxels this many
 #: times its own
 TARGET_SCALE = 2
+#: scan voxels a tracking step registers on a map without calibration, and what a calibration tries
+#: against every voxel (``MatcherConfig.track_points`` -1: the map's choice)
+TRACKING_POINTS = 1500
 #: :class:`OccupiedCells` holds a map's occupancy as bits when they take at most this many bytes, or no
 #: more than the occupied cells' sorted keys would
 BITMAP_BYTES = 64 << 20
@@ -66,7 +74,8 @@ BITMAP_BYTES = 64 << 20
 @dataclass(frozen=True)
 class MatcherConfig:
     """Registration settings (metres, iterations, points); see the module docstring. ``target_points``
-    0 registers to the map's own points whatever their number."""
+    0 registers to the map's own points whatever their number; ``track_points`` 0 tracks on every fine
+    voxel, -1 takes the map's choice (:func:`tracking_points_of`)."""
 
     target_points: int = 600_000
     coarse_source: float = 1.2
@@ -81,7 +90,18 @@ class MatcherConfig:
     max_range: float = 100.0
     coarse_points: int = 2500
     fine_points: int = 4000
-    track_points: int = 1500
+    track_points: int = -1
+
+
+def tracking_points_of(point_map: PointMap) -> int:
+    """The scan voxels a tracking step registers against ``point_map`` when the parameters leave it to
+    the map: its calibration's choice (``build_map --calibrate`` measures both on its training scans),
+    0 (every voxel) for a map calibrated before the choice existed, :data:`TRACKING_POINTS` for a map
+    without calibration (chosen on the simulated town's validation drives)."""
+    cal = point_map.info.get("calibration") if point_map.info else None
+    if not cal:
+        return TRACKING_POINTS
+    return max(0, int(cal.get("tracking_points", 0)))
 
 
 class Scan:
@@ -225,6 +245,8 @@ class MapMatcher:
         self._sg = small_gicp
         self.map = point_map
         self.config = config or MatcherConfig()
+        if self.config.track_points < 0:  # the map's choice
+            self.config = replace(self.config, track_points=tracking_points_of(point_map))
         self.threads = max(1, int(threads))
         t0 = time.perf_counter()
         pts = point_map.points.astype(np.float64)
@@ -292,13 +314,15 @@ class MapMatcher:
         the map's own voxel when they are its points)."""
         return int(self.cloud.size())
 
-    def prepare(self, points: np.ndarray, threads: int = 1, tracking: bool = False) -> Scan:
+    def prepare(self, points: np.ndarray, threads: int = 1, tracking: bool = False,
+                track_points: int | None = None) -> Scan:
         """Scan points (N, 3) in the sensor frame -> a :class:`Scan` for :meth:`register`: points beyond
         ``max_range`` dropped, each stage's voxel cloud with covariances, thinned evenly to at most
         ``coarse_points`` / ``fine_points`` / ``track_points`` points (a 32-beam scan has about
         1,600 / 2,600 / 1,500; a denser or noisier cloud is thinned, so its registration costs no more
         than a bounded one). Each cloud is built when a step first needs it (``tracking``: the tracking
-        cloud at once, for a scan that a tracking step registers first). ``threads`` > 1:
+        cloud at once, for a scan that a tracking step registers first; ``track_points``: instead of
+        the config's, for a calibration that compares them). ``threads`` > 1:
         small_gicp's threaded voxel grid, whose voxels come in an order that changes from run to run
         (the same voxels)."""
         c = self.config
@@ -310,9 +334,10 @@ class MapMatcher:
             cloud = self._voxel_cloud(pts, c.fine_source, c.fine_points, threads)
             return cloud, np.asarray(cloud.points())[:, :3].copy()
 
+        keep = c.track_points if track_points is None else int(track_points)
         scan = Scan(make_fine=fine,
                     make_coarse=lambda: self._voxel_cloud(pts, c.coarse_source, c.coarse_points, threads),
-                    make_track=(lambda: self._track_cloud(pts, threads)) if c.track_points > 0 else None)
+                    make_track=(lambda: self._track_cloud(pts, keep, threads)) if keep > 0 else None)
         if tracking:
             scan.track  # noqa: B018 - built now
         return scan
@@ -329,20 +354,20 @@ class MapMatcher:
         sg.estimate_covariances(cloud, num_neighbors=n, num_threads=threads)
         return cloud
 
-    def _track_cloud(self, pts: np.ndarray, threads: int = 1):
+    def _track_cloud(self, pts: np.ndarray, keep: int, threads: int = 1):
         """The tracking step's cloud and the voxels it was thinned from (:class:`Scan`): one voxel grid
         at ``fine_source`` (on one thread whatever ``threads``: the kept voxels do not depend on them),
-        at most ``fine_points`` voxels kept for the inlier test, of them at most ``track_points``
-        evenly (every n/track_points-th), whose covariances alone are estimated. A 32-beam scan:
-        2,700 voxels -> 1,500 registered, half the nearest-neighbour searches and half of each
-        iteration, with the inlier test on all 2,700."""
+        at most ``fine_points`` voxels kept for the inlier test, of them at most ``keep`` evenly
+        (every n/keep-th), whose covariances alone are estimated. A 32-beam scan: 1,500 of its 2,700
+        voxels registered, half the nearest-neighbour searches and half of each iteration, with the
+        inlier test on all 2,700."""
         sg, c = self._sg, self.config  # one thread: its voxels' order, so the thinning, is fixed
         vox = sg.voxelgrid_sampling(pts, c.fine_source, num_threads=1)
         every = np.asarray(vox.points())[:, :3]
         if len(every) > c.fine_points:
             every = every[:: -(-len(every) // c.fine_points)]
-        n = len(every)  # evenly: track_points of them, whatever their number
-        kept = every[np.arange(c.track_points) * n // c.track_points] if n > c.track_points else every
+        n = len(every)  # evenly: keep of them, whatever their number
+        kept = every[np.arange(keep) * n // keep] if n > keep else every
         cloud = sg.PointCloud(np.ascontiguousarray(kept))
         sg.estimate_covariances(cloud, num_neighbors=c.neighbours, num_threads=threads)
         return cloud, np.ascontiguousarray(every)
