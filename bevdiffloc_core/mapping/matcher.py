@@ -17,12 +17,13 @@ Settings measured on the synthetic benchmark (docs/results/synth_small_map/repor
   ``fine_source`` (0.8 m), correspondences up to ``fine_distance`` (1 m);
 * **tracking** step: the fine stage alone, on the scan's fine voxels thinned evenly to ``track_points``
   (1,500 of a 32-beam scan's 2,700), whose covariances alone are estimated: the step's
-  nearest-neighbour searches and iterations are about halved (a tracking step 9.5 -> 4.2 ms in
-  process, AMD EPYC). The inlier test still counts all the voxels, so the verdict rests on as many
-  points. Whether a map's scans may be thinned is the map's: on the town's validation drives it
-  cost 3 mm of median error and no verdict, but on KITTI's HDL-64E training scans it widened the
-  tracking covariance (median 95 % semi-major 0.29 -> 0.36 m), so ``build_map --calibrate`` tries
-  both on the map's own scans and stores its choice (:func:`tracking_points_of`);
+  nearest-neighbour searches and iterations are about halved (a tracking step 9.2 -> 5.3 ms in
+  process, 12.2 -> 7.7 ms paced at 20 Hz; AMD EPYC, ``bench/bench_tracking.py``). The inlier test
+  still counts all the voxels, so the verdict rests on as many points. Whether a map's scans may be
+  thinned is the map's: on the town's validation drives it cost 3 mm of median error and no
+  verdict, but on KITTI's HDL-64E training scans it widened the tracking covariance (median 95 %
+  semi-major 0.29 -> 0.36 m), so ``build_map --calibrate`` tries both on the map's own scans and
+  stores its choice (:func:`tracking_points_of`);
 * **inlier ratio**: the share of the fine-stage scan points within ``inlier_distance`` (1 m) of a
   map point (the map's own points, not the target's) after registration. Right poses score near 1,
   wrong ones far lower. Exact and cheap: a point in a cell of side ``inlier_distance / sqrt(3)``
