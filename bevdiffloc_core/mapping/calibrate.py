@@ -105,6 +105,15 @@ def _error(T: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.array([p[0] - g[0], p[1] - g[1], wrap_angle(p[2] - g[2])])
 
 
+def _outcome(e: np.ndarray) -> str | None:
+    """A registration's error (dx, dy, dyaw) -> "right" (within RIGHT_M / RIGHT_DEG), "wrong" (beyond
+    the SR bounds) or None (between: neither)."""
+    e_t, e_y = math.hypot(e[0], e[1]), math.degrees(abs(e[2]))
+    if e_t < RIGHT_M and e_y < RIGHT_DEG:
+        return "right"
+    return "wrong" if e_t > WRONG_M or e_y > WRONG_DEG else None
+
+
 def _start(truth: np.ndarray, dx: float, dy: float, dyaw: float) -> np.ndarray:
     """Planar start (3,) from a true pose moved by (dx, dy) in its own frame and turned by dyaw."""
     x, y, yaw = pose2d_of(truth)
@@ -161,8 +170,8 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
         others = np.delete(np.arange(len(poses)), h.pose_index)
         pm = PointMap(points=local, voxel=voxel, poses=np.asarray(poses)[others])
         verifier = MapVerifier(MapMatcher(pm, matcher_config), raw)
-        scan = verifier.matcher.prepare(h.points)
         track_scans = {k: verifier.matcher.prepare(h.points, track_points=k) for k in tracked}
+        scan = track_scans[0]  # its fine and coarse clouds serve the global trials too (built once)
         side = rng.choice([-1.0, 1.0])
         jitter = rng.normal(0, 0.3 / math.sqrt(2), 2)
         trials = [("track", _start(T, *jitter, math.radians(rng.uniform(-1, 1)))),
@@ -185,22 +194,23 @@ def calibrate(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray, hits: np.n
                 for k, out in tracked.items():
                     reg = verifier.matcher.register(track_scans[k], T0, coarse=False)
                     e = _error(reg.T, T)
-                    if math.hypot(e[0], e[1]) < RIGHT_M and math.degrees(abs(e[2])) < RIGHT_DEG:
+                    verdict = _outcome(e)
+                    if verdict == "right":
                         out["right"].append(reg.inlier_ratio)
                         out["errors"].append(e)
                         out["covs"].append(verifier.covariance(reg))
-                    elif math.hypot(e[0], e[1]) > WRONG_M or math.degrees(abs(e[2])) > WRONG_DEG:
+                    elif verdict == "wrong":
                         out["lost"].append(reg.inlier_ratio)
                 continue
             reg = verifier.matcher.register(scan, T0, coarse=True)
             e = _error(reg.T, T)
-            e_t, e_y = math.hypot(e[0], e[1]), math.degrees(abs(e[2]))
-            if e_t < RIGHT_M and e_y < RIGHT_DEG:
+            verdict = _outcome(e)
+            if verdict == "right":
                 right.append(reg.inlier_ratio)
                 if kind != "wrong":
                     errors.append(e)
                     covs.append(verifier.covariance(reg))
-            elif e_t > WRONG_M or e_y > WRONG_DEG:  # a near start that stopped short is wrong too
+            elif verdict == "wrong":  # a near start that stopped short is wrong too
                 wrong.append(reg.inlier_ratio)
                 lost += kind != "wrong"
     # which tracking cloud: the thinned one when the tracking covariance it gives (each with its own

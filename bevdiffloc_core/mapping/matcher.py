@@ -159,9 +159,6 @@ class Scan:
             return 1.0
         return len(self.track_points_all) / max(1, self.track.size())
 
-    def __len__(self) -> int:
-        return len(self.fine_points)
-
 
 @dataclass
 class Registration:
