@@ -104,7 +104,8 @@ class Feeder:
 
         os.environ.update(ros_env(domain))
         self.ctx = Context()
-        rclpy.init(context=self.ctx, domain_id=domain)
+        # not this script's argv: rcl would read its --param NAME:=VALUE as remap rules (and warn)
+        rclpy.init(args=["bench_feeder"], context=self.ctx, domain_id=domain)
         self.node = rclpy.create_node("bench_feeder", context=self.ctx)
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
