@@ -355,6 +355,39 @@ class Estimator:
 
         return self.database.hypotheses(code.feature, k, turn_k, code.turn_idx, turns)
 
+    def headed_hypotheses(self, points, degrees: Sequence[float], k: int) -> np.ndarray | None:
+        """More database hypotheses (K, 3) of a scan, for headings between its exact 90° turns: the
+        cloud turned about z by each angle of ``degrees`` (exactly, before its BEV image), each of those
+        with its ``query_turns`` exact turns, encoded in one batch, and the ``k`` nearest entries of
+        each, with the turn and the angle added back to their yaw. A scan whose heading no training view
+        at its place had within about 15° finds none of that place's entries among its own
+        neighbours (the town's validation drives: the global step's misses in turns and lane changes,
+        17-35° from the nearest training heading); turned by 30° it finds them (docs/results/bench/
+        headings.md). None without a database, points, angles or ``k``."""
+        if self.database is None or points is None or not k or not len(degrees):
+            return None
+        pts = np.asarray(points, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] < 3 or not len(pts):
+            return None
+        images = []
+        for deg in degrees:
+            a = np.deg2rad(float(deg))
+            c, s = np.float32(np.cos(a)), np.float32(np.sin(a))
+            turned = pts[:, :3].copy()
+            turned[:, 0] = c * pts[:, 0] - s * pts[:, 1]
+            turned[:, 1] = s * pts[:, 0] + c * pts[:, 1]
+            images.append(self.bev(turned))
+        r = self.query_turns
+        stack = turned_images(np.stack(images), range(r)).reshape(-1, *images[0].shape)
+        f = self.encode_images(np.ascontiguousarray(stack)).view(len(degrees), r, -1)
+        idx = self.database.query(f.cpu(), int(k))[1].numpy()  # (A, R, k)
+        out = []
+        for a_i, deg in enumerate(degrees):
+            poses = self.database.turn_poses(idx[a_i]).reshape(-1, 3)  # the turns' r x 90° added
+            poses[:, 2] = _wrap(poses[:, 2] + np.deg2rad(float(deg)))
+            out.append(poses)
+        return np.concatenate(out)
+
     def guide_of(self, codes: Sequence[Sequence[FrameCode]]) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The denoiser's guidance inputs of tuples of frame codes (B tuples of T): (similarities
         (B, T, K), pose codes (B, T, K, 4)); None when the frames carry no neighbours."""

@@ -206,6 +206,10 @@ PARAMS: tuple[Param, ...] = (
           low=0, **_OFF),
     Param("turn_hypotheses", int, 24, "neighbours of each 90-degree turn of the scan, yaw turned back "
           "(0 = none)", low=0, **_OFF),
+    Param("heading_retry_deg", float, 30.0, "when none of a global step's hypotheses verifies, the "
+          "database is asked again with the scan turned by + and - this (and its 90-degree turns), for "
+          "headings that no training view of the place had, and those places are registered too; 0 = no "
+          "second round", low=0, high=45, **_OFF),
     Param("registration_covariance_scale", list, [0.0, 0.0], "[xy, yaw] factors of the inverse-Hessian "
           "covariance; 0 = the map's calibrated ones ([44, 3.1] without)", low=0,
           rule=f"{_XY_YAW} (0 = the map's calibrated scale)", **_OFF),

@@ -47,6 +47,10 @@ class PoseModel(Protocol):
     def hypotheses(self, code: FrameCode, points, k: int, turn_k: int) -> np.ndarray | None:
         """Pose hypotheses (K, 3) of a scan from the model's database, or None."""
 
+    def headed_hypotheses(self, points, degrees: Sequence[float], k: int) -> np.ndarray | None:
+        """More hypotheses (K, 3): the database's ``k`` nearest entries of the scan turned by each of
+        ``degrees`` (and its 90° turns), the turn added back to their yaw; or None."""
+
     def keep_neighbours(self, k: int) -> None:
         """Keep at least ``k`` database entries per turn in each scan's code."""
 

@@ -61,6 +61,7 @@
     max_hypotheses: 8               # most hypotheses registered per global step
     neighbour_hypotheses: 24        # feature-database neighbours tried as hypotheses (0 = none)
     turn_hypotheses: 24             # neighbours of each 90-degree turn of the scan, yaw turned back (0 = none)
+    heading_retry_deg: 30.0         # when none of a global step's hypotheses verifies, the database is asked again with the scan turned by + and - this (and its 90-degree turns), for headings that no training view of the place had, and those places are registered too; 0 = no second round
     registration_covariance_scale: [0.0, 0.0]  # [xy, yaw] factors of the inverse-Hessian covariance; 0 = the map's calibrated ones ([44, 3.1] without)
     registration_covariance_floor: [0.05, 0.0017]  # [xy m, yaw rad] standard deviations added to the registration covariance (the map's voxels' error)
     model_covariance_scale: [0.825, 1.47]  # [xy, yaw] factors of the model pose's spread, fitted on validation drives (tools/model_alone.py --fit)

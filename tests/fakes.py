@@ -38,6 +38,9 @@ class FakeModel:
     def hypotheses(self, code, points, k, turn_k):
         return None
 
+    def headed_hypotheses(self, points, degrees, k):
+        return None
+
     def keep_neighbours(self, k: int) -> None:
         pass
 

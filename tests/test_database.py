@@ -341,3 +341,21 @@ def test_a_checkpoints_int8_keys_are_written_back_as_read():
     assert torch.equal(read.state()["keys"], rows)
     again = read.like(read.keys, read.poses, read.ids, read.kinds).state()["keys"]  # a new database
     assert torch.equal(again, torch.round(read.keys * 127).to(torch.int8))
+
+
+def test_a_scan_turned_between_the_90_degree_turns_finds_its_place_when_turned_back(tmp_path):
+    """Estimator.headed_hypotheses: a training scan seen from a heading 30° away (its cloud turned by
+    -30° about z) is queried turned by +30°, so its nearest entry is that training scan, and the pose
+    it gives carries the scan's own heading (the entry's yaw + 30°); each angle gives k entries per turn."""
+    est, scans, poses = _guided_estimator(tmp_path)
+    a = math.radians(30.0)
+    R = np.array([[math.cos(-a), -math.sin(-a), 0], [math.sin(-a), math.cos(-a), 0], [0, 0, 1]], np.float32)
+    seen = scans[3] @ R.T  # the same place, from a sensor turned by +30°
+    hyps = est.headed_hypotheses(seen, (30.0, -30.0), 2)
+    assert hyps.shape == (2 * 4 * 2, 3)  # 2 angles x 4 turns x k
+    np.testing.assert_allclose(hyps[0, :2], poses[3, :2], atol=1e-6)
+    assert abs(math.remainder(hyps[0, 2] - (poses[3, 2] + a), 2 * math.pi)) < 1e-6
+    assert est.headed_hypotheses(seen, (), 2) is None and est.headed_hypotheses(None, (30.0,), 2) is None
+    assert est.headed_hypotheses(np.zeros((0, 3), np.float32), (30.0,), 2) is None
+    est1, _, _ = _guided_estimator(tmp_path, query_turns=1)
+    assert est1.headed_hypotheses(seen, (30.0,), 2).shape == (2, 3)  # the angle alone, no turns

@@ -150,3 +150,88 @@ def test_a_global_step_asked_for_during_a_tracked_scan_waits_for_the_next_scan()
     stage.decide(nxt, None, None)
     later = Pending(Result(index=5, stamp_ns=1_300_000_000, kind="buffering"), scan=object())
     assert stage.forced(later) is False  # taken once
+
+
+class _Rounds:
+    """A verifier whose global step answers from ``answers`` in turn and records the hypotheses."""
+
+    def __init__(self, *answers) -> None:
+        from types import SimpleNamespace
+
+        from bevdiffloc_core.mapping.verifier import VerifierConfig
+
+        self.config, self.matcher = VerifierConfig(), SimpleNamespace(map=None, prepare=lambda *a: object())
+        self.answers, self.given = list(answers), []
+
+    def global_step(self, scan, hypotheses, threads=1, limit=None):
+        self.given.append(([h for h, _ in hypotheses], [s for _, s in hypotheses], limit))
+        return self.answers.pop(0)
+
+
+class _Headed:
+    """A FakeModel whose database gives the heading round ``poses`` (records its calls)."""
+
+    def __init__(self, poses) -> None:
+        from fakes import FakeModel
+
+        self.model, self.poses, self.calls = FakeModel(), np.asarray(poses, float), []
+
+    def __getattr__(self, name):
+        return getattr(self.model, name)
+
+    def headed_hypotheses(self, points, degrees, k):
+        self.calls.append((tuple(degrees), k))
+        return self.poses
+
+
+def _unverified(x: float, ratio: float):
+    v = _verdict(x, ratio)
+    v.verified, v.hypotheses, v.tried, v.seconds = False, np.array([[x, 0.0, 0.0]]), 3, 0.25
+    return v
+
+
+def _estimate(x: float):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(pose=np.array([x, 0.0, 0.0]), samples=np.zeros((0, 3)))
+
+
+def test_a_global_step_that_verifies_nothing_asks_the_database_again_at_turned_headings():
+    """MapStage.global_of: when the first round verifies nothing, the heading round registers the
+    database's neighbours of the scan turned by ± heading_retry_deg, those away from every first-round
+    hypothesis; the better verdict of the two is the step's, with both rounds' counts."""
+    from bevdiffloc_core.mapping.stage import MapStage
+    from bevdiffloc_core.mapping.verifier import VerifierConfig
+    from bevdiffloc_core.result import Pending, Result
+
+    first, second = _unverified(0.0, 0.6), _verdict(50.0, 0.97)
+    second.hypotheses, second.tried, second.seconds = np.array([[50.0, 0.0, 0.0]]), 2, 0.5
+    verifier = _Rounds(first, second)
+    model = _Headed([[0.5, 0.0, 0.0], [50.0, 0.0, 0.0], [50.5, 0.0, 0.01], [80.0, 0.0, 0.0]])
+    stage = MapStage(verifier, model, LocalizerParams())
+    work = Pending(Result(index=3, stamp_ns=1, kind="buffering"), scan=object(), cloud=np.zeros((5, 3)))
+    v = stage.global_of(work, _estimate(0.0))
+    assert model.calls == [((30.0, -30.0), 24)]
+    poses, sources, limit = verifier.given[1]
+    # 0.5 m from the model's pose (tried in the first round) and 0.5 m from the kept 50 m one: dropped
+    assert [p[0] for p in poses] == [50.0, 80.0] and set(sources) == {"heading"} and limit is None
+    assert v.verified and v.T[0, 3] == 50.0 and v.tried == 5 and v.seconds == pytest.approx(0.75)
+    assert len(v.hypotheses) == 2
+
+    # a first round that verifies: no second round
+    verifier, model = _Rounds(_verdict(1.0, 0.97)), _Headed([[80.0, 0.0, 0.0]])
+    stage = MapStage(verifier, model, LocalizerParams())
+    assert stage.global_of(work, _estimate(0.0)).verified and model.calls == []
+    # the model check of a verified track: never a second round
+    verifier, model = _Rounds(_unverified(30.0, 0.5)), _Headed([[80.0, 0.0, 0.0]])
+    stage = MapStage(verifier, model, LocalizerParams())
+    assert not stage.global_of(work, _estimate(30.0), track=_verdict(0.0, 0.95)).verified
+    assert model.calls == [] and verifier.given[0][2] == VerifierConfig().check_hypotheses
+    # heading_retry_deg 0: none; and a second round no better than the first keeps the first's pose
+    stage = MapStage(_Rounds(_unverified(0.0, 0.6)), _Headed([[80.0, 0.0, 0.0]]),
+                     LocalizerParams(heading_retry_deg=0.0))
+    assert stage.global_of(work, _estimate(0.0)).T[0, 3] == 0.0 and stage.model.calls == []
+    stage = MapStage(_Rounds(_unverified(0.0, 0.6), _unverified(80.0, 0.5)), _Headed([[80.0, 0.0, 0.0]]),
+                     LocalizerParams())
+    v = stage.global_of(work, _estimate(0.0))
+    assert not v.verified and v.T[0, 3] == 0.0 and v.tried == 6

@@ -609,3 +609,15 @@ def test_a_missing_map_is_the_error_told_when_the_warm_up_runs_beside_it(shipped
     with pytest.raises(RuntimeError, match="warm-up failed"):
         core.load_localizer(LocalizerParams(threads=1, map_process=True), shipped[0], warmup=True)
     assert stopped and stopped[0].proc.poll() is not None
+
+
+def test_novel_keeps_the_candidates_away_from_those_seen_and_from_each_other():
+    from bevdiffloc_core.mapping.verifier import VerifierConfig, novel
+
+    cfg = VerifierConfig()  # 2 m, 10 degrees
+    seen = [(np.array([0.0, 0.0, 0.0]), "model")]
+    cands = [(np.array(p), "heading") for p in ([1.0, 0.0, 0.0], [1.0, 0.0, 0.5], [10.0, 0.0, 0.0],
+                                                  [11.0, 0.0, 0.05], [np.nan, 0.0, 0.0], [20.0, 0.0, 0.0])]
+    kept = novel(cands, seen, cfg)
+    assert [tuple(p) for p, _ in kept] == [(1.0, 0.0, 0.5), (10.0, 0.0, 0.0), (20.0, 0.0, 0.0)]
+    assert novel(cands[:1], [], cfg)[0][1] == "heading"

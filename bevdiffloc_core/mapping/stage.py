@@ -23,12 +23,12 @@ Poses here are the sensor's in the map frame; ``pose_output`` turns them into th
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from bevdiffloc_core.mapping.loader import verifier_config
-from bevdiffloc_core.mapping.verifier import MapVerifier, Tracker, Verdict, hypotheses_of
+from bevdiffloc_core.mapping.verifier import MapVerifier, Tracker, Verdict, hypotheses_of, novel
 from bevdiffloc_core.protocols import PoseModel
 from bevdiffloc_core.result import Pending
 
@@ -136,12 +136,37 @@ class MapStage:
         self.prepare(work, threads)
         neighbours = work.neighbours if work.neighbours is not None else self.neighbours(work)
         hyps = hypotheses_of(est, neighbours, cfg)
-        limit = None
         if track is not None:
             hyps = [(h, src) for h, src in hyps
                     if np.hypot(*(h[:2] - track.T[:2, 3])) > cfg.dedup_distance]
-            limit = cfg.check_hypotheses
-        return self.verifier.global_step(work.scan, hyps, threads=threads, limit=limit)
+            return self.verifier.global_step(work.scan, hyps, threads=threads, limit=cfg.check_hypotheses)
+        verdict = self.verifier.global_step(work.scan, hyps, threads=threads)
+        if (verdict is None or not verdict.verified) and cfg.heading_retry_deg > 0:
+            verdict = self.heading_round(work, hyps, verdict, threads)
+        return verdict
+
+    def heading_round(self, work: Pending, tried: list, first: Verdict | None, threads: int = 1
+                      ) -> Verdict | None:
+        """The global step's second round when its first (``tried``, the hypotheses it was given;
+        ``first``, its verdict) verified nothing: the database's neighbours of the scan turned by
+        ± ``heading_retry_deg`` (``turn_neighbours`` of each turn, else ``neighbours``), those away
+        from every first-round hypothesis (:func:`novel`), ranked and registered as the first. The
+        better verdict of the two rounds, with both rounds' hypotheses, counts and seconds; ``first``
+        when the round has nothing new."""
+        cfg = self.verifier.config
+        a = float(cfg.heading_retry_deg)
+        poses = self.model.headed_hypotheses(work.cloud, (a, -a), int(cfg.turn_neighbours or cfg.neighbours))
+        if poses is None:
+            return first
+        new = novel([(np.asarray(p, dtype=np.float64), "heading") for p in poses], tried, cfg)
+        second = self.verifier.global_step(work.scan, new, threads=threads) if new else None
+        if second is None:
+            return first
+        if first is None:
+            return second
+        best = second if second.inlier_ratio > first.inlier_ratio else first
+        return replace(best, hypotheses=np.concatenate([first.hypotheses, second.hypotheses]),
+                       tried=first.tried + second.tried, seconds=first.seconds + second.seconds)
 
     def switches(self, glob: Verdict | None, tracked: Verdict) -> bool:
         """Whether the global step's pose replaces a verified track's: verified, elsewhere, and with a

@@ -6,7 +6,8 @@
 2. that pose moved sideways across the road by ``lateral_offsets`` (the model's typical miss is a
    lane off);
 3. the centres of the samples' other clusters;
-4. the ``neighbours`` nearest entries of the model's feature database (:class:`FeatureDatabase`);
+4. the ``neighbours`` nearest entries of the model's feature database (:class:`FeatureDatabase`), and
+   ``turn_neighbours`` of each exact 90° turn of the scan;
 
 deduplicated (``dedup_distance``, ``dedup_yaw``), are ranked by their inlier ratio at the start pose
 and registered in that order (coarse + fine stage, :class:`MapMatcher`); those whose ratio at the start
@@ -14,8 +15,13 @@ is below ``min_score`` are not registered (the best one always is): on the valid
 hypothesis that converged right started at 0.34 or more. The first whose inlier ratio reaches
 ``early_accept_ratio`` wins;
 otherwise the best of at most ``max_hypotheses``. The winner is **verified** when its ratio reaches
-``accept_ratio``. The search is bounded by counts (hypotheses, iterations), never by time, so its
-result does not depend on the host's speed.
+``accept_ratio``. When none is, a **heading round** follows (``heading_retry_deg``,
+``MapStage.global_of``): the database's neighbours of the scan turned by ± that angle, those away from
+every hypothesis of the first round, ranked and registered the same way; the better of the two
+rounds is the step's. A scan whose heading differs by more than about 15° from every training view
+of its place does not find that place among its neighbours, turned by 30° it does. The search is
+bounded by counts (hypotheses, iterations), never by time, so its result does not depend on the
+host's speed.
 
 **Tracking** (:meth:`MapVerifier.track`, :class:`Tracker`): the last verified pose moved by the last
 motion, fine stage only, held to the same inlier test. When that fails, a **turn search** follows
@@ -56,10 +62,10 @@ from bevdiffloc_core.params import default_of
 UNCALIBRATED_VERIFY_RATIO = 0.9
 UNCALIBRATED_COVARIANCE_SCALE = (44.0, 3.1)
 
-__all__ = ["VerifierConfig", "Verdict", "MapVerifier", "Tracker", "hypotheses_of", "SOURCES"]
+__all__ = ["VerifierConfig", "Verdict", "MapVerifier", "Tracker", "hypotheses_of", "novel", "SOURCES"]
 
 #: Where a hypothesis came from (the CSV's ``source`` column).
-SOURCES = ("model", "lateral", "cluster", "neighbour", "track")
+SOURCES = ("model", "lateral", "cluster", "neighbour", "heading", "track")
 
 
 @dataclass(frozen=True)
@@ -72,6 +78,7 @@ class VerifierConfig:
     max_hypotheses: int = default_of("max_hypotheses")
     neighbours: int = default_of("neighbour_hypotheses")
     turn_neighbours: int = default_of("turn_hypotheses")
+    heading_retry_deg: float = default_of("heading_retry_deg")
     lateral_offsets: tuple[float, ...] = (3.0, -3.0, 6.0, -6.0)
     dedup_distance: float = 2.0
     dedup_yaw: float = math.radians(10.0)
@@ -136,12 +143,19 @@ def hypotheses_of(estimate, neighbours: np.ndarray | None, config: VerifierConfi
             rest = rest[~members]
     if neighbours is not None:
         out += [(np.asarray(p, dtype=np.float64), "neighbour") for p in neighbours]
+    return novel(out, [], config)
+
+
+def novel(candidates: list[tuple[np.ndarray, str]], seen: list[tuple[np.ndarray, str]],
+          config: VerifierConfig) -> list[tuple[np.ndarray, str]]:
+    """The finite ``candidates`` in order, each dropped when it lies within ``dedup_distance`` and
+    ``dedup_yaw`` of one of ``seen`` or of a candidate kept before it."""
     kept: list[tuple[np.ndarray, str]] = []
-    for pose, source in out:
+    for pose, source in candidates:
         if not np.all(np.isfinite(pose)):
             continue
         if any(np.hypot(*(pose[:2] - k[:2])) < config.dedup_distance
-               and abs(wrap_angle(pose[2] - k[2])) < config.dedup_yaw for k, _ in kept):
+               and abs(wrap_angle(pose[2] - k[2])) < config.dedup_yaw for k, _ in (*seen, *kept)):
             continue
         kept.append((pose, source))
     return kept
