@@ -621,3 +621,29 @@ def test_novel_keeps_the_candidates_away_from_those_seen_and_from_each_other():
     kept = novel(cands, seen, cfg)
     assert [tuple(p) for p, _ in kept] == [(1.0, 0.0, 0.5), (10.0, 0.0, 0.0), (20.0, 0.0, 0.0)]
     assert novel(cands[:1], [], cfg)[0][1] == "heading"
+
+
+def test_heading_probe_reads_a_global_run_s_misses_and_counts_entries_near_the_truth(tmp_path, capsys):
+    import csv
+
+    from tools import heading_probe
+
+    poses = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.1], [0.5, 0.0, 0.5], [9.0, 0.0, 0.0]])
+    assert heading_probe.near_counts(poses, np.zeros(3), 3.0) == 2  # 0.5 rad = 29° off, 9 m away
+    rows = [{"bag": SAMPLE.name, "index": 60, "e_x": 12.0, "e_y": 0.0, "e_yaw": 0.0},  # a miss
+            {"bag": SAMPLE.name, "index": 100, "e_x": 0.1, "e_y": 0.0, "e_yaw": 0.01},  # right, not sampled
+            {"bag": SAMPLE.name, "index": 101, "e_x": 0.1, "e_y": 0.0, "e_yaw": 0.01}]  # the 2nd right one
+    path = tmp_path / "global.csv"
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    assert heading_probe.main([str(SAMPLE), "--csv", str(path), "--angles", "0,30", "--sample", "2"]) == 0
+    table = [line for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {SAMPLE.name} |")]
+    assert [line.split(" | ")[1:3] for line in table] == [["60", "missed"], ["101", "right"]]
+    for line in table:
+        cells = line.strip(" |").split(" | ")
+        assert cells[3].endswith(" m") and len(cells) == 8
+        assert 0 <= int(cells[6]) <= 4 * 24 and 0 <= int(cells[7]) <= 4 * 24
+    # a scan of the test drive as it is finds its place among its neighbours
+    assert int(table[1].strip(" |").split(" | ")[6]) > 0
