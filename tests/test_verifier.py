@@ -647,3 +647,36 @@ def test_heading_probe_reads_a_global_run_s_misses_and_counts_entries_near_the_t
         assert 0 <= int(cells[6]) <= 4 * 24 and 0 <= int(cells[7]) <= 4 * 24
     # a scan of the test drive as it is finds its place among its neighbours
     assert int(table[1].strip(" |").split(" | ")[6]) > 0
+
+
+def test_a_sensor_turned_30_degrees_is_placed_by_the_heading_round(shipped, frames):
+    """Every cloud of the sample bag turned by -30° about z (the view of a sensor yawed by +30°, a
+    heading the training drives never had there): global steps on their own find the place only
+    through the heading round (the database asked with the scan turned back), at the turned pose."""
+    from bevdiffloc_core.localizer import READY
+
+    a = math.radians(30.0)
+    Rz = np.eye(4)
+    Rz[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
+    turned = [dataclasses.replace(f, points=f.points @ Rz[:3, :3].astype(np.float32),
+                                  pose=np.asarray(f.pose) @ Rz) for f in frames[:60]]
+
+    def run(retry: float) -> list:
+        loc = _localizer(shipped, tracking=False, heading_retry_deg=retry)
+        out = []
+        for k, f in enumerate(turned):
+            if k % 20 != 19:
+                if loc.check(f) is None:
+                    loc.add(f, loc.encode_batch([f.points])[0])
+                continue
+            o = loc.prepare(f)
+            assert o.kind == READY
+            out.append(loc.finish(o))
+        return out
+
+    with_round, without = run(30.0), run(0.0)
+    assert len(with_round) == 3
+    for r in with_round:
+        e_t, e_y = _err(r)
+        assert r.verified and r.source == "heading" and e_t < 0.3 and e_y < 0.5
+    assert sum(r.verified for r in without) == 0  # none of the first round's hypotheses fits
