@@ -362,7 +362,7 @@ class Estimator:
         each, with the turn and the angle added back to their yaw. A scan whose heading no training view
         at its place had within about 15° finds none of that place's entries among its own
         neighbours (the town's validation drives: the global step's misses in turns and lane changes,
-        17-35° from the nearest training heading); turned by 30° it finds them (docs/results/bench/
+        7-35° from the nearest training heading); turned by 30° it finds them (docs/results/bench/
         headings.md). None without a database, points, angles or ``k``."""
         if self.database is None or points is None or not k or not len(degrees):
             return None
