@@ -21,6 +21,7 @@ from bevdiffloc_core.geometry import wrap_angle as _wrap
 from bevdiffloc_core.model.network import BEVDiffLoc
 from bevdiffloc_core.model.posecode import PoseCodec
 from bevdiffloc_core.params import DATABASE_SEARCH_CHOICES, PRECISION_CHOICES, QUERY_TURNS_CHOICES, default_of
+from bevdiffloc_core.train.augment import rotate_scan
 
 __all__ = ["Estimator", "PoseEstimate", "FrameCode", "cluster_pose", "PRECISIONS", "THREAD_POLICIES",
            "HEAVY_OP_MACS", "LOOKUP_K", "LOOKUP_RADIUS", "DATABASE_SEARCHES", "FUSE_SAMPLE_WEIGHT",
@@ -369,14 +370,7 @@ class Estimator:
         pts = np.asarray(points, dtype=np.float32)
         if pts.ndim != 2 or pts.shape[1] < 3 or not len(pts):
             return None
-        images = []
-        for deg in degrees:
-            a = np.deg2rad(float(deg))
-            c, s = np.float32(np.cos(a)), np.float32(np.sin(a))
-            turned = pts[:, :3].copy()
-            turned[:, 0] = c * pts[:, 0] - s * pts[:, 1]
-            turned[:, 1] = s * pts[:, 0] + c * pts[:, 1]
-            images.append(self.bev(turned))
+        images = [self.bev(rotate_scan(pts[:, :3], None, np.deg2rad(float(deg)))[0]) for deg in degrees]
         r = self.query_turns
         stack = turned_images(np.stack(images), range(r)).reshape(-1, *images[0].shape)
         f = self.encode_images(np.ascontiguousarray(stack)).view(len(degrees), r, -1)

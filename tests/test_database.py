@@ -348,9 +348,10 @@ def test_a_scan_turned_between_the_90_degree_turns_finds_its_place_when_turned_b
     -30° about z) is queried turned by +30°, so its nearest entry is that training scan, and the pose
     it gives carries the scan's own heading (the entry's yaw + 30°); each angle gives k entries per turn."""
     est, scans, poses = _guided_estimator(tmp_path)
+    from bevdiffloc_core.train.augment import rotate_scan
+
     a = math.radians(30.0)
-    R = np.array([[math.cos(-a), -math.sin(-a), 0], [math.sin(-a), math.cos(-a), 0], [0, 0, 1]], np.float32)
-    seen = scans[3] @ R.T  # the same place, from a sensor turned by +30°
+    seen = rotate_scan(scans[3], None, -a)[0]  # the same place, from a sensor turned by +30°
     hyps = est.headed_hypotheses(seen, (30.0, -30.0), 2)
     assert hyps.shape == (2 * 4 * 2, 3)  # 2 angles x 4 turns x k
     np.testing.assert_allclose(hyps[0, :2], poses[3, :2], atol=1e-6)

@@ -654,12 +654,12 @@ def test_a_sensor_turned_30_degrees_is_placed_by_the_heading_round(shipped, fram
     heading the training drives never had there): global steps on their own find the place only
     through the heading round (the database asked with the scan turned back), at the turned pose."""
     from bevdiffloc_core.localizer import READY
+    from bevdiffloc_core.train.augment import rotate_scan
 
-    a = math.radians(30.0)
-    Rz = np.eye(4)
-    Rz[:2, :2] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
-    turned = [dataclasses.replace(f, points=f.points @ Rz[:3, :3].astype(np.float32),
-                                  pose=np.asarray(f.pose) @ Rz) for f in frames[:60]]
+    turned = []
+    for f in frames[:60]:
+        points, pose = rotate_scan(f.points, f.pose, math.radians(-30.0))
+        turned.append(dataclasses.replace(f, points=points, pose=pose))
 
     def run(retry: float) -> list:
         loc = _localizer(shipped, tracking=False, heading_retry_deg=retry)

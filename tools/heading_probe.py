@@ -29,17 +29,16 @@ from pathlib import Path
 
 import numpy as np
 
+from bevdiffloc_core.geometry import wrap_angle
+
 __all__ = ["main", "near_counts"]
-
-
-def _wrap(a):
-    return np.remainder(np.asarray(a) + math.pi, 2 * math.pi) - math.pi
 
 
 def near_counts(poses: np.ndarray, gt: np.ndarray, radius: float, yaw_deg: float = 15.0) -> int:
     """How many of ``poses`` (K, 3) lie within ``radius`` m and ``yaw_deg`` of ``gt`` (3,)."""
     d = np.hypot(poses[:, 0] - gt[0], poses[:, 1] - gt[1])
-    return int(np.count_nonzero((d < radius) & (np.abs(_wrap(poses[:, 2] - gt[2])) < math.radians(yaw_deg))))
+    yaw = np.abs(wrap_angle(poses[:, 2] - gt[2]))
+    return int(np.count_nonzero((d < radius) & (yaw < math.radians(yaw_deg))))
 
 
 def _rows(path: Path) -> list[dict]:
@@ -110,7 +109,7 @@ def main(argv=None) -> int:
                 d_entry = entries.query(gt[:2])[0]
                 d_frame = frame_tree.query(gt[:2])[0] if frame_tree is not None else float("nan")
                 close = entries.query_ball_point(gt[:2], args.radius)
-                least = (f"{np.degrees(np.min(np.abs(_wrap(db.poses[close, 2] - gt[2])))):.0f}°" if close
+                least = (f"{np.degrees(np.min(np.abs(wrap_angle(db.poses[close, 2] - gt[2])))):.0f}°" if close
                          else "none")
                 print(f"| {bag.name} | {frame.index} | {'right' if picks[frame.index] else 'missed'} | "
                       f"{d_entry:.1f} m | {d_frame:.1f} m | {least} | " + " | ".join(str(c) for c in counts)
