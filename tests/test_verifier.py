@@ -647,6 +647,12 @@ def test_heading_probe_reads_a_global_run_s_misses_and_counts_entries_near_the_t
         assert 0 <= int(cells[6]) <= 4 * 24 and 0 <= int(cells[7]) <= 4 * 24
     # a scan of the test drive as it is finds its place among its neighbours
     assert int(table[1].strip(" |").split(" | ")[6]) > 0
+    # not map_eval's rows, or no file: the file and the fix named, exit 2
+    (tmp_path / "other.csv").write_text("a,b\n1,2\n")
+    for bad in (tmp_path / "other.csv", tmp_path / "missing.csv"):
+        assert heading_probe.main([str(SAMPLE), "--csv", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert str(bad) in err and "tools.map_eval" in err
 
 
 def test_a_sensor_turned_30_degrees_is_placed_by_the_heading_round(shipped, frames):

@@ -41,9 +41,22 @@ def near_counts(poses: np.ndarray, gt: np.ndarray, radius: float, yaw_deg: float
     return int(np.count_nonzero((d < radius) & (yaw < math.radians(yaw_deg))))
 
 
+#: the columns of tools.map_eval's per-frame rows that the probe reads
+COLUMNS = ("bag", "index", "e_x", "e_y", "e_yaw")
+
+
 def _rows(path: Path) -> list[dict]:
-    with open(path, newline="", encoding="utf-8") as fh:
-        return list(csv.DictReader(fh))
+    """The rows of ``path``; ValueError naming the file and the fix when it is not map_eval's CSV."""
+    fix = "write it with python -m tools.map_eval BAGS --mode global --csv FILE"
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in COLUMNS if c not in (reader.fieldnames or ())]
+            if missing:
+                raise ValueError(f"{path} has no column {', '.join(missing)}: {fix}")
+            return list(reader)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read {path} ({exc}): {fix}") from exc
 
 
 def main(argv=None) -> int:
@@ -56,6 +69,11 @@ def main(argv=None) -> int:
     p.add_argument("--radius", type=float, default=3.0, help="metres")
     p.add_argument("--sample", type=int, default=20, help="every N-th right scan too (0 = none)")
     args = p.parse_args(argv)
+    try:
+        rows = _rows(args.csv)
+    except ValueError as exc:
+        print(f"heading_probe: {exc}", file=sys.stderr)
+        return 2
     from scipy.spatial import cKDTree
 
     from bevdiffloc_core.bags import BagReader
@@ -77,7 +95,7 @@ def main(argv=None) -> int:
     frame_tree = cKDTree(frames[:, :2]) if len(frames) else None
     want: dict[str, dict[int, bool]] = {}
     right_seen = 0
-    for r in _rows(args.csv):
+    for r in rows:
         ok = math.hypot(float(r["e_x"]), float(r["e_y"])) < 2.0 and abs(math.degrees(float(r["e_yaw"]))) < 5.0
         if ok:
             right_seen += 1
